@@ -1,0 +1,15 @@
+//! `gcs`: a MAVLink offboard ground-control service that flies a formation of multirotors without
+//! measuring their linear velocity, after "Formation Control of VTOL UAVs Without Linear-Velocity
+//! Measurements".
+//!
+//! Layout:
+//! - [`law`]: the paper's control law, pure (no I/O, no clock, no MAVLink types).
+//! - [`paper`]: the paper's Section VII scenario closed offline with the vehicle model.
+//! - [`service`]: the MAVLink ground-control service around the law (links, flight sequence,
+//!   control tick, recording).
+//! - [`cli`]: the `gcs` subcommands.
+
+pub mod cli;
+pub mod law;
+pub mod paper;
+pub mod service;

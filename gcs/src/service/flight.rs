@@ -1,0 +1,369 @@
+//! The flight sequence of one vehicle, as PX4 wants it: wait for its heartbeat, ask for the
+//! position and attitude streams, wait until it is ready (PX4 SITL streams attitude only once its
+//! estimator has aligned), stream setpoints for a while, switch to offboard, arm, and hand it to
+//! the control tick; later, hold or land it and disarm it on the ground. Every command is
+//! acknowledged or retried, every refusal reported (the vehicle's STATUSTEXT says why).
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use mavlink::dialects::common::MavCmd;
+
+use super::events::{EventKind, Events};
+use super::fleet::{Fleet, Phase};
+use super::link::{CommandError, Link};
+use super::telemetry::{px4_mode_name, Store};
+
+const ATTITUDE_QUATERNION_ID: f32 = 31.0;
+const LOCAL_POSITION_NED_ID: f32 = 32.0;
+const EXTENDED_SYS_STATE_ID: f32 = 245.0;
+const PX4_MAIN_AUTO: u8 = 4;
+const PX4_MAIN_OFFBOARD: u8 = 6;
+const PX4_SUB_LOITER: u8 = 3;
+const PX4_SUB_LAND: u8 = 6;
+const MAV_LANDED_STATE_ON_GROUND: u8 = 1;
+/// How long a mode or arming change may take to show in the heartbeat.
+const CONFIRM_TIMEOUT: Duration = Duration::from_secs(3);
+const POLL: Duration = Duration::from_millis(50);
+const ARMING_ATTEMPTS: u32 = 3;
+
+/// The timing of the sequence.
+#[derive(Debug, Clone)]
+pub struct FlightParams {
+    pub telemetry_rate_hz: f64,
+    pub warmup_s: f64,
+    pub command_timeout_s: f64,
+    pub command_retries: u32,
+    pub ready_timeout_s: f64,
+    pub stale_after_s: f64,
+    pub land_timeout_s: f64,
+}
+
+/// What a flight task needs.
+#[derive(Clone)]
+pub struct FlightCtx {
+    pub link: Arc<Link>,
+    pub store: Arc<Store>,
+    pub fleet: Arc<Fleet>,
+    pub events: Arc<Events>,
+    pub params: FlightParams,
+}
+
+impl FlightCtx {
+    fn j(&self) -> usize {
+        self.link.index
+    }
+
+    fn name(&self) -> &str {
+        &self.link.name
+    }
+
+    fn emit(&self, kind: EventKind) {
+        self.events.emit(Some(self.name()), kind);
+    }
+
+    async fn command(&self, cmd: MavCmd, params: [f32; 7]) -> Result<(), CommandError> {
+        let r = self
+            .link
+            .command(
+                cmd,
+                params,
+                self.params.command_retries.max(1),
+                Duration::from_secs_f64(self.params.command_timeout_s),
+            )
+            .await;
+        if let Err(e) = &r {
+            self.emit(EventKind::CommandFailed {
+                command: format!("{cmd:?}"),
+                reason: e.to_string(),
+            });
+        }
+        r
+    }
+
+    async fn set_mode(&self, main: u8, sub: u8) -> Result<(), String> {
+        self.command(
+            MavCmd::MAV_CMD_DO_SET_MODE,
+            [1.0, main as f32, sub as f32, 0.0, 0.0, 0.0, 0.0],
+        )
+        .await
+        .map_err(|e| e.to_string())?;
+        let want = px4_mode_name(main, sub);
+        let ok = self
+            .wait_for(CONFIRM_TIMEOUT, |s| {
+                s.heartbeat.is_some_and(|h| {
+                    h.value.px4_main_mode() == main
+                        && (main != PX4_MAIN_AUTO || h.value.px4_sub_mode() == sub)
+                })
+            })
+            .await;
+        if ok {
+            self.emit(EventKind::ModeChanged { mode: want.into() });
+            Ok(())
+        } else {
+            let reason = format!(
+                "mode {want} accepted but not shown in the heartbeat within {} s",
+                CONFIRM_TIMEOUT.as_secs()
+            );
+            self.emit(EventKind::CommandFailed {
+                command: "MAV_CMD_DO_SET_MODE".into(),
+                reason: reason.clone(),
+            });
+            Err(reason)
+        }
+    }
+
+    fn armed(&self) -> bool {
+        self.store
+            .get(self.j())
+            .heartbeat
+            .is_some_and(|h| h.value.armed())
+    }
+
+    async fn arm(&self, arm: bool) -> Result<(), String> {
+        self.command(
+            MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
+            [if arm { 1.0 } else { 0.0 }, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+        )
+        .await
+        .map_err(|e| e.to_string())?;
+        if self
+            .wait_for(CONFIRM_TIMEOUT, |s| {
+                s.heartbeat.is_some_and(|h| h.value.armed() == arm)
+            })
+            .await
+        {
+            Ok(())
+        } else {
+            Err(format!(
+                "{} accepted but not shown in the heartbeat",
+                if arm { "arming" } else { "disarming" }
+            ))
+        }
+    }
+
+    /// Polls the vehicle's telemetry until `pred` holds or `timeout` passes.
+    async fn wait_for(
+        &self,
+        timeout: Duration,
+        pred: impl Fn(&super::telemetry::VehicleTelemetry) -> bool,
+    ) -> bool {
+        let until = Instant::now() + timeout;
+        loop {
+            if pred(&self.store.get(self.j())) {
+                return true;
+            }
+            if Instant::now() >= until {
+                return false;
+            }
+            tokio::time::sleep(POLL).await;
+        }
+    }
+
+    fn telemetry_fresh(&self) -> bool {
+        let t = self.store.get(self.j());
+        let now = Instant::now();
+        let fresh = |at: Instant| {
+            now.saturating_duration_since(at).as_secs_f64() < self.params.stale_after_s
+        };
+        t.position_local_m.is_some_and(|p| fresh(p.at)) && t.attitude.is_some_and(|a| fresh(a.at))
+    }
+
+    async fn request_streams(&self) {
+        let interval_us = (1e6 / self.params.telemetry_rate_hz).round() as f32;
+        for id in [ATTITUDE_QUATERNION_ID, LOCAL_POSITION_NED_ID] {
+            // A refusal is reported and survivable: PX4 streams both by default.
+            let _ = self
+                .command(
+                    MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL,
+                    [id, interval_us, 0.0, 0.0, 0.0, 0.0, 0.0],
+                )
+                .await;
+        }
+        let _ = self
+            .command(
+                MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL,
+                [EXTENDED_SYS_STATE_ID, 1e6, 0.0, 0.0, 0.0, 0.0, 0.0],
+            )
+            .await;
+    }
+
+    async fn land(&self) {
+        self.emit(EventKind::Landing);
+        if self.set_mode(PX4_MAIN_AUTO, PX4_SUB_LAND).await.is_err() {
+            // NAV_LAND is the generic way when the mode switch is refused.
+            let _ = self
+                .command(
+                    MavCmd::MAV_CMD_NAV_LAND,
+                    [0.0, 0.0, 0.0, f32::NAN, f32::NAN, f32::NAN, f32::NAN],
+                )
+                .await;
+        }
+        let landed = self
+            .wait_for(Duration::from_secs_f64(self.params.land_timeout_s), |t| {
+                t.landed_state == Some(MAV_LANDED_STATE_ON_GROUND)
+                    || t.heartbeat.is_some_and(|h| !h.value.armed())
+            })
+            .await;
+        if !landed {
+            self.emit(EventKind::CommandFailed {
+                command: "land".into(),
+                reason: format!("not on the ground after {} s", self.params.land_timeout_s),
+            });
+            self.fleet.set(self.j(), Phase::Failed);
+            return;
+        }
+        self.emit(EventKind::Landed);
+        // PX4 disarms by itself after landing; give it a moment before asking.
+        if !self
+            .wait_for(Duration::from_secs(3), |t| {
+                t.heartbeat.is_some_and(|h| !h.value.armed())
+            })
+            .await
+        {
+            let _ = self.arm(false).await;
+        }
+        if !self.armed() {
+            self.emit(EventKind::Disarmed);
+        }
+        self.fleet.set(self.j(), Phase::Landed);
+    }
+
+    async fn offboard_and_arm(&self) -> Result<(), String> {
+        self.set_mode(PX4_MAIN_OFFBOARD, 0).await?;
+        if !self.armed() {
+            self.arm(true).await?;
+        }
+        Ok(())
+    }
+}
+
+/// Runs a vehicle's sequence until the service stops.
+pub async fn run(ctx: FlightCtx) {
+    let j = ctx.j();
+    let mut arming_failures = 0;
+    let mut last_wait_note = Instant::now();
+    loop {
+        let phase = ctx.fleet.phase(j);
+        if ctx.fleet.land_requested(j) && phase.airborne_possible() && phase != Phase::Landing {
+            ctx.fleet.set(j, Phase::Landing);
+            continue;
+        }
+        match phase {
+            Phase::Connecting => {
+                if ctx.store.get(j).heartbeat.is_some() {
+                    ctx.fleet
+                        .transition(j, Phase::Connecting, Phase::WaitingReady);
+                    ctx.request_streams().await;
+                    continue;
+                }
+                if last_wait_note.elapsed() > Duration::from_secs(10) {
+                    last_wait_note = Instant::now();
+                    tracing::info!(
+                        "{}: still waiting for a heartbeat on {}",
+                        ctx.name(),
+                        ctx.link.address
+                    );
+                }
+                tokio::time::sleep(POLL).await;
+            }
+            Phase::WaitingReady => wait_ready(&ctx).await,
+            Phase::Warmup => {
+                tokio::time::sleep(Duration::from_secs_f64(ctx.params.warmup_s)).await;
+                ctx.fleet.transition(j, Phase::Warmup, Phase::Arming);
+            }
+            Phase::Arming => match ctx.offboard_and_arm().await {
+                Ok(()) => {
+                    arming_failures = 0;
+                    ctx.fleet.transition(j, Phase::Arming, Phase::Ready);
+                }
+                Err(reason) => {
+                    arming_failures += 1;
+                    if arming_failures >= ARMING_ATTEMPTS {
+                        ctx.emit(EventKind::CommandFailed {
+                            command: "offboard and arm".into(),
+                            reason: format!("giving up after {arming_failures} attempts: {reason}"),
+                        });
+                        ctx.fleet.transition(j, Phase::Arming, Phase::Failed);
+                    } else {
+                        ctx.fleet.transition(j, Phase::Arming, Phase::Warmup);
+                    }
+                }
+            },
+            Phase::Lost => {
+                if ctx.telemetry_fresh() {
+                    ctx.emit(EventKind::Back);
+                    ctx.fleet.transition(j, Phase::Lost, Phase::Warmup);
+                } else {
+                    tokio::time::sleep(POLL).await;
+                }
+            }
+            Phase::Holding => {
+                if ctx
+                    .store
+                    .get(j)
+                    .heartbeat
+                    .is_some_and(|h| h.value.px4_main_mode() == PX4_MAIN_OFFBOARD)
+                {
+                    let _ = ctx.set_mode(PX4_MAIN_AUTO, PX4_SUB_LOITER).await;
+                }
+                tokio::time::sleep(POLL * 4).await;
+            }
+            Phase::Landing => ctx.land().await,
+            Phase::Ready | Phase::Flying | Phase::Landed | Phase::Failed => {
+                tokio::time::sleep(POLL).await
+            }
+        }
+    }
+}
+
+/// Waits for fresh position and attitude, asking for the streams again half-way, and gives up
+/// with the reason after the readiness timeout.
+async fn wait_ready(ctx: &FlightCtx) {
+    let j = ctx.j();
+    let until = Instant::now() + Duration::from_secs_f64(ctx.params.ready_timeout_s);
+    let mut asked_again = false;
+    loop {
+        if ctx.fleet.land_requested(j) {
+            ctx.fleet.transition(j, Phase::WaitingReady, Phase::Landed);
+            return;
+        }
+        if ctx.telemetry_fresh() {
+            ctx.emit(EventKind::Ready);
+            ctx.fleet.transition(j, Phase::WaitingReady, Phase::Warmup);
+            return;
+        }
+        if !asked_again
+            && until
+                .saturating_duration_since(Instant::now())
+                .as_secs_f64()
+                < ctx.params.ready_timeout_s / 2.0
+        {
+            asked_again = true;
+            ctx.request_streams().await;
+        }
+        if Instant::now() >= until {
+            let t = ctx.store.get(j);
+            ctx.emit(EventKind::CommandFailed {
+                command: "wait for readiness".into(),
+                reason: format!(
+                    "no fresh position and attitude after {} s (position {}, attitude {})",
+                    ctx.params.ready_timeout_s,
+                    if t.position_local_m.is_some() {
+                        "seen"
+                    } else {
+                        "never seen"
+                    },
+                    if t.attitude.is_some() {
+                        "seen"
+                    } else {
+                        "never seen"
+                    }
+                ),
+            });
+            ctx.fleet.transition(j, Phase::WaitingReady, Phase::Failed);
+            return;
+        }
+        tokio::time::sleep(POLL).await;
+    }
+}

@@ -1,0 +1,256 @@
+//! MAVLink frames on a UDP datagram: splitting a datagram into frames, checking each one, and
+//! encoding outgoing messages. Kept apart from the sockets so that every way a frame can be bad
+//! (garbage, truncation, bad CRC, unknown id, bad payload) is seen, counted and tested here.
+
+use mavlink::dialects::common::MavMessage;
+use mavlink::{MAVLinkV1MessageRaw, MAVLinkV2MessageRaw, MavHeader, MavlinkVersion, Message};
+
+const STX_V1: u8 = 0xFE;
+const STX_V2: u8 = 0xFD;
+const V2_HEADER_LEN: usize = 10;
+const V1_HEADER_LEN: usize = 6;
+const CRC_LEN: usize = 2;
+const SIGNATURE_LEN: usize = 13;
+const IFLAG_SIGNED: u8 = 0x01;
+
+/// A decoded frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Frame {
+    pub header: MavHeader,
+    pub msg: MavMessage,
+    pub version: MavlinkVersion,
+}
+
+/// Why bytes of a datagram did not become a frame.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum FrameError {
+    #[error("{0} bytes outside any frame")]
+    Garbage(usize),
+    #[error("frame truncated: needs {needed} bytes, {available} left")]
+    Truncated { needed: usize, available: usize },
+    #[error("bad CRC on message id {0}")]
+    BadCrc(u32),
+    #[error("unknown message id {0}")]
+    UnknownMessage(u32),
+    #[error("payload of message id {0} does not decode")]
+    BadPayload(u32),
+    #[error("unsupported MAVLink 2 incompatibility flags {0:#04x}")]
+    UnsupportedFlags(u8),
+}
+
+/// Splits `datagram` into frames, calling `on` with each decoded frame and its exact bytes, or
+/// with the reason bytes were skipped. Never panics, whatever the input.
+pub fn parse_datagram(datagram: &[u8], mut on: impl FnMut(Result<(Frame, &[u8]), FrameError>)) {
+    let mut i = 0;
+    while i < datagram.len() {
+        let start = match datagram[i..]
+            .iter()
+            .position(|&b| b == STX_V2 || b == STX_V1)
+        {
+            Some(off) => i + off,
+            None => {
+                on(Err(FrameError::Garbage(datagram.len() - i)));
+                return;
+            }
+        };
+        if start > i {
+            on(Err(FrameError::Garbage(start - i)));
+        }
+        let rest = &datagram[start..];
+        let v2 = rest[0] == STX_V2;
+        let header_len = if v2 { V2_HEADER_LEN } else { V1_HEADER_LEN };
+        if rest.len() < 3 {
+            on(Err(FrameError::Truncated {
+                needed: header_len,
+                available: rest.len(),
+            }));
+            return;
+        }
+        let payload_len = rest[1] as usize;
+        let signed = v2 && rest[2] & IFLAG_SIGNED != 0;
+        if v2 && rest[2] & !IFLAG_SIGNED != 0 {
+            on(Err(FrameError::UnsupportedFlags(rest[2])));
+            i = start + 1;
+            continue;
+        }
+        let frame_len = header_len + payload_len + CRC_LEN + if signed { SIGNATURE_LEN } else { 0 };
+        if rest.len() < frame_len {
+            // A truncated frame may hide a real one after a stray magic byte: resynchronise
+            // one byte later rather than dropping the rest of the datagram.
+            on(Err(FrameError::Truncated {
+                needed: frame_len,
+                available: rest.len(),
+            }));
+            i = start + 1;
+            continue;
+        }
+        let bytes = &rest[..frame_len];
+        match if v2 {
+            decode_v2(bytes)
+        } else {
+            decode_v1(bytes)
+        } {
+            Ok(frame) => {
+                on(Ok((frame, bytes)));
+                i = start + frame_len;
+            }
+            Err(e) => {
+                on(Err(e));
+                i = start + 1;
+            }
+        }
+    }
+}
+
+fn decode_v2(bytes: &[u8]) -> Result<Frame, FrameError> {
+    let mut raw = MAVLinkV2MessageRaw::new();
+    raw.as_mut_slice()[..bytes.len()].copy_from_slice(bytes);
+    let msgid = raw.message_id();
+    if !raw.has_valid_crc::<MavMessage>() {
+        return Err(FrameError::BadCrc(msgid));
+    }
+    let msg = MavMessage::parse(MavlinkVersion::V2, msgid, raw.payload()).map_err(|e| match e {
+        mavlink::error::ParserError::UnknownMessage { .. } => FrameError::UnknownMessage(msgid),
+        _ => FrameError::BadPayload(msgid),
+    })?;
+    Ok(Frame {
+        header: MavHeader {
+            system_id: raw.system_id(),
+            component_id: raw.component_id(),
+            sequence: raw.sequence(),
+        },
+        msg,
+        version: MavlinkVersion::V2,
+    })
+}
+
+fn decode_v1(bytes: &[u8]) -> Result<Frame, FrameError> {
+    let mut raw = MAVLinkV1MessageRaw::new();
+    raw.as_mut_slice()[..bytes.len()].copy_from_slice(bytes);
+    let msgid = raw.message_id() as u32;
+    if !raw.has_valid_crc::<MavMessage>() {
+        return Err(FrameError::BadCrc(msgid));
+    }
+    let msg = MavMessage::parse(MavlinkVersion::V1, msgid, raw.payload()).map_err(|e| match e {
+        mavlink::error::ParserError::UnknownMessage { .. } => FrameError::UnknownMessage(msgid),
+        _ => FrameError::BadPayload(msgid),
+    })?;
+    Ok(Frame {
+        header: MavHeader {
+            system_id: raw.system_id() as u32,
+            component_id: raw.component_id(),
+            sequence: raw.sequence(),
+        },
+        msg,
+        version: MavlinkVersion::V1,
+    })
+}
+
+/// Encodes a MAVLink 2 frame into `buf`, returning its bytes.
+pub fn encode<'a>(
+    buf: &'a mut MAVLinkV2MessageRaw,
+    header: MavHeader,
+    msg: &MavMessage,
+) -> &'a [u8] {
+    buf.serialize_message(header, msg);
+    buf.raw_bytes()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use mavlink::dialects::common::{
+        MavAutopilot, MavModeFlag, MavState, MavType, ATTITUDE_QUATERNION_DATA, HEARTBEAT_DATA,
+    };
+
+    fn heartbeat() -> MavMessage {
+        MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+            custom_mode: 6 << 16,
+            mavtype: MavType::MAV_TYPE_QUADROTOR,
+            autopilot: MavAutopilot::MAV_AUTOPILOT_PX4,
+            base_mode: MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+            system_status: MavState::MAV_STATE_ACTIVE,
+            mavlink_version: 3,
+        })
+    }
+
+    fn header(sys: u32) -> MavHeader {
+        MavHeader {
+            system_id: sys,
+            component_id: 1,
+            sequence: 7,
+        }
+    }
+
+    fn collect(d: &[u8]) -> (Vec<Frame>, Vec<FrameError>) {
+        let (mut ok, mut bad) = (Vec::new(), Vec::new());
+        parse_datagram(d, |r| match r {
+            Ok((f, bytes)) => {
+                assert_eq!(bytes[0], STX_V2);
+                ok.push(f)
+            }
+            Err(e) => bad.push(e),
+        });
+        (ok, bad)
+    }
+
+    #[test]
+    fn round_trip_and_two_frames_in_one_datagram() {
+        let mut b = MAVLinkV2MessageRaw::new();
+        let mut d = encode(&mut b, header(3), &heartbeat()).to_vec();
+        let att = MavMessage::ATTITUDE_QUATERNION(ATTITUDE_QUATERNION_DATA {
+            time_boot_ms: 5,
+            q1: 1.0,
+            rollspeed: 0.25,
+            ..Default::default()
+        });
+        d.extend_from_slice(encode(&mut b, header(3), &att));
+        let (ok, bad) = collect(&d);
+        assert!(bad.is_empty(), "{bad:?}");
+        assert_eq!(ok.len(), 2);
+        assert_eq!(ok[0].msg, heartbeat());
+        assert_eq!(ok[1].msg, att);
+        assert_eq!(ok[0].header.system_id, 3);
+        assert_eq!(ok[0].header.sequence, 7);
+    }
+
+    #[test]
+    fn garbage_truncation_and_bad_crc_are_reported_and_good_frames_survive() {
+        let mut b = MAVLinkV2MessageRaw::new();
+        let good = encode(&mut b, header(1), &heartbeat()).to_vec();
+        let mut bad_crc = good.clone();
+        let n = bad_crc.len();
+        bad_crc[n - 1] ^= 0x55;
+        let mut d = vec![0x00, 0x11, 0x22];
+        d.extend_from_slice(&bad_crc);
+        d.extend_from_slice(&good);
+        d.extend_from_slice(&good[..good.len() - 4]);
+        let (ok, bad) = collect(&d);
+        assert_eq!(ok.len(), 1, "the intact frame must survive: {bad:?}");
+        assert!(bad.contains(&FrameError::Garbage(3)));
+        assert!(bad.contains(&FrameError::BadCrc(0)));
+        assert!(bad
+            .iter()
+            .any(|e| matches!(e, FrameError::Truncated { .. })));
+    }
+
+    #[test]
+    fn random_bytes_never_panic() {
+        let mut x: u64 = 0x9E3779B97F4A7C15;
+        for len in 0..600 {
+            let d: Vec<u8> = (0..len)
+                .map(|_| {
+                    x ^= x << 13;
+                    x ^= x >> 7;
+                    x ^= x << 17;
+                    if x % 17 == 0 {
+                        STX_V2
+                    } else {
+                        x as u8
+                    }
+                })
+                .collect();
+            parse_datagram(&d, |_| {});
+        }
+    }
+}

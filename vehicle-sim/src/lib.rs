@@ -1,0 +1,101 @@
+//! `vehicle_sim`: a multirotor simulator that speaks MAVLink 2 over UDP the way PX4 SITL does,
+//! for any number of vehicles in one process, paced to the wall clock.
+//!
+//! # Using it from code
+//!
+//! ```no_run
+//! use std::time::Duration;
+//! use vehicle_sim::{Fault, PortScheme, SimConfig, Simulator};
+//!
+//! // The paper's four vehicles, PX4's port scheme moved by 2000 (onboard links send from
+//! // 16580+i to 16540+i), no monitoring link.
+//! let mut config = SimConfig::paper(4).unwrap();
+//! config.ports = PortScheme { gcs_link: false, ..PortScheme::with_offset(2000) };
+//! config.ready_delay_s = 0.5;
+//! let sim = Simulator::spawn(config).unwrap();          // sockets are bound when this returns
+//! for e in sim.endpoints() {
+//!     println!("sys {} on {} -> {}", e.system_id, e.onboard_local, e.onboard_remote);
+//! }
+//! sim.wait_for_sim_time(1.0, Duration::from_secs(5));
+//! for t in sim.truth() {
+//!     println!("{} at {:.2} s: p {:?} v {:?} armed {}", t.system_id, t.t_s, t.p_ned_m, t.v_ned_mps, t.armed);
+//! }
+//! sim.inject(Fault::LinkCut { vehicle: 2, duration_s: Some(3.0) }).unwrap();
+//! let report = sim.stop().unwrap();                       // also happens on drop
+//! println!("{report}");
+//! ```
+//!
+//! # Layout
+//!
+//! One concern per file; the pure pieces (no sockets, no clock) carry their own unit tests.
+//!
+//! - [`model`]: the rigid body of the paper's eqs. (1)-(2), fixed-step RK4. Pure.
+//! - [`vehicle`]: the airframe around it: motor lag, thrust/torque limits, linear drag against the
+//!   wind, ground contact and the landed state. Pure.
+//! - [`wind`]: mean wind plus Ornstein-Uhlenbeck gusts. Pure.
+//! - [`rate_control`]: PX4-like body-rate PID with feed-forward (`RateControl`). Pure.
+//! - [`attitude_control`]: PX4-like quaternion attitude controller (tilt first, then yaw). Pure.
+//! - [`position_control`]: hold/land position and velocity control, thrust-to-attitude math. Pure.
+//! - [`commander`]: arming, PX4 modes and their custom-mode encoding, offboard proof of life,
+//!   offboard-loss failsafe (hold, then land), disarm after landing. Pure.
+//! - [`autopilot`]: picks the controller chain for the mode and produces the rotor command. Pure.
+//! - [`params`]: the parameters exposed over the parameter protocol (PX4 names where they exist).
+//! - [`scenario`]: `ground`, `hover`, `paper` and TOML scenario files → per-vehicle specs.
+//! - [`config`]: [`SimConfig`], everything a run is started with, and its validation.
+//! - [`faults`]: link impairments, link cuts, NaN attitude, velocity-field modes.
+//! - [`frame`]: MAVLink 1/2 framing into reusable buffers; tolerant decoding with counters.
+//! - [`streams`]: per-link message intervals (SET_MESSAGE_INTERVAL semantics) and staggering.
+//! - [`link`]: one UDP endpoint: peer tracking, sequence numbers, impairments, delay queue.
+//! - [`instance`]: one vehicle = physics + flight stack + params + links + faults.
+//! - [`telemetry`]: the periodic messages, built from the truth through the "estimator".
+//! - [`protocol`]: what a vehicle answers: commands and ACKs, setpoints, params, timesync.
+//! - [`truth`]: [`VehicleTruth`] snapshots and the CSV truth log.
+//! - [`sim`]: the single-threaded paced loop, [`Simulator::spawn`] and [`SimHandle`].
+//! - [`report`]: [`RunReport`] (real-time factor, CPU from getrusage, link counters).
+//! - [`cli`]: the command line → [`SimConfig`]; [`shutdown`]: Ctrl-C handling for the binary.
+//!
+//! # Wire behaviour
+//!
+//! Vehicle `i` is system `i+1`, component 1. Its onboard link binds `14580+i` and sends to
+//! `14540+i`; its monitoring link binds `18570+i` and sends to `14550`; both answer whoever last
+//! sent them a valid frame ([`PortScheme`] moves every port). HEARTBEAT 1 Hz (quadrotor, PX4,
+//! custom mode = main << 16 | sub << 24); ATTITUDE_QUATERNION, ATTITUDE, LOCAL_POSITION_NED at
+//! 50 Hz on the onboard link and 10 Hz on the monitoring link (PX4's GCS link is also slower, and
+//! 1000 vehicles would otherwise double the send load); SYS_STATUS 2 Hz, EXTENDED_SYS_STATE 1 Hz,
+//! HOME_POSITION 0.5 Hz. The state streams start only once the vehicle is ready
+//! ([`SimConfig::ready_delay_s`]).
+
+pub mod attitude_control;
+pub mod autopilot;
+pub mod cli;
+pub mod commander;
+pub mod config;
+pub mod faults;
+pub mod frame;
+pub mod instance;
+pub mod link;
+pub mod model;
+pub mod params;
+pub mod position_control;
+pub mod protocol;
+pub mod rate_control;
+pub mod report;
+pub mod rng;
+pub mod scenario;
+pub mod shutdown;
+pub mod sim;
+pub mod streams;
+pub mod telemetry;
+pub mod truth;
+pub mod vehicle;
+pub mod wind;
+
+pub use commander::FlightMode;
+pub use config::{NoiseConfig, PortScheme, SimConfig, TelemetryRates, TruthLogConfig};
+pub use faults::{Fault, Impairment, ScheduledFault, VelocityFields};
+pub use report::RunReport;
+pub use scenario::{LocalOrigin, VehicleSpec};
+pub use sim::{SimHandle, Simulator, VehicleEndpoints};
+pub use truth::VehicleTruth;
+pub use vehicle::Airframe;
+pub use wind::WindConfig;

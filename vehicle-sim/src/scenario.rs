@@ -1,0 +1,510 @@
+//! Who flies: the built-in scenarios (`ground`, `hover`, `paper`) and scenario files (TOML) that
+//! set masses, inertias, limits, spawn states, local origins, wind and faults per vehicle.
+//!
+//! The result is plain data, a list of [`VehicleSpec`] plus the wind and scheduled faults, which
+//! [`crate::SimConfig`] carries and a caller may still edit before starting the simulator.
+//! `vehicle-sim/scenarios/example.toml` documents the file format field by field.
+
+use std::path::Path;
+
+use nalgebra::{Matrix3, UnitQuaternion, Vector3};
+use serde::Deserialize;
+
+use crate::commander::FlightMode;
+use crate::faults::{Fault, ScheduledFault};
+use crate::model::RigidBodyState;
+use crate::rate_control::RateGains;
+use crate::vehicle::Airframe;
+use crate::wind::WindConfig;
+
+/// One vehicle as the simulator starts it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct VehicleSpec {
+    pub airframe: Airframe,
+    pub rate_gains: RateGains,
+    /// Initial state in the common NED frame (the truth frame).
+    pub spawn: RigidBodyState,
+    /// Origin of the vehicle's local frame (what LOCAL_POSITION_NED and HOME_POSITION are
+    /// relative to), in the common frame. PX4 SITL puts it at each vehicle's spawn point.
+    pub origin_ned_m: Vector3<f64>,
+    /// Hold the spawn state until armed in OFFBOARD with a setpoint (the paper's initial state).
+    pub frozen_until_offboard: bool,
+    pub armed: bool,
+    pub mode: FlightMode,
+}
+
+impl VehicleSpec {
+    /// A vehicle of the given airframe at rest at `p_ned_m`, disarmed in Hold, local frame at
+    /// the spawn point.
+    pub fn at_rest(airframe: Airframe, p_ned_m: Vector3<f64>) -> Self {
+        Self {
+            airframe,
+            rate_gains: RateGains::default(),
+            spawn: RigidBodyState::at_rest(p_ned_m),
+            origin_ned_m: p_ned_m,
+            frozen_until_offboard: false,
+            armed: false,
+            mode: FlightMode::Hold,
+        }
+    }
+}
+
+/// Built-in scenarios and the file form, as named on the command line.
+#[derive(Debug, Clone, PartialEq)]
+pub enum ScenarioKind {
+    Ground,
+    Hover,
+    Paper,
+    File(std::path::PathBuf),
+}
+
+impl std::str::FromStr for ScenarioKind {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        Ok(match s {
+            "ground" => Self::Ground,
+            "hover" => Self::Hover,
+            "paper" => Self::Paper,
+            path if path.ends_with(".toml") => Self::File(path.into()),
+            other => {
+                return Err(format!(
+                    "unknown scenario {other:?}: expected ground, hover, paper or a FILE.toml"
+                ))
+            }
+        })
+    }
+}
+
+/// Spacing of the `ground` and `hover` grids, m.
+pub const GRID_SPACING_M: f64 = 3.0;
+/// Altitude of the `hover` scenario, m above the ground.
+pub const HOVER_ALTITUDE_M: f64 = 10.0;
+
+/// Grid position of vehicle `i` of `n`: rows of ⌈√n⌉ along north, columns along east.
+pub fn grid_position(i: usize, n: usize, spacing_m: f64) -> Vector3<f64> {
+    let cols = (n as f64).sqrt().ceil().max(1.0) as usize;
+    Vector3::new(
+        (i / cols) as f64 * spacing_m,
+        (i % cols) as f64 * spacing_m,
+        0.0,
+    )
+}
+
+/// `n` disarmed quadrotors on the ground, on a grid.
+pub fn ground(n: usize) -> Vec<VehicleSpec> {
+    (0..n)
+        .map(|i| VehicleSpec::at_rest(Airframe::quad(), grid_position(i, n, GRID_SPACING_M)))
+        .collect()
+}
+
+/// `n` quadrotors armed in Hold at 10 m above a grid (for load tests and demos that start
+/// in the air).
+pub fn hover(n: usize) -> Vec<VehicleSpec> {
+    (0..n)
+        .map(|i| {
+            let ground = grid_position(i, n, GRID_SPACING_M);
+            let mut spec = VehicleSpec::at_rest(Airframe::quad(), ground);
+            spec.spawn.p_m.z = -HOVER_ALTITUDE_M;
+            spec.armed = true;
+            spec
+        })
+        .collect()
+}
+
+/// Table I's initial positions, NED m.
+pub const PAPER_P0_M: [[f64; 3]; 4] = [
+    [14.0, 0.0, 2.0],
+    [10.0, -1.0, 2.0],
+    [6.0, 0.0, -2.0],
+    [9.0, -4.0, 1.0],
+];
+/// Table I's initial velocities, NED m/s.
+pub const PAPER_V0_MPS: [[f64; 3]; 4] = [
+    [-0.1, 0.9, -0.1],
+    [-0.5, -0.8, 0.3],
+    [-0.2, 0.4, -0.4],
+    [0.8, -0.1, 0.1],
+];
+
+/// The first `n` (1..=4) vehicles of the paper's Section VII: Table I's states, level, held
+/// frozen until flown in offboard, in one common frame (local origin 0), no ground.
+pub fn paper(n: usize) -> Result<Vec<VehicleSpec>, String> {
+    if !(1..=4).contains(&n) {
+        return Err(format!("the paper scenario has 4 vehicles, asked for {n}"));
+    }
+    Ok((0..n)
+        .map(|i| VehicleSpec {
+            airframe: Airframe::paper(),
+            rate_gains: RateGains::default(),
+            spawn: RigidBodyState {
+                v_mps: Vector3::from(PAPER_V0_MPS[i]),
+                ..RigidBodyState::at_rest(Vector3::from(PAPER_P0_M[i]))
+            },
+            origin_ned_m: Vector3::zeros(),
+            frozen_until_offboard: true,
+            armed: false,
+            mode: FlightMode::Hold,
+        })
+        .collect())
+}
+
+/// Where local frames start, for the scenarios that place vehicles on a grid.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LocalOrigin {
+    /// Each vehicle's own spawn point on the ground (PX4 SITL).
+    Spawn,
+    /// The common frame's origin for every vehicle.
+    Common,
+}
+
+impl std::str::FromStr for LocalOrigin {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "spawn" => Ok(Self::Spawn),
+            "common" => Ok(Self::Common),
+            _ => Err(format!(
+                "unknown local origin {s:?}: expected spawn or common"
+            )),
+        }
+    }
+}
+
+/// Applies a local-origin choice to every vehicle.
+pub fn set_local_origin(specs: &mut [VehicleSpec], origin: LocalOrigin) {
+    for s in specs {
+        s.origin_ned_m = match origin {
+            LocalOrigin::Common => Vector3::zeros(),
+            LocalOrigin::Spawn => {
+                let mut o = s.spawn.p_m;
+                o.z = s.airframe.ground_z_m.unwrap_or(0.0);
+                o
+            }
+        };
+    }
+}
+
+/// A scenario read from a file.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ScenarioFile {
+    pub vehicles: Vec<VehicleSpec>,
+    pub wind: Option<WindConfig>,
+    pub faults: Vec<ScheduledFault>,
+}
+
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct AirframeFields {
+    preset: Option<String>,
+    mass_kg: Option<f64>,
+    inertia_kgm2: Option<[f64; 3]>,
+    thrust_max_n: Option<f64>,
+    torque_max_nm: Option<[f64; 3]>,
+    motor_tau_s: Option<f64>,
+    drag_n_per_mps: Option<f64>,
+    ground: Option<bool>,
+    ground_z_m: Option<f64>,
+    gravity_mps2: Option<f64>,
+    rate_p: Option<[f64; 3]>,
+    rate_i: Option<[f64; 3]>,
+    rate_d: Option<[f64; 3]>,
+    rate_ff: Option<[f64; 3]>,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct VehicleFields {
+    position_ned_m: [f64; 3],
+    #[serde(default)]
+    velocity_ned_mps: [f64; 3],
+    #[serde(default)]
+    yaw_deg: f64,
+    #[serde(default)]
+    rates_radps: [f64; 3],
+    origin_ned_m: Option<[f64; 3]>,
+    #[serde(default)]
+    frozen_until_offboard: bool,
+    #[serde(default)]
+    armed: bool,
+    mode: Option<String>,
+    #[serde(flatten)]
+    airframe: AirframeFields,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct FaultFields {
+    kind: String,
+    vehicle: usize,
+    at_s: f64,
+    duration_s: Option<f64>,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct FileFields {
+    local_origin: Option<LocalOrigin>,
+    #[serde(default)]
+    defaults: AirframeFields,
+    #[serde(default, rename = "vehicle")]
+    vehicles: Vec<VehicleFields>,
+    wind: Option<WindConfig>,
+    #[serde(default, rename = "fault")]
+    faults: Vec<FaultFields>,
+}
+
+fn apply_airframe(
+    base: &AirframeFields,
+    over: &AirframeFields,
+    what: &str,
+) -> Result<(Airframe, RateGains), String> {
+    let pick = |f: fn(&AirframeFields) -> Option<f64>| f(over).or(f(base));
+    let pick3 = |f: fn(&AirframeFields) -> Option<[f64; 3]>| f(over).or(f(base));
+    let preset = over
+        .preset
+        .as_deref()
+        .or(base.preset.as_deref())
+        .unwrap_or("quad");
+    let mut a = match preset {
+        "quad" => Airframe::quad(),
+        "paper" => Airframe::paper(),
+        other => {
+            return Err(format!(
+                "{what}: unknown preset {other:?} (expected quad or paper)"
+            ))
+        }
+    };
+    if let Some(m) = pick(|f| f.mass_kg) {
+        a.params.mass_kg = m;
+    }
+    if let Some(i) = pick3(|f| f.inertia_kgm2) {
+        a.params.inertia_kgm2 = Matrix3::from_diagonal(&Vector3::from(i));
+    }
+    if let Some(t) = pick(|f| f.thrust_max_n) {
+        a.params.thrust_max_n = t;
+    }
+    if let Some(t) = pick3(|f| f.torque_max_nm) {
+        a.params.torque_max_nm = Vector3::from(t);
+    }
+    if let Some(t) = pick(|f| f.motor_tau_s) {
+        a.motor_tau_s = t;
+    }
+    if let Some(d) = pick(|f| f.drag_n_per_mps) {
+        a.drag_n_per_mps = d;
+    }
+    if let Some(g) = pick(|f| f.gravity_mps2) {
+        a.params.gravity_mps2 = g;
+    }
+    let ground = over.ground.or(base.ground);
+    let ground_z = pick(|f| f.ground_z_m);
+    a.ground_z_m = match (ground, ground_z) {
+        (Some(false), _) => None,
+        (_, Some(z)) => Some(z),
+        (Some(true), None) => Some(0.0),
+        (None, None) => a.ground_z_m,
+    };
+    let mut gains = RateGains::default();
+    if let Some(v) = pick3(|f| f.rate_p) {
+        gains.p = Vector3::from(v);
+    }
+    if let Some(v) = pick3(|f| f.rate_i) {
+        gains.i = Vector3::from(v);
+    }
+    if let Some(v) = pick3(|f| f.rate_d) {
+        gains.d = Vector3::from(v);
+    }
+    if let Some(v) = pick3(|f| f.rate_ff) {
+        gains.ff = Vector3::from(v);
+    }
+    validate_airframe(&a, what)?;
+    Ok((a, gains))
+}
+
+/// Checks that an airframe can be simulated, with the offending value in the error.
+pub fn validate_airframe(a: &Airframe, what: &str) -> Result<(), String> {
+    let p = &a.params;
+    if !(p.mass_kg > 0.0 && p.mass_kg.is_finite()) {
+        return Err(format!("{what}: mass must be > 0 kg, got {}", p.mass_kg));
+    }
+    let d = p.inertia_kgm2.diagonal();
+    if d.iter().any(|v| !(*v > 0.0 && v.is_finite())) {
+        return Err(format!(
+            "{what}: inertia diagonal must be > 0 kg m^2, got {:?}",
+            d.as_slice()
+        ));
+    }
+    if p.thrust_max_n.is_nan() || p.thrust_max_n <= 0.0 {
+        return Err(format!(
+            "{what}: thrust_max_n must be > 0 N, got {}",
+            p.thrust_max_n
+        ));
+    }
+    if p.torque_max_nm.iter().any(|v| v.is_nan() || *v <= 0.0) {
+        return Err(format!(
+            "{what}: torque_max_nm must be > 0 N m, got {:?}",
+            p.torque_max_nm.as_slice()
+        ));
+    }
+    if !(a.motor_tau_s >= 0.0 && a.motor_tau_s < 1.0) {
+        return Err(format!(
+            "{what}: motor_tau_s must be in [0, 1) s, got {}",
+            a.motor_tau_s
+        ));
+    }
+    if a.drag_n_per_mps.is_nan() || a.drag_n_per_mps < 0.0 {
+        return Err(format!(
+            "{what}: drag_n_per_mps must be >= 0, got {}",
+            a.drag_n_per_mps
+        ));
+    }
+    Ok(())
+}
+
+fn parse_mode(s: &str, what: &str) -> Result<FlightMode, String> {
+    match s {
+        "hold" => Ok(FlightMode::Hold),
+        "land" => Ok(FlightMode::Land),
+        other => Err(format!(
+            "{what}: initial mode {other:?} is not one of hold, land"
+        )),
+    }
+}
+
+/// Reads a scenario file (see `vehicle-sim/scenarios/example.toml`).
+pub fn load_file(path: &Path) -> Result<ScenarioFile, String> {
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| format!("cannot read scenario {}: {e}", path.display()))?;
+    parse_file(&text).map_err(|e| format!("scenario {}: {e}", path.display()))
+}
+
+/// Parses the text of a scenario file.
+pub fn parse_file(text: &str) -> Result<ScenarioFile, String> {
+    let f: FileFields = toml::from_str(text).map_err(|e| e.to_string())?;
+    if f.vehicles.is_empty() {
+        return Err("no [[vehicle]] entries".into());
+    }
+    let mut vehicles = Vec::with_capacity(f.vehicles.len());
+    for (i, v) in f.vehicles.iter().enumerate() {
+        let what = format!("vehicle {i}");
+        let (airframe, rate_gains) = apply_airframe(&f.defaults, &v.airframe, &what)?;
+        let q = UnitQuaternion::from_euler_angles(0.0, 0.0, v.yaw_deg.to_radians());
+        let spawn = RigidBodyState {
+            p_m: Vector3::from(v.position_ned_m),
+            v_mps: Vector3::from(v.velocity_ned_mps),
+            q: *q.quaternion(),
+            w_radps: Vector3::from(v.rates_radps),
+        };
+        if !spawn.is_finite() {
+            return Err(format!("{what}: spawn state is not finite"));
+        }
+        let mut spec = VehicleSpec {
+            airframe,
+            rate_gains,
+            spawn,
+            origin_ned_m: Vector3::zeros(),
+            frozen_until_offboard: v.frozen_until_offboard,
+            armed: v.armed,
+            mode: v
+                .mode
+                .as_deref()
+                .map(|m| parse_mode(m, &what))
+                .transpose()?
+                .unwrap_or(FlightMode::Hold),
+        };
+        set_local_origin(
+            std::slice::from_mut(&mut spec),
+            f.local_origin.unwrap_or(LocalOrigin::Spawn),
+        );
+        if let Some(o) = v.origin_ned_m {
+            spec.origin_ned_m = Vector3::from(o);
+        }
+        vehicles.push(spec);
+    }
+    let mut faults = Vec::new();
+    for (i, ff) in f.faults.iter().enumerate() {
+        let what = format!("fault {i}");
+        if ff.vehicle >= vehicles.len() {
+            return Err(format!(
+                "{what}: vehicle {} does not exist ({} vehicles)",
+                ff.vehicle,
+                vehicles.len()
+            ));
+        }
+        if ff.at_s.is_nan() || ff.at_s < 0.0 {
+            return Err(format!("{what}: at_s must be >= 0"));
+        }
+        let fault = match ff.kind.as_str() {
+            "link_cut" => Fault::LinkCut {
+                vehicle: ff.vehicle,
+                duration_s: ff.duration_s,
+            },
+            "nan_attitude" => Fault::NanAttitude {
+                vehicle: ff.vehicle,
+                duration_s: ff
+                    .duration_s
+                    .ok_or_else(|| format!("{what}: nan_attitude needs duration_s"))?,
+            },
+            other => {
+                return Err(format!(
+                    "{what}: unknown kind {other:?} (expected link_cut or nan_attitude)"
+                ))
+            }
+        };
+        faults.push(ScheduledFault {
+            at_s: ff.at_s,
+            fault,
+        });
+    }
+    Ok(ScenarioFile {
+        vehicles,
+        wind: f.wind,
+        faults,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn paper_has_table_one_states() {
+        let v = paper(4).unwrap();
+        assert_eq!(v[0].spawn.p_m, Vector3::new(14.0, 0.0, 2.0));
+        assert!((v[1].spawn.v_mps - Vector3::new(-0.5, -0.8, 0.3)).norm() < 1e-12);
+        assert!(v
+            .iter()
+            .all(|s| s.frozen_until_offboard && s.airframe.ground_z_m.is_none()));
+        assert!(v.iter().all(|s| s.airframe.params.thrust_max_n > 44.6));
+        assert!(paper(5).is_err());
+    }
+
+    #[test]
+    fn grid_is_square_and_distinct() {
+        let specs = ground(10);
+        for (i, a) in specs.iter().enumerate() {
+            for b in &specs[i + 1..] {
+                assert!((a.spawn.p_m - b.spawn.p_m).norm() >= GRID_SPACING_M - 1e-9);
+            }
+        }
+        assert_eq!(grid_position(4, 9, 1.0), Vector3::new(1.0, 1.0, 0.0));
+    }
+
+    #[test]
+    fn the_shipped_example_parses() {
+        let text = include_str!("../scenarios/example.toml");
+        let s = parse_file(text).unwrap();
+        assert_eq!(s.vehicles.len(), 3);
+        assert!(!s.faults.is_empty());
+    }
+
+    #[test]
+    fn file_errors_name_the_problem() {
+        let e = parse_file("[[vehicle]]\nposition_ned_m = [0, 0, 0]\nmass_kg = -1\n").unwrap_err();
+        assert!(e.contains("mass"), "{e}");
+        let e = parse_file("[[vehicle]]\nposition_ned_m = [0, 0, 0]\nmass = 1\n").unwrap_err();
+        assert!(e.contains("mass"), "{e}");
+        let e = parse_file("").unwrap_err();
+        assert!(e.contains("vehicle"), "{e}");
+    }
+}

@@ -1,0 +1,97 @@
+//! Wind: a mean NED velocity plus gusts, each axis an Ornstein-Uhlenbeck process (first-order
+//! filtered white noise, the usual cheap stand-in for a Dryden model). The wind reaches a vehicle
+//! only through its linear drag (see [`crate::vehicle::Airframe::drag_n_per_mps`]).
+
+use nalgebra::Vector3;
+use serde::Deserialize;
+
+use crate::rng::gaussian;
+
+/// Wind seen by every vehicle (each vehicle draws its own gusts).
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct WindConfig {
+    /// Mean wind, NED m/s (the direction the air moves toward).
+    pub mean_ned_mps: [f64; 3],
+    /// Standard deviation of the gust velocity per axis, m/s. 0 = steady wind.
+    pub gust_std_mps: f64,
+    /// Correlation time of the gusts, s.
+    pub gust_tau_s: f64,
+}
+
+impl Default for WindConfig {
+    fn default() -> Self {
+        Self {
+            mean_ned_mps: [0.0; 3],
+            gust_std_mps: 0.0,
+            gust_tau_s: 2.0,
+        }
+    }
+}
+
+impl WindConfig {
+    pub fn is_calm(&self) -> bool {
+        self.gust_std_mps == 0.0 && self.mean_ned_mps.iter().all(|v| *v == 0.0)
+    }
+}
+
+/// One vehicle's gust state.
+#[derive(Debug, Clone, Default)]
+pub struct Gust {
+    velocity_mps: Vector3<f64>,
+}
+
+impl Gust {
+    /// Advances the gust by `dt_s` and returns the total wind velocity.
+    pub fn step(&mut self, cfg: &WindConfig, rng: &mut fastrand::Rng, dt_s: f64) -> Vector3<f64> {
+        let mean = Vector3::from(cfg.mean_ned_mps);
+        if cfg.gust_std_mps <= 0.0 || cfg.gust_tau_s <= 0.0 {
+            return mean;
+        }
+        // Exact discretisation of dx = -x/τ dt + σ √(2/τ) dW: stationary std stays σ at any dt.
+        let a = (-dt_s / cfg.gust_tau_s).exp();
+        let b = cfg.gust_std_mps * (1.0 - a * a).sqrt();
+        for axis in 0..3 {
+            self.velocity_mps[axis] = a * self.velocity_mps[axis] + b * gaussian(rng);
+        }
+        mean + self.velocity_mps
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn calm_air_is_zero_and_steady_wind_is_the_mean() {
+        let mut rng = fastrand::Rng::with_seed(1);
+        let mut g = Gust::default();
+        assert_eq!(
+            g.step(&WindConfig::default(), &mut rng, 0.004),
+            Vector3::zeros()
+        );
+        let cfg = WindConfig {
+            mean_ned_mps: [1.0, -2.0, 0.0],
+            ..WindConfig::default()
+        };
+        assert_eq!(g.step(&cfg, &mut rng, 0.004), Vector3::new(1.0, -2.0, 0.0));
+    }
+
+    #[test]
+    fn gusts_have_the_configured_spread() {
+        let cfg = WindConfig {
+            gust_std_mps: 1.5,
+            gust_tau_s: 0.5,
+            ..WindConfig::default()
+        };
+        let mut rng = fastrand::Rng::with_seed(7);
+        let mut g = Gust::default();
+        let n = 200_000;
+        let mut sum_sq = 0.0;
+        for _ in 0..n {
+            sum_sq += g.step(&cfg, &mut rng, 0.01).x.powi(2);
+        }
+        let std = (sum_sq / n as f64).sqrt();
+        assert!((std - 1.5).abs() < 0.1, "std {std}");
+    }
+}
