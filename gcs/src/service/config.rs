@@ -91,6 +91,7 @@ struct RawService {
     command_retries: u32,
     ready_timeout_s: f64,
     status_every_s: f64,
+    max_rate_radps: f64,
     api: Option<String>,
 }
 
@@ -107,6 +108,7 @@ impl Default for RawService {
             command_retries: 4,
             ready_timeout_s: 120.0,
             status_every_s: 5.0,
+            max_rate_radps: 3.5,
             api: None,
         }
     }
@@ -169,6 +171,8 @@ pub struct Config {
     pub command_retries: u32,
     pub ready_timeout_s: f64,
     pub status_every_s: f64,
+    /// Largest body-rate setpoint sent, rad/s: a real rate loop cannot follow more.
+    pub max_rate_radps: f64,
     pub api: Option<SocketAddr>,
     pub vehicles: Vec<VehicleConfig>,
     pub graph: FormationGraph,
@@ -223,6 +227,7 @@ impl Config {
         positive("service.command_timeout_s", s.command_timeout_s)?;
         positive("service.ready_timeout_s", s.ready_timeout_s)?;
         positive("service.status_every_s", s.status_every_s)?;
+        positive("service.max_rate_radps", s.max_rate_radps)?;
         if s.gcs_system_id == 0 {
             return Err(bad(
                 "service.gcs_system_id",
@@ -291,7 +296,9 @@ impl Config {
                 if o.name == v.name {
                     return Err(bad(key("name"), format!("duplicate of vehicle[{j}]")));
                 }
-                if o.address == address && matches!(address, LinkAddress::UdpIn(_)) {
+                // Port 0 asks the OS for a free port each time: no clash possible.
+                if o.address == address && matches!(address, LinkAddress::UdpIn(a) if a.port() != 0)
+                {
                     return Err(bad(
                         key("address"),
                         format!("{address} is already vehicle[{j}] ({})'s link", o.name),
@@ -351,6 +358,7 @@ impl Config {
             command_retries: s.command_retries,
             ready_timeout_s: s.ready_timeout_s,
             status_every_s: s.status_every_s,
+            max_rate_radps: s.max_rate_radps,
             api,
             vehicles,
             graph,

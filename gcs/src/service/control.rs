@@ -241,8 +241,9 @@ impl Controller {
                 self.meas[j] = m;
             }
         }
-        // Who leaves the law.
+        // Who leaves the law; a landing asked for is not a loss worth a split report.
         let mut changed = false;
+        let mut unplanned = false;
         for j in 0..n {
             if !self.in_law[j] {
                 continue;
@@ -262,6 +263,7 @@ impl Controller {
                 _ => true,
             };
             if leave {
+                unplanned |= !self.fleet.land_requested(j);
                 self.take_out(j);
                 changed = true;
             }
@@ -302,7 +304,7 @@ impl Controller {
             }
         }
         if changed {
-            self.check_graph();
+            self.check_graph(unplanned);
         }
         self.rejoin_lone_vehicles();
         // The law, over the measured interval.
@@ -363,13 +365,13 @@ impl Controller {
 
     /// Components of the engaged vehicles: a split is reported, a vehicle left without any
     /// engaged neighbour holds on its own.
-    fn check_graph(&mut self) {
+    fn check_graph(&mut self, unplanned: bool) {
         let n = self.links.len();
         if n < 2 {
             return;
         }
         let comps = self.law.graph().components(&self.in_law);
-        if comps.len() > 1 && comps.len() != self.last_components {
+        if unplanned && comps.len() > 1 && comps.len() != self.last_components {
             let text = self.law.graph().describe_components(&comps);
             self.events
                 .emit(None, EventKind::GraphSplit { components: text });
@@ -378,7 +380,7 @@ impl Controller {
         }
         self.last_components = comps.len().max(1);
         for c in &comps {
-            if c.len() == 1 {
+            if c.len() == 1 && !self.fleet.land_requested(c[0]) {
                 let j = c[0];
                 self.take_out(j);
                 self.lone_hold[j] = true;
@@ -446,6 +448,12 @@ impl Controller {
             }
             self.clamped[j] = clamped;
             let thrust = norm.clamp(0.0, 1.0);
+            let rate_norm = rates.norm();
+            let rates = if rate_norm > self.cfg.max_rate_radps {
+                rates * (self.cfg.max_rate_radps / rate_norm)
+            } else {
+                rates
+            };
             let msg = MavMessage::SET_ATTITUDE_TARGET(SET_ATTITUDE_TARGET_DATA {
                 time_boot_ms: boot_ms,
                 q: [1.0, 0.0, 0.0, 0.0],

@@ -1,0 +1,156 @@
+//! The service flying `vehicle-sim` in-process over UDP loopback, the paper scenario at 50 Hz:
+//! convergence with real and with NaN velocity fields (the service never reads them, so the
+//! trajectories must agree), under packet loss and latency, and with a vehicle cut off.
+
+mod support;
+
+use std::time::Duration;
+
+use gcs::service::events::EventKind;
+use gcs::service::fleet::Phase;
+use support::{demo_config_ephemeral, formation_error, start, velocity_error, Sample};
+use vehicle_sim::faults::{Impairment, VelocityFields};
+use vehicle_sim::Fault;
+
+const ALL: [usize; 4] = [0, 1, 2, 3];
+
+fn final_errors(cfg: &gcs::service::Config, samples: &[Sample], among: &[usize]) -> (f64, f64) {
+    let last = samples.last().unwrap();
+    (
+        formation_error(cfg, last, among),
+        velocity_error(last, among),
+    )
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn paper_scenario_converges_with_real_and_with_nan_velocity_fields() {
+    let cfg = demo_config_ephemeral();
+    let (real, nan) = tokio::join!(
+        start(cfg.clone(), |c| c.velocity_fields = VelocityFields::Real),
+        start(cfg.clone(), |c| c.velocity_fields = VelocityFields::Nan),
+    );
+    let every = Duration::from_millis(250);
+    let (a, b) = tokio::join!(
+        real.record_until(60.0, every),
+        nan.record_until(60.0, every)
+    );
+    let (fe_a, ve_a) = final_errors(&cfg, &a, &ALL);
+    let (fe_b, ve_b) = final_errors(&cfg, &b, &ALL);
+    eprintln!("real velocity fields: formation {fe_a:.4} m, velocity {ve_a:.4} m/s");
+    eprintln!("NaN velocity fields:  formation {fe_b:.4} m, velocity {ve_b:.4} m/s");
+    assert!(
+        fe_a < 0.05 && ve_a < 0.05,
+        "real: formation {fe_a} m, velocity {ve_a} m/s"
+    );
+    assert!(
+        fe_b < 0.05 && ve_b < 0.05,
+        "NaN: formation {fe_b} m, velocity {ve_b} m/s"
+    );
+    // The NaN run really published NaN: nothing was dropped for it because nothing read it.
+    for j in 0..4 {
+        assert_eq!(
+            nan.service.store.get(j).drops.non_finite,
+            0,
+            "a velocity field was inspected"
+        );
+    }
+    // Same law time, same trajectory (up to the timing of two real-time runs).
+    let mut worst_dp: f64 = 0.0;
+    let mut worst_at = 0.0;
+    for sa in a.iter().filter(|s| s.t_law_s > 1.0) {
+        let sb = b
+            .iter()
+            .min_by(|x, y| {
+                (x.t_law_s - sa.t_law_s)
+                    .abs()
+                    .total_cmp(&(y.t_law_s - sa.t_law_s).abs())
+            })
+            .unwrap();
+        if (sb.t_law_s - sa.t_law_s).abs() > 0.05 {
+            continue;
+        }
+        for j in 0..4 {
+            let dt = sb.t_law_s - sa.t_law_s;
+            let pb = sb.truth[j].p_ned_m - sb.truth[j].v_ned_mps * dt;
+            let d = (sa.truth[j].p_ned_m - pb).norm();
+            if d > worst_dp {
+                worst_dp = d;
+                worst_at = sa.t_law_s;
+            }
+        }
+    }
+    eprintln!(
+        "largest position difference between the two runs: {worst_dp:.4} m at t = {worst_at:.1} s"
+    );
+    assert!(worst_dp < 0.25, "trajectories differ by {worst_dp} m");
+    real.service.stop().await;
+    nan.service.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn converges_with_ten_percent_loss_and_20_ms_latency_each_way() {
+    let cfg = demo_config_ephemeral();
+    let bad = Impairment {
+        loss: 0.10,
+        latency_s: 0.020,
+        jitter_s: 0.0,
+        duplicate: 0.0,
+    };
+    let f = start(cfg.clone(), |c| {
+        c.uplink = bad;
+        c.downlink = bad;
+    })
+    .await;
+    let s = f.record_until(60.0, Duration::from_millis(500)).await;
+    let (fe, ve) = final_errors(&cfg, &s, &ALL);
+    eprintln!("10 % loss, 20 ms each way: formation {fe:.4} m, velocity {ve:.4} m/s");
+    // Looser than the clean run: 40 ms of round-trip delay and lost setpoints cost some accuracy.
+    assert!(fe < 0.15, "formation error {fe} m");
+    assert!(ve < 0.15, "velocity error {ve} m/s");
+    f.service.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_vehicle_cut_off_at_20_s_leaves_the_others_in_formation() {
+    let cfg = demo_config_ephemeral();
+    let f = start(cfg.clone(), |_| {}).await;
+    f.record_until(20.0, Duration::from_millis(200)).await;
+    // uav2 is the hub of Table I's graph: losing it leaves uav4 alone and {uav1, uav3} together.
+    f.sim
+        .inject(Fault::LinkCut {
+            vehicle: 1,
+            duration_s: None,
+        })
+        .unwrap();
+    let s = f.record_until(60.0, Duration::from_millis(500)).await;
+    let (fe, ve) = final_errors(&cfg, &s, &[0, 2]);
+    eprintln!("after the cut: formation of uav1/uav3 {fe:.4} m, velocity {ve:.4} m/s");
+    assert!(fe < 0.05, "uav1/uav3 formation error {fe} m");
+    assert!(ve < 0.05, "uav1/uav3 velocity error {ve} m/s");
+    let events = f.service.events.history();
+    let has = |name: &str, pred: &dyn Fn(&EventKind) -> bool| {
+        events
+            .iter()
+            .any(|e| e.vehicle.as_deref() == Some(name) && pred(&e.kind))
+    };
+    assert!(
+        has("uav2", &|k| matches!(k, EventKind::Stale { .. })),
+        "no stale event: {events:#?}"
+    );
+    assert!(events.iter().any(
+        |e| matches!(&e.kind, EventKind::GraphSplit { components } if components.contains("{uav4}"))
+    ));
+    assert!(has("uav4", &|k| matches!(k, EventKind::Holding { .. })));
+    let phases = f.service.phases();
+    assert_eq!(phases[1], Phase::Lost);
+    assert_eq!(phases[3], Phase::Holding);
+    assert_eq!((phases[0], phases[2]), (Phase::Flying, Phase::Flying));
+    // The lone vehicle holds where it was: PX4's hold keeps it near its position.
+    let uav4 = &s.last().unwrap().truth[3];
+    assert!(
+        uav4.v_ned_mps.norm() < 0.5,
+        "uav4 is not holding: {:?}",
+        uav4.v_ned_mps
+    );
+    f.service.stop().await;
+}
