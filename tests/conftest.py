@@ -114,12 +114,15 @@ class Processes:
         self.procs: list[subprocess.Popen] = []
         self.logs: list[Path] = []
         self.cleanups: list = []
+        self.stop_timeouts: dict[int, float] = {}
 
     def on_teardown(self, fn) -> None:
         """Runs `fn()` after the processes are stopped (e.g. to close sockets)."""
         self.cleanups.append(fn)
 
-    def start(self, args: list, name: str = "proc") -> subprocess.Popen:
+    def start(self, args: list, name: str = "proc", stop_timeout_s: float = 5.0) -> subprocess.Popen:
+        """Starts `args` with stdout and stderr into one log file. `stop_timeout_s` is how long
+        the teardown waits after SIGINT before it kills (a gcs lands its vehicles first)."""
         log = self.tmp_path / f"{name}-{len(self.procs)}.out"
         with open(log, "w") as out:
             proc = subprocess.Popen(
@@ -127,11 +130,12 @@ class Processes:
             )
         self.procs.append(proc)
         self.logs.append(log)
+        self.stop_timeouts[proc.pid] = stop_timeout_s
         return proc
 
     def stop(self, proc: subprocess.Popen) -> int:
         """Stops one process now (SIGINT first) and returns its exit code."""
-        return stop_process(proc)
+        return stop_process(proc, self.stop_timeouts.get(proc.pid, 5.0))
 
     def output(self, proc: subprocess.Popen) -> str:
         """What the process printed so far (stdout and stderr)."""
@@ -139,7 +143,7 @@ class Processes:
 
     def stop_all(self) -> None:
         for p in self.procs:
-            stop_process(p)
+            stop_process(p, self.stop_timeouts.get(p.pid, 5.0))
         for fn in self.cleanups:
             try:
                 fn()
@@ -167,3 +171,10 @@ def sim_bin() -> Path:
     if not SIM_BIN.exists():
         pytest.fail(f"{SIM_BIN} does not exist: build it (cargo build --release) or set SIM_BIN")
     return SIM_BIN
+
+
+@pytest.fixture(scope="session")
+def gcs_bin() -> Path:
+    if not GCS_BIN.exists():
+        pytest.fail(f"{GCS_BIN} does not exist: build it (cargo build --release) or set GCS_BIN")
+    return GCS_BIN

@@ -30,7 +30,8 @@ fn graph(n: usize, random: bool, rng: &mut Lcg) -> FormationGraph {
         }
         let mut seen: std::collections::HashSet<(usize, usize)> =
             edges.iter().map(|e| (e.a.min(e.b), e.a.max(e.b))).collect();
-        while edges.len() < 2 * n - 1 && n > 2 {
+        let target = (2 * n - 1).min(n * (n - 1) / 2);
+        while edges.len() < target {
             let (a, b) = (
                 (rng.next() * n as f64) as usize,
                 (rng.next() * n as f64) as usize,

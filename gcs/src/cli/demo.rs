@@ -10,7 +10,7 @@ use clap::{Args, ValueEnum};
 use vehicle_sim::{SimConfig, Simulator};
 
 use crate::law::ReferenceKind;
-use crate::service::{gain_report, Config, Service, ServiceOptions};
+use crate::service::{Config, Service, ServiceOptions};
 
 const DEMO_CONFIG: &str = include_str!("../../../config/demo.toml");
 
@@ -82,7 +82,7 @@ pub fn main(args: DemoArgs) -> anyhow::Result<()> {
         }
         DemoScenario::Ground => ground_config(&sim)?,
     };
-    println!("{}", gain_report(&config));
+    super::run::print_gain_report(&config);
     println!(
         "simulator: {} vehicles; each sends MAVLink to the service on 127.0.0.1:14540+i",
         sim.endpoints().len()
@@ -105,7 +105,7 @@ pub fn main(args: DemoArgs) -> anyhow::Result<()> {
         if scenario == DemoScenario::Ground {
             hold_after_climb(&service).await;
         }
-        super::fly_until_stopped(service, args.duration_s, 180.0).await;
+        super::fly_until_stopped(service, args.duration_s, 180.0, None).await;
         Ok::<_, anyhow::Error>(())
     })?;
     let report = sim.stop().map_err(|e| anyhow::anyhow!("simulator: {e}"))?;

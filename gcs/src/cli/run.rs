@@ -6,7 +6,20 @@ use std::path::PathBuf;
 use anyhow::Context;
 use clap::Args;
 
-use crate::service::{gain_report, Config, Service, ServiceOptions};
+use crate::service::{Config, Service, ServiceOptions};
+
+/// The gain check, for the fastest reference the service accepts (any later change of `v_d` is
+/// held to that limit), with the configured reference's own `δ_d` for comparison.
+pub fn print_gain_report(config: &Config) {
+    println!(
+        "gain check for the fastest reference the service accepts (sup‖v̇_d‖ ≤ {:.4} m/s²: the (26) \
+         limit less {:.0} %); the configured reference alone has sup‖v̇_d‖ = {:.4} m/s²",
+        config.accel_limit_mps2(),
+        config.accel_margin * 100.0,
+        config.reference.sup_accel_mps2()
+    );
+    println!("{}", crate::service::gain_report(config));
+}
 
 /// Options of `gcs run`.
 #[derive(Debug, Args)]
@@ -23,6 +36,10 @@ pub struct RunArgs {
     /// Longest a landing may take before it is reported as failed, s.
     #[arg(long, default_value_t = 180.0, value_name = "S")]
     pub land_timeout_s: f64,
+    /// Write the run's figures (tick compute time, jitter, telemetry-in to setpoint-out
+    /// latency, CPU, drop counts) as JSON to FILE when the flight ends.
+    #[arg(long, value_name = "FILE")]
+    pub stats_json: Option<PathBuf>,
 }
 
 pub fn main(args: RunArgs) -> anyhow::Result<()> {
@@ -35,7 +52,7 @@ pub fn main(args: RunArgs) -> anyhow::Result<()> {
             "--duration-s must be a positive number of seconds"
         );
     }
-    println!("{}", gain_report(&config));
+    print_gain_report(&config);
     let rt = tokio::runtime::Runtime::new().context("starting the async runtime")?;
     rt.block_on(async move {
         let opts = ServiceOptions {
@@ -50,7 +67,13 @@ pub fn main(args: RunArgs) -> anyhow::Result<()> {
         if let Some(dir) = &args.record {
             tracing::info!("recording into {}", dir.display());
         }
-        super::fly_until_stopped(service, args.duration_s, args.land_timeout_s).await;
+        super::fly_until_stopped(
+            service,
+            args.duration_s,
+            args.land_timeout_s,
+            args.stats_json.as_deref(),
+        )
+        .await;
         Ok(())
     })
 }

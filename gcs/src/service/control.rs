@@ -95,6 +95,8 @@ pub struct Controller {
     t_law_s: f64,
     start: Instant,
     last_components: usize,
+    /// Telemetry-in to setpoint-out of the last tick, per vehicle in the law, s.
+    latencies: Vec<f64>,
 }
 
 impl Controller {
@@ -146,6 +148,7 @@ impl Controller {
             t_law_s: 0.0,
             start,
             last_components: 1,
+            latencies: Vec::with_capacity(n),
             cfg,
         })
     }
@@ -169,13 +172,17 @@ impl Controller {
             last = now;
             self.tick(now, dt_s);
             let compute_s = now.elapsed().as_secs_f64();
-            self.stats.lock().unwrap_or_else(|p| p.into_inner()).record(
+            let mut st = self.stats.lock().unwrap_or_else(|p| p.into_inner());
+            st.record(
                 dt_s,
                 1.0 / self.cfg.rate_hz,
                 compute_s,
                 &self.snap,
                 &self.in_law,
             );
+            for &l in &self.latencies {
+                st.record_latency(l);
+            }
         }
     }
 
@@ -421,6 +428,7 @@ impl Controller {
 
     fn send_setpoints(&mut self, now: Instant) {
         let boot_ms = now.duration_since(self.start).as_millis() as u32;
+        self.latencies.clear();
         let r = self.reference.sample(self.t_law_s);
         for j in 0..self.links.len() {
             let v = &self.cfg.vehicles[j];
@@ -466,6 +474,10 @@ impl Controller {
                 type_mask: AttitudeTargetTypemask::ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE,
             });
             self.links[j].send(&msg);
+            if self.in_law[j] {
+                self.latencies
+                    .push(now.elapsed().as_secs_f64() + self.snap[j].attitude_age_s);
+            }
             if let (Some(rec), true) = (&self.recorder, self.in_law[j]) {
                 rec.csv_row(self.csv_row(j, thrust, clamped, &r));
             }

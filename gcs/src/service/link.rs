@@ -189,9 +189,23 @@ impl Link {
                 confirmation: attempt.min(255) as u8,
             });
             self.send(&msg);
-            match tokio::time::timeout(timeout, rx).await {
+            let mut rx = rx;
+            let mut result = tokio::time::timeout(timeout, &mut rx).await;
+            // IN_PROGRESS promises a final ack for the same command: wait for it, do not resend.
+            while let Ok(Ok(MavResult::MAV_RESULT_IN_PROGRESS)) = result {
+                let (tx, next) = oneshot::channel();
+                self.pending
+                    .lock()
+                    .unwrap_or_else(|p| p.into_inner())
+                    .push(Pending {
+                        command: command as u32,
+                        tx,
+                    });
+                rx = next;
+                result = tokio::time::timeout(timeout, &mut rx).await;
+            }
+            match result {
                 Ok(Ok(MavResult::MAV_RESULT_ACCEPTED)) => return Ok(()),
-                Ok(Ok(MavResult::MAV_RESULT_IN_PROGRESS)) => continue,
                 Ok(Ok(MavResult::MAV_RESULT_TEMPORARILY_REJECTED)) if attempt + 1 < attempts => {
                     tokio::time::sleep(timeout / 2).await;
                 }
@@ -310,7 +324,9 @@ impl Link {
                     MavMessage::EXTENDED_SYS_STATE(d) if from_autopilot => {
                         store.put_landed_state(j, d.landed_state as u8);
                     }
-                    MavMessage::COMMAND_ACK(d) => self.resolve_ack(d.command as u32, d.result),
+                    MavMessage::COMMAND_ACK(d) if from_autopilot => {
+                        self.resolve_ack(d.command as u32, d.result)
+                    }
                     MavMessage::STATUSTEXT(d) => {
                         let text = String::from_utf8_lossy(&d.text[..])
                             .trim_end_matches('\0')

@@ -315,3 +315,109 @@ async fn status_lines(
         }
     }
 }
+
+/// CPU time this process has used so far (user + system), s.
+pub fn process_cpu_s() -> f64 {
+    // SAFETY: getrusage only writes the struct it is given.
+    let mut ru: libc::rusage = unsafe { std::mem::zeroed() };
+    if unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut ru) } != 0 {
+        return f64::NAN;
+    }
+    let tv = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 * 1e-6;
+    tv(ru.ru_utime) + tv(ru.ru_stime)
+}
+
+/// What `gcs run` reports when it stops (and writes with `--stats-json`).
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct RunSummary {
+    pub vehicles: usize,
+    pub rate_hz: f64,
+    pub wall_s: f64,
+    pub cpu_s: f64,
+    pub stats: StatsSummary,
+    pub dropped: telemetry::DropCounts,
+    pub frames_received: u64,
+    pub frames_sent: u64,
+    pub recorder_dropped: u64,
+}
+
+impl std::fmt::Display for RunSummary {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let s = &self.stats;
+        let ms = |x: f64| x * 1e3;
+        writeln!(
+            f,
+            "{} vehicles, {} ticks at {} Hz over {:.1} s; CPU {:.2} s ({:.1} % of one core)",
+            self.vehicles,
+            s.ticks,
+            self.rate_hz,
+            self.wall_s,
+            self.cpu_s,
+            100.0 * self.cpu_s / self.wall_s.max(1e-9)
+        )?;
+        writeln!(
+            f,
+            "tick compute p50 {:.3} ms p99 {:.3} ms max {:.3} ms; interval jitter p50 {:.3} ms p99 {:.3} ms",
+            ms(s.compute_s.p50),
+            ms(s.compute_s.p99),
+            ms(s.compute_s.max),
+            ms(s.jitter_s.p50),
+            ms(s.jitter_s.p99)
+        )?;
+        writeln!(
+            f,
+            "telemetry-in to setpoint-out p50 {:.3} ms p99 {:.3} ms ({} samples)",
+            ms(s.latency_s.p50),
+            ms(s.latency_s.p99),
+            s.latency_samples
+        )?;
+        write!(
+            f,
+            "frames received {}, sent {}; dropped input: {} undecodable, {} wrong system, {} non-finite, {} non-unit, {} out of order",
+            self.frames_received,
+            self.frames_sent,
+            self.dropped.undecodable,
+            self.dropped.wrong_system,
+            self.dropped.non_finite,
+            self.dropped.non_unit,
+            self.dropped.out_of_order
+        )
+    }
+}
+
+impl Service {
+    /// The figures of the run so far.
+    pub fn summary(&self, wall_s: f64) -> RunSummary {
+        let mut dropped = telemetry::DropCounts::default();
+        let mut frames_received = 0;
+        for j in 0..self.links.len() {
+            let t = self.store.get(j);
+            frames_received += t.frames_received;
+            let d = t.drops;
+            dropped.undecodable += d.undecodable;
+            dropped.wrong_system += d.wrong_system;
+            dropped.non_finite += d.non_finite;
+            dropped.non_unit += d.non_unit;
+            dropped.out_of_order += d.out_of_order;
+        }
+        RunSummary {
+            vehicles: self.links.len(),
+            rate_hz: self.config.rate_hz,
+            wall_s,
+            cpu_s: process_cpu_s(),
+            stats: self.stats(),
+            dropped,
+            frames_received,
+            frames_sent: self
+                .links
+                .iter()
+                .map(|l| {
+                    l.counters
+                        .frames_sent
+                        .load(std::sync::atomic::Ordering::Relaxed)
+                })
+                .sum(),
+            recorder_dropped: self.recorder.as_ref().map_or(0, |(r, _)| r.dropped()),
+        }
+    }
+}

@@ -97,10 +97,14 @@ fn write_loop(
     mut tlog: BufWriter<File>,
     mut csv: BufWriter<File>,
 ) -> std::io::Result<()> {
+    // Frames are stamped by the tasks that send or receive them and may reach this thread a few
+    // microseconds out of order; readers of a tlog expect time never to go back.
+    let mut last_us = 0u64;
     for item in rx {
         match item {
             Item::Frame { t_us, bytes } => {
-                tlog.write_all(&t_us.to_be_bytes())?;
+                last_us = last_us.max(t_us);
+                tlog.write_all(&last_us.to_be_bytes())?;
                 tlog.write_all(&bytes)?;
             }
             Item::CsvRow(row) => {

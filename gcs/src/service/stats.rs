@@ -6,6 +6,8 @@ use serde::Serialize;
 use super::telemetry::VehicleSnapshot;
 
 const WINDOW: usize = 3000;
+/// Latency samples kept (one per vehicle per tick): 5 s of 1000 vehicles at 50 Hz.
+const LATENCY_WINDOW: usize = 250_000;
 
 #[derive(Debug, Clone, Copy, Default)]
 struct Tick {
@@ -23,6 +25,9 @@ pub struct TickStats {
     ticks: Vec<Tick>,
     next: usize,
     pub total_ticks: u64,
+    latency_s: Vec<f64>,
+    latency_next: usize,
+    pub latency_samples: u64,
 }
 
 /// Percentiles over the window.
@@ -43,6 +48,10 @@ pub struct StatsSummary {
     /// Age of the telemetry the law used (worst vehicle per tick), s.
     pub telemetry_age_s: Percentiles,
     pub mean_telemetry_age_s: f64,
+    /// From the arrival of the attitude sample a setpoint was computed from to that setpoint
+    /// leaving, per vehicle per tick, s.
+    pub latency_s: Percentiles,
+    pub latency_samples: u64,
 }
 
 fn percentiles(mut xs: Vec<f64>) -> Percentiles {
@@ -94,6 +103,20 @@ impl TickStats {
         self.total_ticks += 1;
     }
 
+    /// One telemetry-in to setpoint-out latency, s.
+    pub fn record_latency(&mut self, latency_s: f64) {
+        if !latency_s.is_finite() {
+            return;
+        }
+        if self.latency_s.len() < LATENCY_WINDOW {
+            self.latency_s.push(latency_s);
+        } else {
+            self.latency_s[self.latency_next] = latency_s;
+        }
+        self.latency_next = (self.latency_next + 1) % LATENCY_WINDOW;
+        self.latency_samples += 1;
+    }
+
     pub fn summary(&self) -> StatsSummary {
         let col = |f: fn(&Tick) -> f64| percentiles(self.ticks.iter().map(f).collect());
         let n = self.ticks.len().max(1) as f64;
@@ -105,6 +128,8 @@ impl TickStats {
             compute_s: col(|t| t.compute_s),
             telemetry_age_s: col(|t| t.max_age_s),
             mean_telemetry_age_s: self.ticks.iter().map(|t| t.mean_age_s).sum::<f64>() / n,
+            latency_s: percentiles(self.latency_s.clone()),
+            latency_samples: self.latency_samples,
         }
     }
 }

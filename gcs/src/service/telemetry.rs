@@ -119,6 +119,8 @@ pub struct VehicleSnapshot {
     pub attitude: Option<Attitude>,
     /// Age of the older of position and attitude, s (infinite when one is missing).
     pub age_s: f64,
+    /// Age of the attitude sample alone, s (infinite when missing).
+    pub attitude_age_s: f64,
     pub heartbeat: Option<HeartbeatInfo>,
     pub heartbeat_age_s: f64,
     pub landed_state: Option<u8>,
@@ -264,6 +266,7 @@ impl Store {
                 position_local_m: v.position_local_m.map(|p| p.value),
                 attitude: v.attitude.map(|a| a.value),
                 age_s,
+                attitude_age_s: v.attitude.map_or(f64::INFINITY, |a| age(a.at)),
                 heartbeat: v.heartbeat.map(|h| h.value),
                 heartbeat_age_s: v.heartbeat.map_or(f64::INFINITY, |h| age(h.at)),
                 landed_state: v.landed_state,

@@ -1,0 +1,268 @@
+"""Helpers for the gcs end-to-end suite: start `vehicle-sim` and `gcs run` as a pair on free
+ports, listen to the simulator's monitoring link the way a second ground station (QGroundControl)
+would, and compute the formation error from what that link shows.
+
+Why the monitoring link: it is the simulator's own account of the vehicles (mode, arming,
+position), independent of anything the gcs says about itself in its log.
+"""
+
+import math
+import re
+import signal
+import subprocess
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from pymavlink import mavutil
+
+ROOT = Path(__file__).resolve().parents[2]
+DEMO_CONFIG = ROOT / "config" / "demo.toml"
+
+SYSTEM_IDS = (1, 2, 3, 4)
+GCS_SYSTEM_ID = 255
+ARMED_FLAG = 128  # MAV_MODE_FLAG_SAFETY_ARMED in HEARTBEAT.base_mode
+MAIN_AUTO = 4
+MAIN_OFFBOARD = 6
+SUB_LAND = 6
+CMD_DO_SET_MODE = 176
+TYPE_MASK_RATES = 128  # SET_ATTITUDE_TARGET: attitude ignored, body rates + thrust
+
+# Table I's square and graph (config/demo.toml): δ_j per system id, edges by system id.
+OFFSETS = {1: (2.0, 2.0, 0.0), 2: (-2.0, 2.0, 0.0), 3: (-2.0, -2.0, 0.0), 4: (2.0, -2.0, 0.0)}
+EDGES = ((1, 2), (1, 3), (2, 3), (2, 4))
+
+
+def formation_error(p: dict) -> float:
+    """max over the graph's edges of ‖p_j − p_k − (δ_j − δ_k)‖, positions by system id, m."""
+    worst = 0.0
+    for j, k in EDGES:
+        e = [p[j][a] - p[k][a] - (OFFSETS[j][a] - OFFSETS[k][a]) for a in range(3)]
+        worst = max(worst, math.sqrt(sum(x * x for x in e)))
+    return worst
+
+
+def write_config(path: Path, address_of, replacements=()) -> Path:
+    """config/demo.toml with vehicle i's address replaced by `address_of(i)` (i from 0), and each
+    (old, new) of `replacements` applied once; fails if a pattern is missing, so a change of
+    demo.toml cannot silently turn a test into a no-op."""
+    text = DEMO_CONFIG.read_text()
+    text, n = re.subn(
+        r'"udpin:127\.0\.0\.1:1454(\d)"', lambda m: f'"{address_of(int(m.group(1)))}"', text
+    )
+    assert n == 4, f"expected 4 vehicle addresses in {DEMO_CONFIG}, found {n}"
+    for old, new in replacements:
+        assert old in text, f"{DEMO_CONFIG} no longer contains {old!r}"
+        text = text.replace(old, new, 1)
+    path.write_text(text)
+    return path
+
+
+@dataclass
+class Beat:
+    """One HEARTBEAT of a vehicle as the monitoring link showed it."""
+
+    t_wall: float  # time.time() when read
+    sysid: int
+    main: int
+    sub: int
+    armed: bool
+
+    @property
+    def flying_offboard(self) -> bool:
+        return self.armed and self.main == MAIN_OFFBOARD
+
+    @property
+    def landing(self) -> bool:
+        return self.main == MAIN_AUTO and self.sub == SUB_LAND
+
+
+class Monitor:
+    """The simulator's monitoring link (every vehicle sends to one port at 10 Hz).
+
+    Keeps every vehicle's HEARTBEATs and LOCAL_POSITION_NED samples. The vehicles publish at
+    staggered instants (tens of ms apart) while moving at about 1.2 m/s, so positions are
+    interpolated to vehicle 1's sample times before they are compared: comparing the latest
+    sample of each would add up to ~0.1 m of skew to the formation error."""
+
+    def __init__(self, port: int):
+        self.conn = mavutil.mavlink_connection(
+            f"udpin:127.0.0.1:{port}", source_system=254, source_component=190, dialect="common"
+        )
+        self.beats: list[Beat] = []
+        self.sysids_seen: set[int] = set()
+        self.pos: dict[int, list] = {}  # sysid -> [(t_s, (x, y, z))]
+        self.errors: list = []  # [(t_s, formation error m)] at vehicle 1's sample times
+        self.sim_time_s = 0.0
+        self._next = 0
+        self._cursor = {s: 0 for s in SYSTEM_IDS}
+
+    def close(self) -> None:
+        self.conn.close()
+
+    def last_beat(self, sysid: int):
+        for b in reversed(self.beats):
+            if b.sysid == sysid:
+                return b
+        return None
+
+    def all_flying_offboard(self) -> bool:
+        return all((b := self.last_beat(s)) is not None and b.flying_offboard for s in SYSTEM_IDS)
+
+    def all_landing(self) -> bool:
+        return all((b := self.last_beat(s)) is not None and b.landing for s in SYSTEM_IDS)
+
+    def _handle(self, m) -> None:
+        t = m.get_type()
+        sysid = m.get_srcSystem()
+        if t == "HEARTBEAT" and m.get_srcComponent() == 1:
+            self.sysids_seen.add(sysid)
+            self.beats.append(
+                Beat(time.time(), sysid, (m.custom_mode >> 16) & 0xFF, (m.custom_mode >> 24) & 0xFF,
+                     bool(m.base_mode & ARMED_FLAG))
+            )
+        elif t == "LOCAL_POSITION_NED" and sysid in SYSTEM_IDS:
+            ts = m.time_boot_ms / 1000.0
+            self.sim_time_s = max(self.sim_time_s, ts)
+            self.pos.setdefault(sysid, []).append((ts, (m.x, m.y, m.z)))
+            self._update_errors()
+
+    def _at(self, sysid: int, t: float):
+        """Position of `sysid` at sim time t (linear interpolation), or None if not bracketed."""
+        samples = self.pos.get(sysid, [])
+        i = self._cursor[sysid]
+        while i + 1 < len(samples) and samples[i + 1][0] < t:
+            i += 1
+        self._cursor[sysid] = i
+        if i + 1 >= len(samples) or samples[i][0] > t:
+            return None
+        (t0, p0), (t1, p1) = samples[i], samples[i + 1]
+        if not t0 <= t <= t1:
+            return None
+        w = 0.0 if t1 == t0 else (t - t0) / (t1 - t0)
+        return tuple(a + w * (b - a) for a, b in zip(p0, p1))
+
+    def _update_errors(self) -> None:
+        ref = self.pos.get(1, [])
+        while self._next < len(ref):
+            t, p1 = ref[self._next]
+            if any(not self.pos.get(s) or self.pos[s][-1][0] < t for s in SYSTEM_IDS[1:]):
+                return  # wait until every other vehicle has a sample at or after t
+            p = {1: p1}
+            for s in SYSTEM_IDS[1:]:
+                p[s] = self._at(s, t)
+            if all(v is not None for v in p.values()):
+                self.errors.append((t, formation_error(p)))
+            self._next += 1
+
+    def wait_until(self, pred, timeout_s: float) -> bool:
+        """Reads the link until `pred(self)` holds (True) or `timeout_s` of wall time passes."""
+        end = time.monotonic() + timeout_s
+        while True:
+            if pred(self):
+                return True
+            left = end - time.monotonic()
+            if left <= 0:
+                return False
+            m = self.conn.recv_match(blocking=True, timeout=min(left, 0.1))
+            if m is not None:
+                self._handle(m)
+
+    def error_at_or_after(self, t_s: float):
+        return next(((t, e) for t, e in self.errors if t >= t_s), None)
+
+    def converged(self, bound_m: float, hold_s: float, since_s: float = 0.0) -> bool:
+        """The formation error has stayed below `bound_m` over the last `hold_s` of samples."""
+        recent = [(t, e) for t, e in self.errors if t >= since_s]
+        if not recent or recent[-1][0] - recent[0][0] < hold_s:
+            return False
+        t_end = recent[-1][0]
+        window = [e for t, e in recent if t >= t_end - hold_s]
+        return len(window) >= 5 and max(window) < bound_m
+
+    def beats_not_offboard_since(self, t_wall: float) -> list:
+        """HEARTBEATs after `t_wall` that show a vehicle disarmed or out of OFFBOARD."""
+        return [b for b in self.beats if b.t_wall >= t_wall and not b.flying_offboard]
+
+
+@dataclass
+class Flight:
+    """A vehicle-sim + `gcs run` pair on ports of their own, with the monitoring link open."""
+
+    processes: object
+    sim: subprocess.Popen
+    gcs: subprocess.Popen
+    ports: object
+    config: Path
+    monitor: Monitor
+    land_timeout_s: float
+
+    def gcs_log(self) -> str:
+        return self.processes.output(self.gcs)
+
+    def diag(self) -> str:
+        """The tails of both logs, for assertion messages."""
+        def tail(p):
+            return "\n".join(self.processes.output(p).splitlines()[-40:])
+        return f"\n--- gcs log (tail) ---\n{tail(self.gcs)}\n--- vehicle-sim log (tail) ---\n{tail(self.sim)}"
+
+    def wait_all_flying(self, timeout_s: float = 40.0) -> float:
+        """Waits until every vehicle's HEARTBEAT shows armed in OFFBOARD; returns the sim time.
+        With --ready-delay-s 0.5 this takes 3-5 s; the timeout leaves room for a loaded machine
+        (and for the gcs's command retries)."""
+        ok = self.monitor.wait_until(lambda m: m.all_flying_offboard(), timeout_s)
+        assert ok, (
+            f"not all of {SYSTEM_IDS} armed in OFFBOARD within {timeout_s} s; last beats: "
+            f"{[self.monitor.last_beat(s) for s in SYSTEM_IDS]}{self.diag()}"
+        )
+        return self.monitor.sim_time_s
+
+    def wait_gcs_exit(self, timeout_s: float) -> int:
+        """Waits for the gcs to exit by itself (no signal); fails the test if it does not."""
+        try:
+            return self.gcs.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            raise AssertionError(f"gcs still running after {timeout_s} s{self.diag()}") from None
+
+    def interrupt_gcs(self) -> float:
+        """One SIGINT (Ctrl-C) to the gcs; returns the wall time it was sent."""
+        t = time.time()
+        self.gcs.send_signal(signal.SIGINT)
+        return t
+
+
+def start_flight(processes, sim_bin, gcs_bin, port_scheme, tmp_path: Path, name: str = "flight",
+                 gcs_args=(), sim_args=(), land_timeout_s: float = 3.0) -> Flight:
+    """Starts the paper scenario and `gcs run` on it, on free ports of 127.0.0.1.
+
+    The monitoring socket opens first so that no HEARTBEAT is missed. `land_timeout_s` is short
+    by default: the paper scenario has no ground, so a landing never completes, and the gcs
+    waits that long after SIGINT (teardown included) before it exits."""
+    ports = port_scheme(4)
+    monitor = Monitor(ports.gcs_port)
+    processes.on_teardown(monitor.close)
+    config = write_config(
+        tmp_path / f"{name}.toml", lambda i: f"udpin:127.0.0.1:{ports.onboard_remote + i}"
+    )
+    gcs = processes.start(
+        [gcs_bin, "run", "--config", config, "--land-timeout-s", land_timeout_s, *gcs_args],
+        name=f"{name}-gcs", stop_timeout_s=land_timeout_s + 8.0,
+    )
+    sim = processes.start(
+        [sim_bin, "--scenario", "paper", "--ready-delay-s", 0.5, "--status-period-s", 0,
+         *ports.args(), *sim_args],
+        name=f"{name}-sim",
+    )
+    return Flight(processes, sim, gcs, ports, config, monitor, land_timeout_s)
+
+
+def read_tlog(path: Path) -> list:
+    """Every message of a .tlog, in file order (pymavlink's own reader, as a user would)."""
+    conn = mavutil.mavlink_connection(str(path), dialect="common")
+    msgs = []
+    try:
+        while (m := conn.recv_match()) is not None:
+            msgs.append(m)
+    finally:
+        conn.close()
+    return msgs
