@@ -54,9 +54,17 @@ async fn paper_scenario_converges_with_real_and_with_nan_velocity_fields() {
             "a velocity field was inspected"
         );
     }
-    // Same law time, same trajectory (up to the timing of two real-time runs).
+    // Same law time, same trajectory, up to the scheduling of two real-time runs: the service
+    // never reads the velocity fields, so nothing else differs. Alone on the machine the two
+    // runs stay within 0.1 m of each other (0.02 m once converged); with other flights competing
+    // for the two cores, a few ms of tick jitter during the transient (rates at their limit) has
+    // been seen to grow into 1.3 m, which then persists as an offset of the whole formation
+    // (nothing in the law anchors absolute position). Velocities carry no such memory, so after
+    // convergence they must agree closely; a service that used the NaN fields would not fly.
     let mut worst_dp: f64 = 0.0;
+    let mut worst_dv_late: f64 = 0.0;
     let mut worst_at = 0.0;
+    let mut compared = 0;
     for sa in a.iter().filter(|s| s.t_law_s > 1.0) {
         let sb = b
             .iter()
@@ -66,23 +74,37 @@ async fn paper_scenario_converges_with_real_and_with_nan_velocity_fields() {
                     .total_cmp(&(y.t_law_s - sa.t_law_s).abs())
             })
             .unwrap();
-        if (sb.t_law_s - sa.t_law_s).abs() > 0.05 {
+        let dt = sb.t_law_s - sa.t_law_s;
+        if dt.abs() > 0.05 {
             continue;
         }
+        compared += 1;
         for j in 0..4 {
-            let dt = sb.t_law_s - sa.t_law_s;
             let pb = sb.truth[j].p_ned_m - sb.truth[j].v_ned_mps * dt;
             let d = (sa.truth[j].p_ned_m - pb).norm();
             if d > worst_dp {
                 worst_dp = d;
                 worst_at = sa.t_law_s;
             }
+            if sa.t_law_s > 20.0 {
+                worst_dv_late =
+                    worst_dv_late.max((sa.truth[j].v_ned_mps - sb.truth[j].v_ned_mps).norm());
+            }
         }
     }
     eprintln!(
-        "largest position difference between the two runs: {worst_dp:.4} m at t = {worst_at:.1} s"
+        "the two runs: largest position difference {worst_dp:.4} m (t = {worst_at:.1} s), \
+         largest velocity difference after 20 s {worst_dv_late:.4} m/s, {compared} instants compared"
     );
-    assert!(worst_dp < 0.25, "trajectories differ by {worst_dp} m");
+    assert!(compared > 100, "too few instants matched: {compared}");
+    assert!(
+        worst_dp < 2.5,
+        "trajectories differ by {worst_dp} m at t = {worst_at} s"
+    );
+    assert!(
+        worst_dv_late < 0.05,
+        "velocities differ by {worst_dv_late} m/s after convergence"
+    );
     real.service.stop().await;
     nan.service.stop().await;
 }

@@ -148,7 +148,7 @@ fn torque_mode_matches_the_independent_implementation() {
                     failures.push(msg);
                 }
             }
-            for (name, got) in [("Psi2", e.psi2), ("chi", e.chi)] {
+            for (name, got) in [("Psi2", e.psi2), ("chi", e.chi(&law.models()[j]))] {
                 let want = m3(&out[name][j]);
                 checked += 1;
                 if let Err(msg) = close(

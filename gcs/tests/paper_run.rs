@@ -207,7 +207,7 @@ fn closed_loop_identity_25_holds_at_sampled_instants() {
             }
             let rhs = -e0[j].att.q_tilde.v * g.k_q
                 - e0[j].omega_err * g.k_omega
-                - e0[j].chi * (zt_lv[j] * g.k_d + sum);
+                - e0[j].chi(&cl.law.models()[j]) * (zt_lv[j] * g.k_d + sum);
             let err = (lhs - rhs).norm() / rhs.norm().max(1e-6);
             assert!(
                 err < 1e-5,

@@ -108,8 +108,8 @@ impl RigidBodyState {
         }
     }
 
-    /// Puts the quaternion back on the unit sphere and in the `w ≥ 0` hemisphere is not done:
-    /// the sign is kept so that the attitude evolves continuously.
+    /// Puts the quaternion back on the unit sphere. Its sign is kept (no flip to `w ≥ 0`) so that
+    /// the attitude evolves continuously.
     pub fn normalized(mut self) -> RigidBodyState {
         let n = self.q.norm();
         if n > 0.0 && n.is_finite() {
@@ -138,18 +138,22 @@ pub fn derivative(
     f_ext_n: &Vector3<f64>,
     params: &VehicleParams,
 ) -> RigidBodyState {
-    let thrust_dir_ned = body_to_ned(&s.q, &Vector3::new(0.0, 0.0, -1.0));
+    let thrust_dir_ned = -body_z_in_ned(&s.q);
     let v_dot = Vector3::new(0.0, 0.0, params.gravity_mps2)
         + thrust_dir_ned * (input.thrust_n / params.mass_kg)
         + f_ext_n / params.mass_kg;
     let w = s.w_radps;
     let q_dot = s.q * Quaternion::new(0.0, w.x, w.y, w.z) * 0.5;
-    let iw = params.inertia_kgm2 * w;
-    let w_dot = params
-        .inertia_kgm2
-        .try_inverse()
-        .unwrap_or_else(Matrix3::zeros)
-        * (input.torque_nm - w.cross(&iw));
+    let inertia = &params.inertia_kgm2;
+    let iw = inertia * w;
+    let rhs = input.torque_nm - w.cross(&iw);
+    let is_diagonal = (0..3).all(|r| (0..3).all(|c| r == c || inertia[(r, c)] == 0.0));
+    // Multirotors are almost always modelled with a diagonal inertia: skip the 3x3 inverse then.
+    let w_dot = if is_diagonal {
+        rhs.component_div(&inertia.diagonal())
+    } else {
+        inertia.try_inverse().unwrap_or_else(Matrix3::zeros) * rhs
+    };
     RigidBodyState {
         p_m: s.v_mps,
         v_mps: v_dot,
@@ -158,10 +162,16 @@ pub fn derivative(
     }
 }
 
-/// Rotates a body vector into NED with a possibly non-unit quaternion (normalising it), so that
-/// RK4 stages see a proper rotation.
-fn body_to_ned(q: &Quaternion<f64>, b: &Vector3<f64>) -> Vector3<f64> {
-    UnitQuaternion::from_quaternion(*q) * b
+/// The body z axis in NED for a possibly non-unit quaternion (as its normalised rotation), so
+/// that RK4 stages see a proper rotation: `q e3 q* / |q|²`, without a square root.
+#[inline]
+fn body_z_in_ned(q: &Quaternion<f64>) -> Vector3<f64> {
+    let (w, x, y, z) = (q.w, q.i, q.j, q.k);
+    Vector3::new(
+        2.0 * (x * z + w * y),
+        2.0 * (y * z - w * x),
+        w * w - x * x - y * y + z * z,
+    ) / q.norm_squared()
 }
 
 /// One classical fourth-order Runge-Kutta step of `ds/dt = f(s)` over `dt_s`, the quaternion
@@ -269,6 +279,14 @@ mod tests {
         assert!((body.state.q.norm() - 1.0).abs() < 1e-12);
         let yaw = body.state.attitude().euler_angles().2;
         assert!((yaw - 1.0).abs() < 1e-9, "yaw {yaw}");
+    }
+
+    #[test]
+    fn body_z_axis_matches_the_rotation_even_for_a_scaled_quaternion() {
+        let uq = UnitQuaternion::from_euler_angles(0.4, -0.9, 2.0);
+        let scaled = uq.quaternion() * 1.3;
+        let expect = uq * Vector3::z();
+        assert!((body_z_in_ned(&scaled) - expect).norm() < 1e-14);
     }
 
     #[test]

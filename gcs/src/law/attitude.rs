@@ -123,6 +123,19 @@ pub fn chi(inertia: &M3, r_tilde: &M3, psi2: &M3) -> M3 {
     inertia * r_tilde * psi2
 }
 
+/// `χ x` without forming `χ`: three products of a matrix and a vector instead of two of
+/// matrices, in the control tick.
+#[inline]
+pub fn chi_mul(inertia: &M3, r_tilde: &M3, psi2: &M3, x: &V3) -> V3 {
+    inertia * (r_tilde * (psi2 * x))
+}
+
+/// `χᵀ x = Ψ2ᵀ R(q̃)ᵀ I_f x` without forming `χ`.
+#[inline]
+pub fn chi_t_mul(inertia: &M3, r_tilde: &M3, psi2: &M3, x: &V3) -> V3 {
+    psi2.tr_mul(&(r_tilde.tr_mul(&(inertia.tr_mul(x)))))
+}
+
 /// `Ψ1 = Ξ̇(F) Ḟ + Ξ(F) {…}`, eq., with the braces given by
 /// [`super::translational::f_ddot_known`].
 #[inline]
@@ -146,21 +159,10 @@ pub fn h_term(
 }
 
 /// `τ = H − kq q̃ − kΩ Ω − kd χ (ẑ + Lv ξ̃ − v_d) − χ Σ_k kjk ((ẑ_j + Lv ξ̃_j) − (ẑ_k + Lv ξ̃_k))`,
-/// eq. (24). `own_term = ẑ + Lv ξ̃ − v_d`, `formation_term` the sum over neighbours.
-#[allow(clippy::too_many_arguments)]
+/// eq. (24), given `chi_term = χ (kd (ẑ + Lv ξ̃ − v_d) + Σ_k …)`.
 #[inline]
-pub fn torque(
-    h: &V3,
-    k_q: f64,
-    k_omega: f64,
-    k_d: f64,
-    q_tilde: &Quat,
-    omega_err: &V3,
-    chi: &M3,
-    own_term: &V3,
-    formation_term: &V3,
-) -> V3 {
-    h - q_tilde.v * k_q - omega_err * k_omega - chi * (own_term * k_d + formation_term)
+pub fn torque(h: &V3, k_q: f64, k_omega: f64, q_tilde: &Quat, omega_err: &V3, chi_term: &V3) -> V3 {
+    h - q_tilde.v * k_q - omega_err * k_omega - chi_term
 }
 
 /// The identity (19): `R(q) f(q, q_d) = (I − R(q̃)) e3 = 2 S(q̄) q̃`.
@@ -189,6 +191,17 @@ mod tests {
             assert!(identity_19_residual(&q.rot(), &f, &err) < 1e-14);
             assert!((err.r_tilde - q.rot() * q_d.rot().transpose()).norm() < 1e-14);
         }
+    }
+
+    #[test]
+    fn chi_products_match_the_matrix() {
+        let i = M3::new(0.13, 0.01, 0.0, 0.01, 0.12, 0.02, 0.0, 0.02, 0.04);
+        let r = Quat::from_nalgebra(&UnitQuaternion::from_euler_angles(0.3, -0.2, 1.1)).rot();
+        let p = M3::new(1.0, -2.0, 0.5, 0.3, 0.7, -1.1, 2.0, 0.1, 0.4);
+        let x = V3::new(0.4, -1.3, 2.2);
+        let c = chi(&i, &r, &p);
+        assert!((chi_mul(&i, &r, &p, &x) - c * x).norm() < 1e-14);
+        assert!((chi_t_mul(&i, &r, &p, &x) - c.transpose() * x).norm() < 1e-14);
     }
 
     #[test]

@@ -137,8 +137,6 @@ pub struct Eval {
     pub phi: V3,
     /// `Ψ2`, eq..
     pub psi2: M3,
-    /// `χ = I_f R(q̃) Ψ2`, after eq. (20).
-    pub chi: M3,
     /// `u̇`, eq. (21).
     pub u_dot: V3,
     /// `Ψ1`, eq. (A-1) (torque mode).
@@ -183,7 +181,6 @@ impl Default for Eval {
             f_att: z,
             phi: z,
             psi2: m,
-            chi: m,
             u_dot: z,
             psi1: z,
             beta_dot: z,
@@ -203,6 +200,11 @@ impl Default for Eval {
 }
 
 impl Eval {
+    /// `χ = I_f R(q̃) Ψ2`, after eq. (20) (the evaluation itself only needs its products).
+    pub fn chi(&self, model: &VehicleModel) -> M3 {
+        attitude::chi(&model.inertia_kgm2, &self.att.r_tilde, &self.psi2)
+    }
+
     /// The time derivative of the controller state this evaluation implies.
     #[inline]
     pub fn state_dot(&self, s: &CtrlState) -> CtrlState {
@@ -523,7 +525,6 @@ fn evaluate_into(
         let f_att = attitude::f_attitude(&r_q, &ex.q_d);
         let phi = f - theta_ddot - f_att * (ex.thrust_n / model.mass_kg);
         let psi2 = attitude::psi2(g.k_theta2, &xi_mat, &sat.h_theta_dot);
-        let chi = attitude::chi(&model.inertia_kgm2, &att.r_tilde, &psi2);
         let e = &mut evals[j];
         e.f = f;
         e.f_dot = f_dot;
@@ -541,14 +542,17 @@ fn evaluate_into(
         e.f_att = f_att;
         e.phi = phi;
         e.psi2 = psi2;
-        e.chi = chi;
         e.extraction = ex;
         e.sat = sat;
         e.r_q = r_q;
-        e.rate_sp = att.r_tilde * omega_d + beta;
+        if mode == OutputMode::Rate {
+            e.rate_sp = att.r_tilde * omega_d + beta;
+        }
         // Eq. (21) with Ω = 0 in rate mode (DESIGN.md §4.6).
         chi_t_omega[j] = match mode {
-            OutputMode::Torque => chi.transpose() * omega_err,
+            OutputMode::Torque => {
+                attitude::chi_t_mul(&model.inertia_kgm2, &att.r_tilde, &psi2, &omega_err)
+            }
             OutputMode::Rate => V3::zeros(),
         };
         z_lv[j] = z_hat + xi_tilde * g.l_v;
@@ -641,15 +645,18 @@ fn torque_stage(
     e.psi1 = psi1;
     e.beta_dot = beta_dot;
     e.h = h;
+    let chi_term = attitude::chi_mul(
+        &model.inertia_kgm2,
+        &e.att.r_tilde,
+        &e.psi2,
+        &(own_term * g.k_d + formation_term),
+    );
     e.tau = attitude::torque(
         &h,
         g.k_q,
         g.k_omega,
-        g.k_d,
         &e.att.q_tilde,
         &e.omega_err,
-        &e.chi,
-        &own_term,
-        formation_term,
+        &chi_term,
     );
 }

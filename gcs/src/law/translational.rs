@@ -9,7 +9,36 @@ type V3 = Vector3<f64>;
 /// `tanh` applied per component.
 #[inline]
 pub fn tanh3(x: &V3) -> V3 {
-    x.map(f64::tanh)
+    x.map(tanh)
+}
+
+/// `tanh`, accurate to a few ulp, written out because it is the costliest call of the law (six
+/// per vehicle per evaluation, most of them near zero once the formation has converged): a Taylor
+/// polynomial below 1/16 (the first omitted term is below 1e-19 relative), `expm1` up to 0.55
+/// where `1 − 2/(e^{2x} + 1)` would cancel, `exp` beyond, exactly 1 past 20; NaN stays NaN.
+#[inline]
+pub fn tanh(x: f64) -> f64 {
+    let a = x.abs();
+    let t = if a < 0.0625 {
+        let a2 = a * a;
+        let p = 21844.0 / 6081075.0;
+        let p = p * a2 - 1382.0 / 155925.0;
+        let p = p * a2 + 62.0 / 2835.0;
+        let p = p * a2 - 17.0 / 315.0;
+        let p = p * a2 + 2.0 / 15.0;
+        let p = p * a2 - 1.0 / 3.0;
+        a + a * a2 * p
+    } else if a < 0.55 {
+        let e = (2.0 * a).exp_m1();
+        e / (e + 2.0)
+    } else if a < 20.0 {
+        1.0 - 2.0 / ((2.0 * a).exp() + 1.0)
+    } else if a >= 20.0 {
+        1.0
+    } else {
+        return x;
+    };
+    t.copysign(x)
 }
 
 /// `tanh θ`, `tanh θ̇` and the diagonals of `h(θ)`, `h(θ̇)`, computed once per evaluation: every
@@ -42,7 +71,7 @@ impl Saturations {
 #[inline]
 pub fn h_diag(x: &V3) -> V3 {
     x.map(|xi| {
-        let t = xi.tanh();
+        let t = tanh(xi);
         1.0 - t * t
     })
 }
@@ -132,6 +161,24 @@ pub fn f_ddot_known(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn tanh_agrees_with_libm_to_a_few_ulp() {
+        let samples = (-4000..=4000)
+            .map(|i| i as f64 * 0.01 + 1e-7 * (i as f64).sin())
+            .chain((-2000..=2000).map(|i| i as f64 * 1e-4 + 1e-9 * (i as f64).cos()));
+        for x in samples {
+            let (a, b) = (tanh(x), x.tanh());
+            assert!(
+                (a - b).abs() <= 4.0 * f64::EPSILON * b.abs().max(f64::MIN_POSITIVE),
+                "x={x}: {a} vs {b}"
+            );
+        }
+        for x in [0.0, -0.0, 1e-300, -1e-12, 1e3, -1e300, f64::INFINITY] {
+            assert_eq!(tanh(x), x.tanh(), "x={x}");
+        }
+        assert!(tanh(f64::NAN).is_nan());
+    }
 
     #[test]
     fn h_bar_is_the_time_derivative_of_h() {

@@ -108,6 +108,8 @@ pub struct ClosedLoop {
     pub reference: ReferenceKind,
     pub t_s: f64,
     pub peaks: Peaks,
+    /// Thrust, torque and `F` the law gave at the state the last step started from.
+    pub start_outputs: Vec<(f64, V3, V3)>,
     meas: Vec<Measurement>,
     kp: [Vec<RigidBodyState>; 4],
     kc: [Vec<CtrlState>; 4],
@@ -152,6 +154,7 @@ impl ClosedLoop {
                 f_norm_mps2: vec![0.0; n],
                 tau_norm_nm: vec![0.0; n],
             },
+            start_outputs: vec![(0.0, V3::zeros(), V3::zeros()); n],
             meas,
             kp,
             kc,
@@ -179,23 +182,24 @@ impl ClosedLoop {
         let n = self.plants.len();
         let h = dt_s;
         let scales = [0.0, 0.5 * h, 0.5 * h, h];
-        for s in 0..4 {
+        for (s, &scale) in scales.iter().enumerate() {
             if s == 0 {
                 self.sp.copy_from_slice(&self.plants);
                 self.sc.copy_from_slice(&self.ctrl);
             } else {
                 for j in 0..n {
-                    self.sp[j] = self.plants[j].add_scaled(&self.kp[s - 1][j], scales[s]);
-                    self.sc[j] = self.ctrl[j].add_scaled(&self.kc[s - 1][j], scales[s]);
+                    self.sp[j] = self.plants[j].add_scaled(&self.kp[s - 1][j], scale);
+                    self.sc[j] = self.ctrl[j].add_scaled(&self.kc[s - 1][j], scale);
                 }
             }
             measure(&self.sp, &mut self.meas);
-            let r = self.reference.sample(self.t_s + scales[s]);
+            let r = self.reference.sample(self.t_s + scale);
             self.law
                 .evaluate(OutputMode::Torque, &r, &self.meas, &self.sc)?;
             for j in 0..n {
                 let e = &self.law.evals()[j];
                 if s == 0 {
+                    self.start_outputs[j] = (e.thrust_n, e.tau, e.f);
                     let pk = &mut self.peaks;
                     pk.thrust_n[j] = pk.thrust_n[j].max(e.thrust_n);
                     pk.f_norm_mps2[j] = pk.f_norm_mps2[j].max(e.f.norm());

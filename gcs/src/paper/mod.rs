@@ -153,18 +153,24 @@ pub fn run(
             peak_fe_t = t;
         }
         sf.update(t, fe, 1e-3);
+        let v_d = cl.reference.sample(t).v;
         for j in 0..n {
-            let ve = cl.velocity_error_mps(j);
+            let ve = (cl.plants[j].v_mps - v_d).norm();
             s2[j].update(t, ve, 1e-2);
             s3[j].update(t, ve, 1e-3);
         }
-        if step % sample_every == 0 || step == steps {
-            samples.push(record(&mut cl)?);
-        }
+        let due = step % sample_every == 0;
         if step == steps {
+            samples.push(record(&mut cl)?);
             break;
         }
+        // A sample's outputs are those the step's first RK4 stage computes at that very state,
+        // so recording costs no extra evaluation.
+        let before = due.then(|| (cl.plants.clone(), cl.ctrl.clone(), t, fe));
         cl.step(opts.dt_s)?;
+        if let Some((plants, ctrl, t0, fe0)) = before {
+            samples.push(make_sample(&cl, t0, fe0, &plants, &ctrl, &cl.start_outputs));
+        }
         if step % progress_every == 0 {
             progress(step as f64 / steps as f64);
         }
@@ -206,25 +212,45 @@ pub fn run(
     Ok(PaperRun { samples, summary })
 }
 
+/// The outputs the law gave at a state: thrust, torque and `F` per vehicle.
+type Outputs = [(f64, V3, V3)];
+
+/// A sample of the state `cl` is in now, evaluating the law for its outputs.
 fn record(cl: &mut ClosedLoop) -> Result<Sample, LawError> {
-    let t_s = cl.t_s;
-    let v_d = cl.reference.sample(t_s).v;
-    let formation_error_m = cl.formation_error_m();
-    let plants = cl.plants.clone();
-    let ctrl = cl.ctrl.clone();
-    let evals = cl.evaluate_now()?;
+    let (plants, ctrl, t_s, fe) = (
+        cl.plants.clone(),
+        cl.ctrl.clone(),
+        cl.t_s,
+        cl.formation_error_m(),
+    );
+    let outputs: Vec<(f64, V3, V3)> = cl
+        .evaluate_now()?
+        .iter()
+        .map(|e| (e.thrust_n, e.tau, e.f))
+        .collect();
+    Ok(make_sample(cl, t_s, fe, &plants, &ctrl, &outputs))
+}
+
+fn make_sample(
+    cl: &ClosedLoop,
+    t_s: f64,
+    formation_error_m: f64,
+    plants: &[vehicle_sim::model::RigidBodyState],
+    ctrl: &[crate::law::CtrlState],
+    outputs: &Outputs,
+) -> Sample {
     let vehicles = plants
         .iter()
-        .zip(&ctrl)
-        .zip(evals)
-        .map(|((p, c), e)| VehicleSample {
+        .zip(ctrl)
+        .zip(outputs)
+        .map(|((p, c), &(thrust_n, tau_nm, f_mps2))| VehicleSample {
             p_m: p.p_m,
             v_mps: p.v_mps,
             q_wxyz: [p.q.w, p.q.i, p.q.j, p.q.k],
             w_radps: p.w_radps,
-            thrust_n: e.thrust_n,
-            tau_nm: e.tau,
-            f_mps2: e.f,
+            thrust_n,
+            tau_nm,
+            f_mps2,
             theta: c.theta,
             theta_dot: c.theta_dot,
             psi: c.psi,
@@ -232,12 +258,12 @@ fn record(cl: &mut ClosedLoop) -> Result<Sample, LawError> {
             u: c.u,
         })
         .collect();
-    Ok(Sample {
+    Sample {
         t_s,
-        v_d_mps: v_d,
+        v_d_mps: cl.reference.sample(t_s).v,
         vehicles,
         formation_error_m,
-    })
+    }
 }
 
 /// Writes the time series: one row per sample, every vehicle's plant and controller state.

@@ -104,7 +104,7 @@ fn fig1<DB: DrawingBackend>(
             .fold((0.0f64, 0.0f64), |(lo, hi), &x| (lo.min(x), hi.max(x)));
         let pad = 0.05 * (hi - lo).max(1e-6);
         let mut chart = ChartBuilder::on(panel)
-            .caption(format!("{}", names[j]), (FONT, 20))
+            .caption(names[j].as_str(), (FONT, 20))
             .margin(10)
             .x_label_area_size(40)
             .y_label_area_size(60)

@@ -64,7 +64,7 @@ pub struct VehicleView {
     pub thrust_n: f64,
     pub thrust_norm: f64,
     pub rate_sp_radps: [f64; 3],
-    /// `Ω = ω − ω_c`: how far the vehicle's rate loop is from the setpoint, rad/s.
+    /// `Ω = ω̃ − β`: how far the vehicle's body rate is from the law's rate, rad/s.
     pub omega_err_radps: [f64; 3],
     pub telemetry_age_s: f64,
     pub thrust_clamps: u64,
@@ -97,19 +97,15 @@ pub struct Controller {
     last_components: usize,
     /// Telemetry-in to setpoint-out of the last tick, per vehicle in the law, s.
     latencies: Vec<f64>,
+    /// What was last sent to each vehicle: normalised thrust and (limited) body rates.
+    sent: Vec<(f64, V3)>,
 }
 
 impl Controller {
-    #[allow(clippy::too_many_arguments)]
     pub fn new(
         cfg: Config,
         links: Vec<Arc<Link>>,
-        store: Arc<Store>,
-        fleet: Arc<Fleet>,
-        events: Arc<Events>,
-        recorder: Option<Arc<Recorder>>,
-        stats: Arc<Mutex<TickStats>>,
-        view: Arc<Mutex<ControlView>>,
+        shared: super::Shared,
         start: Instant,
     ) -> anyhow::Result<Self> {
         let n = cfg.vehicles.len();
@@ -118,6 +114,14 @@ impl Controller {
         for j in 0..n {
             law.set_active(j, false);
         }
+        let super::Shared {
+            store,
+            fleet,
+            events,
+            recorder,
+            stats,
+            view,
+        } = shared;
         Ok(Self {
             links,
             store,
@@ -149,6 +153,7 @@ impl Controller {
             start,
             last_components: 1,
             latencies: Vec::with_capacity(n),
+            sent: vec![(0.0, V3::zeros()); n],
             cfg,
         })
     }
@@ -325,7 +330,7 @@ impl Controller {
             self.reference.prune(self.t_law_s);
         }
         self.send_setpoints(now);
-        self.publish(now);
+        self.publish();
     }
 
     fn take_out(&mut self, j: usize) {
@@ -474,6 +479,7 @@ impl Controller {
                 type_mask: AttitudeTargetTypemask::ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE,
             });
             self.links[j].send(&msg);
+            self.sent[j] = (thrust, rates);
             if self.in_law[j] {
                 self.latencies
                     .push(now.elapsed().as_secs_f64() + self.snap[j].attitude_age_s);
@@ -521,7 +527,8 @@ impl Controller {
         row
     }
 
-    fn publish(&self, _now: Instant) {
+    /// Updates the shared view in place (no allocation per tick once it is sized).
+    fn publish(&self) {
         let g = self.law.graph();
         let mut fe: Option<f64> = None;
         for e in g.edges() {
@@ -531,42 +538,41 @@ impl Controller {
             }
         }
         let evals = self.law.evals();
-        let vehicles = (0..self.links.len())
-            .map(|j| {
-                let e = &evals[j];
-                VehicleView {
-                    name: self.cfg.vehicles[j].name.clone(),
-                    in_law: self.in_law[j],
-                    p_m: self.measurement(j).map(|m| [m.p_m.x, m.p_m.y, m.p_m.z]),
-                    thrust_n: if self.in_law[j] { e.thrust_n } else { 0.0 },
-                    thrust_norm: if self.in_law[j] {
-                        (e.thrust_n / self.cfg.vehicles[j].thrust_max_n).clamp(0.0, 1.0)
-                    } else {
-                        0.0
-                    },
-                    rate_sp_radps: if self.in_law[j] {
-                        [e.rate_sp.x, e.rate_sp.y, e.rate_sp.z]
-                    } else {
-                        [0.0; 3]
-                    },
-                    omega_err_radps: if self.in_law[j] {
-                        [e.omega_err.x, e.omega_err.y, e.omega_err.z]
-                    } else {
-                        [0.0; 3]
-                    },
-                    telemetry_age_s: self.snap[j].age_s,
-                    thrust_clamps: self.clamp_count[j],
-                }
-            })
-            .collect();
         let vd = self.reference.sample(self.t_law_s).v;
         let mut view = self.view.lock().unwrap_or_else(|p| p.into_inner());
-        *view = ControlView {
-            t_law_s: self.engaged_at.map(|_| self.t_law_s),
-            v_d_mps: [vd.x, vd.y, vd.z],
-            reference: Some(self.reference.target().clone()),
-            vehicles,
-            formation_error_m: fe,
-        };
+        if view.vehicles.len() != self.links.len() {
+            view.vehicles = self
+                .cfg
+                .vehicles
+                .iter()
+                .map(|v| VehicleView {
+                    name: v.name.clone(),
+                    ..VehicleView::default()
+                })
+                .collect();
+        }
+        for (j, out) in view.vehicles.iter_mut().enumerate() {
+            let e = &evals[j];
+            let on = self.in_law[j];
+            out.in_law = on;
+            out.p_m = self.measurement(j).map(|m| [m.p_m.x, m.p_m.y, m.p_m.z]);
+            out.thrust_n = if on { e.thrust_n } else { 0.0 };
+            out.thrust_norm = if on { self.sent[j].0 } else { 0.0 };
+            let r = self.sent[j].1;
+            out.rate_sp_radps = if on { [r.x, r.y, r.z] } else { [0.0; 3] };
+            out.omega_err_radps = if on {
+                [e.omega_err.x, e.omega_err.y, e.omega_err.z]
+            } else {
+                [0.0; 3]
+            };
+            out.telemetry_age_s = self.snap[j].age_s;
+            out.thrust_clamps = self.clamp_count[j];
+        }
+        view.t_law_s = self.engaged_at.map(|_| self.t_law_s);
+        view.v_d_mps = [vd.x, vd.y, vd.z];
+        if view.reference.as_ref() != Some(self.reference.target()) {
+            view.reference = Some(self.reference.target().clone());
+        }
+        view.formation_error_m = fe;
     }
 }

@@ -109,10 +109,7 @@ fn decode_v2(bytes: &[u8]) -> Result<Frame, FrameError> {
     if !raw.has_valid_crc::<MavMessage>() {
         return Err(FrameError::BadCrc(msgid));
     }
-    let msg = MavMessage::parse(MavlinkVersion::V2, msgid, raw.payload()).map_err(|e| match e {
-        mavlink::error::ParserError::UnknownMessage { .. } => FrameError::UnknownMessage(msgid),
-        _ => FrameError::BadPayload(msgid),
-    })?;
+    let msg = parse_payload(MavlinkVersion::V2, msgid, raw.payload())?;
     Ok(Frame {
         header: MavHeader {
             system_id: raw.system_id(),
@@ -131,10 +128,7 @@ fn decode_v1(bytes: &[u8]) -> Result<Frame, FrameError> {
     if !raw.has_valid_crc::<MavMessage>() {
         return Err(FrameError::BadCrc(msgid));
     }
-    let msg = MavMessage::parse(MavlinkVersion::V1, msgid, raw.payload()).map_err(|e| match e {
-        mavlink::error::ParserError::UnknownMessage { .. } => FrameError::UnknownMessage(msgid),
-        _ => FrameError::BadPayload(msgid),
-    })?;
+    let msg = parse_payload(MavlinkVersion::V1, msgid, raw.payload())?;
     Ok(Frame {
         header: MavHeader {
             system_id: raw.system_id() as u32,
@@ -143,6 +137,17 @@ fn decode_v1(bytes: &[u8]) -> Result<Frame, FrameError> {
         },
         msg,
         version: MavlinkVersion::V1,
+    })
+}
+
+fn parse_payload(
+    version: MavlinkVersion,
+    msgid: u32,
+    payload: &[u8],
+) -> Result<MavMessage, FrameError> {
+    MavMessage::parse(version, msgid, payload).map_err(|e| match e {
+        mavlink::error::ParserError::UnknownMessage { .. } => FrameError::UnknownMessage(msgid),
+        _ => FrameError::BadPayload(msgid),
     })
 }
 
@@ -243,7 +248,7 @@ mod tests {
                     x ^= x << 13;
                     x ^= x >> 7;
                     x ^= x << 17;
-                    if x % 17 == 0 {
+                    if x.is_multiple_of(17) {
                         STX_V2
                     } else {
                         x as u8

@@ -17,7 +17,7 @@ use mavlink::dialects::common::{
 };
 use mavlink::{MAVLinkV2MessageRaw, MavHeader};
 use tokio::net::UdpSocket;
-use tokio::sync::oneshot;
+use tokio::sync::mpsc;
 
 use super::config::{LinkAddress, VehicleConfig};
 use super::events::{EventKind, Events};
@@ -42,7 +42,7 @@ pub enum CommandError {
 
 struct Pending {
     command: u32,
-    tx: oneshot::Sender<MavResult>,
+    tx: mpsc::UnboundedSender<MavResult>,
 }
 
 /// Per-link traffic counters.
@@ -167,14 +167,7 @@ impl Link {
         }
         let attempts = attempts.max(1);
         for attempt in 0..attempts {
-            let (tx, rx) = oneshot::channel();
-            self.pending
-                .lock()
-                .unwrap_or_else(|p| p.into_inner())
-                .push(Pending {
-                    command: command as u32,
-                    tx,
-                });
+            let mut rx = self.expect_ack(command);
             let msg = MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
                 param1: params[0],
                 param2: params[1],
@@ -189,38 +182,24 @@ impl Link {
                 confirmation: attempt.min(255) as u8,
             });
             self.send(&msg);
-            let mut rx = rx;
-            let mut result = tokio::time::timeout(timeout, &mut rx).await;
+            let mut result = tokio::time::timeout(timeout, rx.recv()).await;
             // IN_PROGRESS promises a final ack for the same command: wait for it, do not resend.
-            while let Ok(Ok(MavResult::MAV_RESULT_IN_PROGRESS)) = result {
-                let (tx, next) = oneshot::channel();
-                self.pending
-                    .lock()
-                    .unwrap_or_else(|p| p.into_inner())
-                    .push(Pending {
-                        command: command as u32,
-                        tx,
-                    });
-                rx = next;
-                result = tokio::time::timeout(timeout, &mut rx).await;
+            while let Ok(Some(MavResult::MAV_RESULT_IN_PROGRESS)) = result {
+                result = tokio::time::timeout(timeout, rx.recv()).await;
             }
+            drop(rx);
             match result {
-                Ok(Ok(MavResult::MAV_RESULT_ACCEPTED)) => return Ok(()),
-                Ok(Ok(MavResult::MAV_RESULT_TEMPORARILY_REJECTED)) if attempt + 1 < attempts => {
+                Ok(Some(MavResult::MAV_RESULT_ACCEPTED)) => return Ok(()),
+                Ok(Some(MavResult::MAV_RESULT_TEMPORARILY_REJECTED)) if attempt + 1 < attempts => {
                     tokio::time::sleep(timeout / 2).await;
                 }
-                Ok(Ok(other)) => {
+                Ok(Some(other)) => {
                     return Err(CommandError::Refused {
                         command: name,
                         result: format!("{other:?}"),
                     })
                 }
-                Ok(Err(_)) | Err(_) => {
-                    self.pending
-                        .lock()
-                        .unwrap_or_else(|p| p.into_inner())
-                        .retain(|p| !p.tx.is_closed());
-                }
+                Ok(None) | Err(_) => {}
             }
         }
         Err(CommandError::Timeout {
@@ -230,10 +209,23 @@ impl Link {
         })
     }
 
+    /// Registers interest in the COMMAND_ACKs for `command` until the receiver is dropped.
+    fn expect_ack(&self, command: MavCmd) -> mpsc::UnboundedReceiver<MavResult> {
+        let (tx, rx) = mpsc::unbounded_channel();
+        let mut pending = self.pending.lock().unwrap_or_else(|p| p.into_inner());
+        pending.retain(|p| !p.tx.is_closed());
+        pending.push(Pending {
+            command: command as u32,
+            tx,
+        });
+        rx
+    }
+
     fn resolve_ack(&self, command: u32, result: MavResult) {
         let mut pending = self.pending.lock().unwrap_or_else(|p| p.into_inner());
-        if let Some(i) = pending.iter().position(|p| p.command == command) {
-            let p = pending.remove(i);
+        // Waiters whose attempt timed out are gone: the ack belongs to the one still listening.
+        pending.retain(|p| !p.tx.is_closed());
+        if let Some(p) = pending.iter().find(|p| p.command == command) {
             let _ = p.tx.send(result);
         }
     }
@@ -343,5 +335,140 @@ impl Link {
                 }
             });
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::service::config::VehicleConfig;
+    use mavlink::dialects::common::{MavResult, COMMAND_ACK_DATA};
+    use nalgebra::{Matrix3, Vector3};
+
+    /// A fake vehicle (system 7) that answers the n-th COMMAND_LONG attempt per `script`.
+    async fn fake_vehicle(
+        script: Vec<Option<Vec<MavResult>>>,
+    ) -> (std::net::SocketAddr, tokio::task::JoinHandle<u32>) {
+        let sock = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+        let addr = sock.local_addr().unwrap();
+        let h = tokio::spawn(async move {
+            let mut buf = [0u8; 600];
+            let mut seen = 0u32;
+            for replies in script {
+                // Skip heartbeats until a COMMAND_LONG arrives.
+                let (from, cmd) = loop {
+                    let (n, from) = sock.recv_from(&mut buf).await.unwrap();
+                    let mut found = None;
+                    parse_datagram(&buf[..n], |r| {
+                        if let Ok((f, _)) = r {
+                            if let MavMessage::COMMAND_LONG(c) = f.msg {
+                                found = Some(c.command);
+                            }
+                        }
+                    });
+                    if let Some(c) = found {
+                        break (from, c);
+                    }
+                };
+                seen += 1;
+                for result in replies.into_iter().flatten() {
+                    let mut raw = MAVLinkV2MessageRaw::new();
+                    let ack = MavMessage::COMMAND_ACK(COMMAND_ACK_DATA {
+                        command: cmd,
+                        result,
+                    });
+                    let header = MavHeader {
+                        system_id: 7,
+                        component_id: 1,
+                        sequence: 0,
+                    };
+                    sock.send_to(encode(&mut raw, header, &ack), from)
+                        .await
+                        .unwrap();
+                }
+            }
+            seen
+        });
+        (addr, h)
+    }
+
+    async fn link_to(addr: std::net::SocketAddr) -> Arc<Link> {
+        let v = VehicleConfig {
+            name: "fake".into(),
+            address: LinkAddress::UdpOut(addr),
+            system_id: 7,
+            component_id: 1,
+            mass_kg: 1.0,
+            thrust_max_n: 20.0,
+            inertia_kgm2: Matrix3::identity(),
+            origin_ned_m: Vector3::zeros(),
+        };
+        let link = Link::open(0, &v, 255, 190, None).await.unwrap();
+        let store = Arc::new(Store::new(1));
+        let events = Arc::new(Events::new(Instant::now()));
+        tokio::spawn(link.clone().receive_loop(store, events));
+        link
+    }
+
+    #[tokio::test]
+    async fn a_lost_ack_is_retried_and_the_retry_is_matched() {
+        let (addr, fake) =
+            fake_vehicle(vec![None, Some(vec![MavResult::MAV_RESULT_ACCEPTED])]).await;
+        let link = link_to(addr).await;
+        let r = link
+            .command(
+                MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
+                [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+                4,
+                Duration::from_millis(200),
+            )
+            .await;
+        assert_eq!(r, Ok(()));
+        assert_eq!(
+            fake.await.unwrap(),
+            2,
+            "the command must have been sent twice"
+        );
+    }
+
+    #[tokio::test]
+    async fn in_progress_waits_for_the_final_ack_without_resending() {
+        let (addr, fake) = fake_vehicle(vec![Some(vec![
+            MavResult::MAV_RESULT_IN_PROGRESS,
+            MavResult::MAV_RESULT_DENIED,
+        ])])
+        .await;
+        let link = link_to(addr).await;
+        let r = link
+            .command(
+                MavCmd::MAV_CMD_DO_SET_MODE,
+                [1.0, 6.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+                4,
+                Duration::from_millis(300),
+            )
+            .await;
+        assert!(
+            matches!(r, Err(CommandError::Refused { ref result, .. }) if result.contains("DENIED")),
+            "{r:?}"
+        );
+        assert_eq!(fake.await.unwrap(), 1);
+    }
+
+    #[tokio::test]
+    async fn no_ack_at_all_is_a_timeout_naming_the_attempts() {
+        let (addr, _fake) = fake_vehicle(vec![None, None, None]).await;
+        let link = link_to(addr).await;
+        let r = link
+            .command(
+                MavCmd::MAV_CMD_NAV_LAND,
+                [0.0; 7],
+                3,
+                Duration::from_millis(100),
+            )
+            .await;
+        assert!(
+            matches!(r, Err(CommandError::Timeout { attempts: 3, .. })),
+            "{r:?}"
+        );
     }
 }

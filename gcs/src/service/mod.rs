@@ -63,6 +63,17 @@ impl Default for ServiceOptions {
     }
 }
 
+/// The state the service's tasks share.
+#[derive(Debug, Clone)]
+pub struct Shared {
+    pub store: Arc<Store>,
+    pub fleet: Arc<Fleet>,
+    pub events: Arc<Events>,
+    pub recorder: Option<Arc<Recorder>>,
+    pub stats: Arc<Mutex<TickStats>>,
+    pub view: Arc<Mutex<ControlView>>,
+}
+
 /// A running service.
 pub struct Service {
     pub config: Config,
@@ -125,17 +136,15 @@ impl Service {
         let events = Arc::new(Events::new(start));
         let stats = Arc::new(Mutex::new(TickStats::default()));
         let view = Arc::new(Mutex::new(ControlView::default()));
-        let controller = Controller::new(
-            config.clone(),
-            links.clone(),
-            store.clone(),
-            fleet.clone(),
-            events.clone(),
-            rec.clone(),
-            stats.clone(),
-            view.clone(),
-            start,
-        )?;
+        let shared = Shared {
+            store: store.clone(),
+            fleet: fleet.clone(),
+            events: events.clone(),
+            recorder: rec.clone(),
+            stats: stats.clone(),
+            view: view.clone(),
+        };
+        let controller = Controller::new(config.clone(), links.clone(), shared, start)?;
         let (tx, rx) = mpsc::channel(64);
         let mut tasks = JoinSet::new();
         let params = FlightParams {
