@@ -176,3 +176,60 @@ async fn a_vehicle_cut_off_at_20_s_leaves_the_others_in_formation() {
     );
     f.service.stop().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn hold_resume_and_land_one_vehicle_while_the_others_fly() {
+    let cfg = demo_config_ephemeral();
+    let f = start(cfg.clone(), |_| {}).await;
+    f.record_until(8.0, Duration::from_millis(200)).await;
+    let svc = &f.service;
+    let uav4 = svc.vehicle("uav4").unwrap();
+    assert!(svc.vehicle("uav9").is_err());
+    svc.hold(uav4).unwrap();
+    assert!(svc.hold(uav4).is_err(), "holding twice must be refused");
+    let held = wait_for(|| {
+        f.sim
+            .vehicle_truth(uav4)
+            .is_some_and(|t| t.main_mode == 4 && t.sub_mode == 3)
+    })
+    .await;
+    assert!(held, "uav4 never switched to PX4 Hold");
+    f.record_until(14.0, Duration::from_millis(200)).await;
+    svc.resume(uav4).unwrap();
+    let back = wait_for(|| svc.phases()[uav4] == Phase::Flying).await;
+    assert!(back, "uav4 did not rejoin: {:?}", svc.events.history());
+    let s = f.record_until(40.0, Duration::from_millis(500)).await;
+    let (fe, ve) = final_errors(&cfg, &s, &ALL);
+    eprintln!("after hold and resume of uav4: formation {fe:.4} m, velocity {ve:.4} m/s");
+    assert!(
+        fe < 0.05 && ve < 0.05,
+        "formation {fe} m, velocity {ve} m/s"
+    );
+    svc.land(uav4);
+    let landing = wait_for(|| {
+        f.sim
+            .vehicle_truth(uav4)
+            .is_some_and(|t| t.main_mode == 4 && t.sub_mode == 6)
+    })
+    .await;
+    assert!(landing, "uav4 never switched to Land");
+    let phases = svc.phases();
+    assert_eq!(phases[uav4], Phase::Landing);
+    assert_eq!(
+        &phases[..3],
+        &[Phase::Flying; 3],
+        "the other three keep flying"
+    );
+    f.service.stop().await;
+}
+
+async fn wait_for(mut pred: impl FnMut() -> bool) -> bool {
+    let until = std::time::Instant::now() + Duration::from_secs(10);
+    while std::time::Instant::now() < until {
+        if pred() {
+            return true;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    pred()
+}

@@ -55,7 +55,6 @@ pub struct VehicleState {
     pub phase: Phase,
     pub since: Instant,
     pub land_requested: bool,
-    pub hold_requested: bool,
 }
 
 /// Every vehicle's phase under one lock.
@@ -72,7 +71,6 @@ impl Fleet {
                     phase: Phase::Connecting,
                     since: now,
                     land_requested: false,
-                    hold_requested: false,
                 };
                 n
             ]),
@@ -133,14 +131,6 @@ impl Fleet {
 
     pub fn land_requested(&self, j: usize) -> bool {
         self.lock()[j].land_requested
-    }
-
-    pub fn request_hold(&self, j: usize, on: bool) {
-        self.lock()[j].hold_requested = on;
-    }
-
-    pub fn hold_requested(&self, j: usize) -> bool {
-        self.lock()[j].hold_requested
     }
 
     /// True when no vehicle can still be in the air under a sequence of ours.

@@ -238,6 +238,48 @@ impl Service {
         Ok(rx.await?)
     }
 
+    /// Index of the vehicle called `name`.
+    pub fn vehicle(&self, name: &str) -> anyhow::Result<usize> {
+        self.config
+            .vehicles
+            .iter()
+            .position(|v| v.name == name)
+            .ok_or_else(|| anyhow::anyhow!("unknown vehicle '{name}'"))
+    }
+
+    /// Takes a flying vehicle out of the law and has it hold position on its own (PX4 Hold).
+    pub fn hold(&self, j: usize) -> anyhow::Result<()> {
+        anyhow::ensure!(
+            self.fleet.transition(j, Phase::Flying, Phase::Holding),
+            "{} is {:?}, not flying in the formation",
+            self.config.vehicles[j].name,
+            self.fleet.phase(j)
+        );
+        self.events.emit(
+            Some(&self.config.vehicles[j].name),
+            events::EventKind::Holding {
+                reason: "asked to hold".into(),
+            },
+        );
+        Ok(())
+    }
+
+    /// Brings a holding vehicle back into the formation (setpoints, offboard, engagement).
+    pub fn resume(&self, j: usize) -> anyhow::Result<()> {
+        anyhow::ensure!(
+            self.fleet.transition(j, Phase::Holding, Phase::Warmup),
+            "{} is {:?}, not holding",
+            self.config.vehicles[j].name,
+            self.fleet.phase(j)
+        );
+        Ok(())
+    }
+
+    /// Lands one vehicle (and disarms it once down); the others keep flying.
+    pub fn land(&self, j: usize) {
+        self.fleet.request_land(j);
+    }
+
     /// Asks every vehicle that may be airborne to land and waits until all are down (or failed)
     /// or `timeout` passes. Returns whether all settled.
     pub async fn land_all(&self, timeout: Duration) -> bool {
