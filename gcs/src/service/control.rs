@@ -4,7 +4,7 @@
 //! who is in the law: it engages ready vehicles, takes out those whose telemetry went stale or
 //! that a split graph left alone, and lets them back in.
 
-use std::sync::{Arc, Mutex};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use mavlink::dialects::common::{AttitudeTargetTypemask, MavMessage, SET_ATTITUDE_TARGET_DATA};
@@ -13,12 +13,10 @@ use serde::Serialize;
 use tokio::sync::mpsc;
 
 use super::config::Config;
-use super::events::{EventKind, Events};
-use super::fleet::{Fleet, Phase};
+use super::events::EventKind;
+use super::fleet::Phase;
 use super::link::Link;
-use super::record::Recorder;
-use super::stats::TickStats;
-use super::telemetry::{Store, VehicleSnapshot};
+use super::telemetry::VehicleSnapshot;
 use crate::law::{
     CtrlState, FormationGraph, FormationLaw, LawError, Measurement, Quat, RefSample,
     ReferenceError, ReferenceGenerator, ReferenceKind,
@@ -74,12 +72,7 @@ pub struct VehicleView {
 pub struct Controller {
     cfg: Config,
     links: Vec<Arc<Link>>,
-    store: Arc<Store>,
-    fleet: Arc<Fleet>,
-    events: Arc<Events>,
-    recorder: Option<Arc<Recorder>>,
-    stats: Arc<Mutex<TickStats>>,
-    view: Arc<Mutex<ControlView>>,
+    shared: super::Shared,
     law: FormationLaw,
     reference: ReferenceGenerator,
     states: Vec<CtrlState>,
@@ -114,22 +107,9 @@ impl Controller {
         for j in 0..n {
             law.set_active(j, false);
         }
-        let super::Shared {
-            store,
-            fleet,
-            events,
-            recorder,
-            stats,
-            view,
-        } = shared;
         Ok(Self {
             links,
-            store,
-            fleet,
-            events,
-            recorder,
-            stats,
-            view,
+            shared,
             law,
             reference,
             states: vec![CtrlState::default(); n],
@@ -177,7 +157,7 @@ impl Controller {
             last = now;
             self.tick(now, dt_s);
             let compute_s = now.elapsed().as_secs_f64();
-            let mut st = self.stats.lock().unwrap_or_else(|p| p.into_inner());
+            let mut st = self.shared.stats.lock().unwrap_or_else(|p| p.into_inner());
             st.record(
                 dt_s,
                 1.0 / self.cfg.rate_hz,
@@ -202,7 +182,7 @@ impl Controller {
                     .reference
                     .request(self.t_law_s, kind.clone(), duration_s);
                 if let Ok(d) = &r {
-                    self.events.emit(
+                    self.shared.events.emit(
                         None,
                         EventKind::ReferenceChanged {
                             reference: format!("{kind:?}"),
@@ -219,7 +199,7 @@ impl Controller {
                     .map_err(|e| e.to_string())
                     .and_then(|()| self.law.set_graph(g).map_err(|e| e.to_string()));
                 if r.is_ok() {
-                    self.events.emit(
+                    self.shared.events.emit(
                         None,
                         EventKind::Info {
                             text: "formation offsets changed".into(),
@@ -244,8 +224,8 @@ impl Controller {
 
     /// One control tick at `now`, `dt_s` after the previous one.
     pub fn tick(&mut self, now: Instant, dt_s: f64) {
-        self.store.snapshot_into(now, &mut self.snap);
-        self.fleet.phases_into(&mut self.phases);
+        self.shared.store.snapshot_into(now, &mut self.snap);
+        self.shared.fleet.phases_into(&mut self.phases);
         let n = self.links.len();
         let stale = self.cfg.stale_after_s;
         for j in 0..n {
@@ -262,20 +242,20 @@ impl Controller {
             }
             let leave = match self.phases[j] {
                 Phase::Flying if self.snap[j].age_s > stale => {
-                    self.events.emit(
+                    self.shared.events.emit(
                         Some(&self.cfg.vehicles[j].name),
                         EventKind::Stale {
                             age_s: self.snap[j].age_s,
                         },
                     );
-                    self.fleet.transition(j, Phase::Flying, Phase::Lost);
+                    self.shared.fleet.transition(j, Phase::Flying, Phase::Lost);
                     true
                 }
                 Phase::Flying => false,
                 _ => true,
             };
             if leave {
-                unplanned |= !self.fleet.land_requested(j);
+                unplanned |= !self.shared.fleet.land_requested(j);
                 self.take_out(j);
                 changed = true;
             }
@@ -309,8 +289,9 @@ impl Controller {
                 self.law.set_active(j, true);
                 self.in_law[j] = true;
                 self.lone_hold[j] = false;
-                self.fleet.transition(j, Phase::Ready, Phase::Flying);
-                self.events
+                self.shared.fleet.transition(j, Phase::Ready, Phase::Flying);
+                self.shared
+                    .events
                     .emit(Some(&self.cfg.vehicles[j].name), EventKind::Engaged);
                 changed = true;
             }
@@ -356,7 +337,7 @@ impl Controller {
             match r {
                 Ok(()) => return,
                 Err(LawError::Extraction { vehicle, .. } | LawError::NonFinite { vehicle }) => {
-                    self.events.emit(
+                    self.shared.events.emit(
                         Some(&self.cfg.vehicles[vehicle].name),
                         EventKind::LawError {
                             reason: r.err().map(|e| e.to_string()).unwrap_or_default(),
@@ -364,7 +345,8 @@ impl Controller {
                     );
                     self.take_out(vehicle);
                     self.lone_hold[vehicle] = true;
-                    self.fleet
+                    self.shared
+                        .fleet
                         .transition(vehicle, Phase::Flying, Phase::Holding);
                 }
                 Err(e) => {
@@ -385,19 +367,22 @@ impl Controller {
         let comps = self.law.graph().components(&self.in_law);
         if unplanned && comps.len() > 1 && comps.len() != self.last_components {
             let text = self.law.graph().describe_components(&comps);
-            self.events
+            self.shared
+                .events
                 .emit(None, EventKind::GraphSplit { components: text });
         } else if comps.len() == 1 && self.last_components > 1 {
-            self.events.emit(None, EventKind::GraphJoined);
+            self.shared.events.emit(None, EventKind::GraphJoined);
         }
         self.last_components = comps.len().max(1);
         for c in &comps {
-            if c.len() == 1 && !self.fleet.land_requested(c[0]) {
+            if c.len() == 1 && !self.shared.fleet.land_requested(c[0]) {
                 let j = c[0];
                 self.take_out(j);
                 self.lone_hold[j] = true;
-                self.fleet.transition(j, Phase::Flying, Phase::Holding);
-                self.events.emit(
+                self.shared
+                    .fleet
+                    .transition(j, Phase::Flying, Phase::Holding);
+                self.shared.events.emit(
                     Some(&self.cfg.vehicles[j].name),
                     EventKind::Holding {
                         reason: "no neighbour left in the formation".into(),
@@ -420,8 +405,10 @@ impl Controller {
                 && self.snap[j].age_s <= self.cfg.stale_after_s
             {
                 self.lone_hold[j] = false;
-                self.fleet.transition(j, Phase::Holding, Phase::Warmup);
-                self.events.emit(
+                self.shared
+                    .fleet
+                    .transition(j, Phase::Holding, Phase::Warmup);
+                self.shared.events.emit(
                     Some(&self.cfg.vehicles[j].name),
                     EventKind::Info {
                         text: "rejoining the formation".into(),
@@ -450,7 +437,7 @@ impl Controller {
             if clamped {
                 self.clamp_count[j] += 1;
                 if !self.clamped[j] {
-                    self.events.emit(
+                    self.shared.events.emit(
                         Some(&v.name),
                         EventKind::ThrustClamped {
                             thrust_n,
@@ -484,7 +471,7 @@ impl Controller {
                 self.latencies
                     .push(now.elapsed().as_secs_f64() + self.snap[j].attitude_age_s);
             }
-            if let (Some(rec), true) = (&self.recorder, self.in_law[j]) {
+            if let (Some(rec), true) = (&self.shared.recorder, self.in_law[j]) {
                 rec.csv_row(self.csv_row(j, thrust, clamped, &r));
             }
         }
@@ -539,7 +526,7 @@ impl Controller {
         }
         let evals = self.law.evals();
         let vd = self.reference.sample(self.t_law_s).v;
-        let mut view = self.view.lock().unwrap_or_else(|p| p.into_inner());
+        let mut view = self.shared.view.lock().unwrap_or_else(|p| p.into_inner());
         if view.vehicles.len() != self.links.len() {
             view.vehicles = self
                 .cfg

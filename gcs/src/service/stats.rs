@@ -19,15 +19,51 @@ struct Tick {
     mean_age_s: f64,
 }
 
-/// A sliding window of ticks.
-#[derive(Debug, Clone, Default)]
-pub struct TickStats {
-    ticks: Vec<Tick>,
+/// The last `cap` values pushed.
+#[derive(Debug, Clone)]
+struct Ring<T> {
+    items: Vec<T>,
     next: usize,
+    cap: usize,
+}
+
+impl<T> Ring<T> {
+    fn new(cap: usize) -> Self {
+        Self {
+            items: Vec::new(),
+            next: 0,
+            cap,
+        }
+    }
+
+    fn push(&mut self, x: T) {
+        if self.items.len() < self.cap {
+            self.items.push(x);
+        } else {
+            self.items[self.next] = x;
+        }
+        self.next = (self.next + 1) % self.cap;
+    }
+}
+
+/// A sliding window of ticks.
+#[derive(Debug, Clone)]
+pub struct TickStats {
+    ticks: Ring<Tick>,
     pub total_ticks: u64,
-    latency_s: Vec<f64>,
-    latency_next: usize,
+    latency_s: Ring<f64>,
     pub latency_samples: u64,
+}
+
+impl Default for TickStats {
+    fn default() -> Self {
+        Self {
+            ticks: Ring::new(WINDOW),
+            total_ticks: 0,
+            latency_s: Ring::new(LATENCY_WINDOW),
+            latency_samples: 0,
+        }
+    }
 }
 
 /// Percentiles over the window.
@@ -94,12 +130,7 @@ impl TickStats {
             max_age_s: max,
             mean_age_s: if n > 0 { sum / n as f64 } else { 0.0 },
         };
-        if self.ticks.len() < WINDOW {
-            self.ticks.push(t);
-        } else {
-            self.ticks[self.next] = t;
-        }
-        self.next = (self.next + 1) % WINDOW;
+        self.ticks.push(t);
         self.total_ticks += 1;
     }
 
@@ -108,27 +139,23 @@ impl TickStats {
         if !latency_s.is_finite() {
             return;
         }
-        if self.latency_s.len() < LATENCY_WINDOW {
-            self.latency_s.push(latency_s);
-        } else {
-            self.latency_s[self.latency_next] = latency_s;
-        }
-        self.latency_next = (self.latency_next + 1) % LATENCY_WINDOW;
+        self.latency_s.push(latency_s);
         self.latency_samples += 1;
     }
 
     pub fn summary(&self) -> StatsSummary {
-        let col = |f: fn(&Tick) -> f64| percentiles(self.ticks.iter().map(f).collect());
-        let n = self.ticks.len().max(1) as f64;
+        let ticks = &self.ticks.items;
+        let col = |f: fn(&Tick) -> f64| percentiles(ticks.iter().map(f).collect());
+        let n = ticks.len().max(1) as f64;
         StatsSummary {
             ticks: self.total_ticks,
-            window: self.ticks.len(),
+            window: ticks.len(),
             interval_s: col(|t| t.interval_s),
             jitter_s: col(|t| t.jitter_s),
             compute_s: col(|t| t.compute_s),
             telemetry_age_s: col(|t| t.max_age_s),
-            mean_telemetry_age_s: self.ticks.iter().map(|t| t.mean_age_s).sum::<f64>() / n,
-            latency_s: percentiles(self.latency_s.clone()),
+            mean_telemetry_age_s: ticks.iter().map(|t| t.mean_age_s).sum::<f64>() / n,
+            latency_s: percentiles(self.latency_s.items.clone()),
             latency_samples: self.latency_samples,
         }
     }
