@@ -49,7 +49,7 @@ async fn paper_scenario_converges_with_real_and_with_nan_velocity_fields() {
     // The NaN run really published NaN: nothing was dropped for it because nothing read it.
     for j in 0..4 {
         assert_eq!(
-            nan.service.store.get(j).drops.non_finite,
+            nan.service.shared.store.get(j).drops.non_finite,
             0,
             "a velocity field was inspected"
         );
@@ -149,7 +149,7 @@ async fn a_vehicle_cut_off_at_20_s_leaves_the_others_in_formation() {
     eprintln!("after the cut: formation of uav1/uav3 {fe:.4} m, velocity {ve:.4} m/s");
     assert!(fe < 0.05, "uav1/uav3 formation error {fe} m");
     assert!(ve < 0.05, "uav1/uav3 velocity error {ve} m/s");
-    let events = f.service.events.history();
+    let events = f.service.shared.events.history();
     let has = |name: &str, pred: &dyn Fn(&EventKind) -> bool| {
         events
             .iter()
@@ -197,7 +197,11 @@ async fn hold_resume_and_land_one_vehicle_while_the_others_fly() {
     f.record_until(14.0, Duration::from_millis(200)).await;
     svc.resume(uav4).unwrap();
     let back = wait_for(|| svc.phases()[uav4] == Phase::Flying).await;
-    assert!(back, "uav4 did not rejoin: {:?}", svc.events.history());
+    assert!(
+        back,
+        "uav4 did not rejoin: {:?}",
+        svc.shared.events.history()
+    );
     let s = f.record_until(40.0, Duration::from_millis(500)).await;
     let (fe, ve) = final_errors(&cfg, &s, &ALL);
     eprintln!("after hold and resume of uav4: formation {fe:.4} m, velocity {ve:.4} m/s");

@@ -261,10 +261,8 @@ impl Controller {
             }
         }
         // Who joins: everyone ready once all are (or after a grace period), then anyone ready.
-        let ready: Vec<usize> = (0..n)
-            .filter(|&j| self.phases[j] == Phase::Ready && self.snap[j].age_s <= stale)
-            .collect();
-        if !ready.is_empty() && self.first_ready_at.is_none() {
+        let ready = |c: &Self, j: usize| c.phases[j] == Phase::Ready && c.snap[j].age_s <= stale;
+        if (0..n).any(|j| ready(self, j)) && self.first_ready_at.is_none() {
             self.first_ready_at = Some(now);
         }
         let waiting_for_others = self.engaged_at.is_none()
@@ -279,7 +277,10 @@ impl Controller {
                 .is_some_and(|t| now.duration_since(t) < ENGAGE_GRACE);
         let mut started_now = false;
         if !waiting_for_others {
-            for &j in &ready {
+            for j in 0..n {
+                if !ready(self, j) {
+                    continue;
+                }
                 if self.engaged_at.is_none() {
                     started_now = true;
                     self.engaged_at = Some(now);

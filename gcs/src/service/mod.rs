@@ -77,12 +77,8 @@ pub struct Shared {
 /// A running service.
 pub struct Service {
     pub config: Config,
-    pub store: Arc<Store>,
-    pub fleet: Arc<Fleet>,
-    pub events: Arc<Events>,
     pub links: Vec<Arc<Link>>,
-    pub stats: Arc<Mutex<TickStats>>,
-    pub view: Arc<Mutex<ControlView>>,
+    pub shared: Shared,
     requests: mpsc::Sender<ControlRequest>,
     tasks: JoinSet<()>,
     recorder: Option<(Arc<Recorder>, std::thread::JoinHandle<std::io::Result<()>>)>,
@@ -137,14 +133,14 @@ impl Service {
         let stats = Arc::new(Mutex::new(TickStats::default()));
         let view = Arc::new(Mutex::new(ControlView::default()));
         let shared = Shared {
-            store: store.clone(),
-            fleet: fleet.clone(),
-            events: events.clone(),
+            store,
+            fleet,
+            events,
             recorder: rec.clone(),
-            stats: stats.clone(),
-            view: view.clone(),
+            stats,
+            view,
         };
-        let controller = Controller::new(config.clone(), links.clone(), shared, start)?;
+        let controller = Controller::new(config.clone(), links.clone(), shared.clone(), start)?;
         let (tx, rx) = mpsc::channel(64);
         let mut tasks = JoinSet::new();
         let params = FlightParams {
@@ -157,13 +153,16 @@ impl Service {
             land_timeout_s: opts.land_timeout_s,
         };
         for link in &links {
-            tasks.spawn(link.clone().receive_loop(store.clone(), events.clone()));
+            tasks.spawn(
+                link.clone()
+                    .receive_loop(shared.store.clone(), shared.events.clone()),
+            );
             tasks.spawn(link.clone().heartbeat_loop());
             tasks.spawn(flight::run(FlightCtx {
                 link: link.clone(),
-                store: store.clone(),
-                fleet: fleet.clone(),
-                events: events.clone(),
+                store: shared.store.clone(),
+                fleet: shared.fleet.clone(),
+                events: shared.events.clone(),
                 params: params.clone(),
             }));
         }
@@ -171,21 +170,17 @@ impl Service {
         if opts.status_lines {
             tasks.spawn(status_lines(
                 config.clone(),
-                store.clone(),
-                fleet.clone(),
-                view.clone(),
-                stats.clone(),
+                shared.store.clone(),
+                shared.fleet.clone(),
+                shared.view.clone(),
+                shared.stats.clone(),
                 Duration::from_secs_f64(config.status_every_s),
             ));
         }
         Ok(Service {
             config,
-            store,
-            fleet,
-            events,
             links,
-            stats,
-            view,
+            shared,
             requests: tx,
             tasks,
             recorder,
@@ -193,18 +188,23 @@ impl Service {
     }
 
     pub fn stats(&self) -> StatsSummary {
-        self.stats
+        self.shared
+            .stats
             .lock()
             .unwrap_or_else(|p| p.into_inner())
             .summary()
     }
 
     pub fn view(&self) -> ControlView {
-        self.view.lock().unwrap_or_else(|p| p.into_inner()).clone()
+        self.shared
+            .view
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .clone()
     }
 
     pub fn phases(&self) -> Vec<Phase> {
-        self.fleet.phases()
+        self.shared.fleet.phases()
     }
 
     /// Blends the reference to `kind` (C³, keeping (26)); returns the duration used.
@@ -250,12 +250,14 @@ impl Service {
     /// Takes a flying vehicle out of the law and has it hold position on its own (PX4 Hold).
     pub fn hold(&self, j: usize) -> anyhow::Result<()> {
         anyhow::ensure!(
-            self.fleet.transition(j, Phase::Flying, Phase::Holding),
+            self.shared
+                .fleet
+                .transition(j, Phase::Flying, Phase::Holding),
             "{} is {:?}, not flying in the formation",
             self.config.vehicles[j].name,
-            self.fleet.phase(j)
+            self.shared.fleet.phase(j)
         );
-        self.events.emit(
+        self.shared.events.emit(
             Some(&self.config.vehicles[j].name),
             events::EventKind::Holding {
                 reason: "asked to hold".into(),
@@ -267,38 +269,43 @@ impl Service {
     /// Brings a holding vehicle back into the formation (setpoints, offboard, engagement).
     pub fn resume(&self, j: usize) -> anyhow::Result<()> {
         anyhow::ensure!(
-            self.fleet.transition(j, Phase::Holding, Phase::Warmup),
+            self.shared
+                .fleet
+                .transition(j, Phase::Holding, Phase::Warmup),
             "{} is {:?}, not holding",
             self.config.vehicles[j].name,
-            self.fleet.phase(j)
+            self.shared.fleet.phase(j)
         );
         Ok(())
     }
 
     /// Lands one vehicle (and disarms it once down); the others keep flying.
     pub fn land(&self, j: usize) {
-        self.fleet.request_land(j);
+        self.shared.fleet.request_land(j);
     }
 
     /// Asks every vehicle that may be airborne to land and waits until all are down (or failed)
     /// or `timeout` passes. Returns whether all settled.
     pub async fn land_all(&self, timeout: Duration) -> bool {
-        self.fleet.request_land_all();
+        self.shared.fleet.request_land_all();
         let until = Instant::now() + timeout;
         while Instant::now() < until {
-            if self.fleet.all_settled() {
+            if self.shared.fleet.all_settled() {
                 return true;
             }
             tokio::time::sleep(Duration::from_millis(100)).await;
         }
-        self.fleet.all_settled()
+        self.shared.fleet.all_settled()
     }
 
     /// Stops every task and flushes the recording.
     pub async fn stop(mut self) {
         self.tasks.abort_all();
         while self.tasks.join_next().await.is_some() {}
+        // The writer thread ends when the last handle to the recorder goes: the links' and the
+        // shared state's copies first, then ours.
         drop(self.links);
+        self.shared.recorder = None;
         if let Some((r, h)) = self.recorder.take() {
             r.flush();
             drop(r);
@@ -442,7 +449,7 @@ impl Service {
         let mut dropped = telemetry::DropCounts::default();
         let mut frames_received = 0;
         for j in 0..self.links.len() {
-            let t = self.store.get(j);
+            let t = self.shared.store.get(j);
             frames_received += t.frames_received;
             let d = t.drops;
             dropped.undecodable += d.undecodable;

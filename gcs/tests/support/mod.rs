@@ -64,7 +64,7 @@ pub async fn start(config: Config, sim_cfg: impl FnOnce(&mut SimConfig)) -> Flig
             Instant::now() < until,
             "not every vehicle engaged in 40 s: {:?}\nevents: {:#?}",
             service.phases(),
-            service.events.history()
+            service.shared.events.history()
         );
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
