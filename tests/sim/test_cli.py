@@ -17,6 +17,7 @@ OPTIONS = [
     "--down-loss", "--down-latency-s", "--down-jitter-s", "--down-duplicate",
     "--link-cut", "--nan-attitude", "--wind-ned-mps", "--gust-std-mps", "--truth-log",
     "--truth-log-every", "--status-period-s", "--param", "--seed", "--report",
+    "--system-id-base", "--airframe",
 ]
 
 
@@ -42,6 +43,11 @@ def test_bad_input_is_refused_clearly(sim_bin):
         (["--velocity-fields", "maybe"], "velocity"),
         (["--scenario", "missing.toml"], "missing.toml"),
         (["--physics-hz", "5"], "physics"),
+        (["--system-id-base", "255"], "1..=254"),
+        (["--system-id-base", "0"], "--system-id-base"),
+        (["--status-period-s=-1"], "--status-period-s"),
+        (["--speed", "nan"], "--speed"),
+        (["--airframe", "iris"], "px4-sih"),
     ]
     for args, needle in cases:
         out = run(sim_bin, *args)
@@ -105,6 +111,20 @@ frozen_until_offboard = true
     link = fleet.link(0)
     link.mav.param_request_read_send(1, 1, b"SIM_MASS", -1)
     assert st.wait_msg(link, "PARAM_VALUE", cond=lambda m: m.param_id == "SIM_MASS").param_value == 2.0
+
+
+def test_px4_sih_airframe_spawns_every_vehicle_on_one_spot(processes, sim_bin, port_scheme):
+    fleet = st.start_fleet(processes, sim_bin, port_scheme, n=3, args=["--airframe", "px4-sih"])
+    homes = set()
+    for link in fleet.links:
+        m = st.wait_msg(link, "LOCAL_POSITION_NED", timeout_s=3.0)
+        assert (m.x, m.y, m.z) == (0.0, 0.0, 0.0)
+        home = st.wait_msg(link, "HOME_POSITION", timeout_s=3.0)
+        homes.add((home.latitude, home.longitude, home.altitude))
+        link.mav.param_request_read_send(0, 1, b"SIM_MASS", -1)  # to any system
+        mass = st.wait_msg(link, "PARAM_VALUE", cond=lambda m: m.param_id == "SIM_MASS")
+        assert mass.param_value == 1.0, "PX4 SIH's 1 kg quad"
+    assert len(homes) == 1, f"one home for all, as SIH instances have: {homes}"
 
 
 def test_scheduled_link_cut(processes, sim_bin, port_scheme):

@@ -3,6 +3,7 @@ monitoring port; the paper scenario; the velocity-field fault against the truth 
 
 import csv
 import math
+import struct
 import time
 
 import simtools as st
@@ -31,6 +32,18 @@ def test_four_vehicles_answer_on_four_ports_with_four_system_ids(processes, sim_
         ms = [m.time_boot_ms for m in pos if m.get_srcSystem() == s]
         hz = (len(ms) - 1) * 1000.0 / (ms[-1] - ms[0])
         assert 9.0 <= hz <= 11.0, f"monitoring link of vehicle {s} at {hz:.1f} Hz"
+
+
+def test_system_id_base_wraps_past_254_without_0_or_255(processes, sim_bin, port_scheme):
+    fleet = st.start_fleet(processes, sim_bin, port_scheme, n=3, args=["--system-id-base", "253"])
+    for link, sysid in zip(fleet.links, (253, 254, 1)):
+        beats = [m for m in st.drain(link, 1.1) if m.get_type() == "HEARTBEAT"]
+        assert beats and {m.get_srcSystem() for m in beats} == {sysid}
+        ack = st.command(link, st.CMD_REQUEST_MESSAGE, 148, target_system=sysid)
+        assert ack is not None and ack.get_srcSystem() == sysid and ack.result == st.MAV_RESULT_ACCEPTED
+        link.mav.param_request_read_send(sysid, 1, b"MAV_SYS_ID", -1)
+        p = st.wait_msg(link, "PARAM_VALUE", cond=lambda m: m.param_id == "MAV_SYS_ID")
+        assert p is not None and int.from_bytes(struct.pack("<f", p.param_value), "little") == sysid
 
 
 def _truth_rows(path):

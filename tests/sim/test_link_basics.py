@@ -44,6 +44,23 @@ def test_not_ready_no_attitude_and_no_arming(processes, sim_bin, port_scheme):
     assert st.command(link, st.CMD_ARM_DISARM, 1).result == st.MAV_RESULT_ACCEPTED
 
 
+PREARM_CHECK = 0x10000000  # MAV_SYS_STATUS_PREARM_CHECK
+
+
+def test_sys_status_reports_armable_only_once_ready_as_px4_does(processes, sim_bin, port_scheme):
+    # PX4 sets MAV_SYS_STATUS_PREARM_CHECK in onboard_control_sensors_health when arming would be
+    # allowed in the current mode; MAVSDK's health().is_armable is exactly that bit.
+    fleet = st.start_fleet(processes, sim_bin, port_scheme, ready_delay_s=1.5)
+    link = fleet.link()
+    early = st.wait_msg(link, "SYS_STATUS", timeout_s=1.0)
+    assert early is not None and not early.onboard_control_sensors_health & PREARM_CHECK
+    assert st.command(link, st.CMD_ARM_DISARM, 1).result == st.MAV_RESULT_TEMPORARILY_REJECTED
+    ready = st.wait_msg(link, "SYS_STATUS", timeout_s=3.0,
+                        cond=lambda m: m.onboard_control_sensors_health & PREARM_CHECK)
+    assert ready is not None, "armable once the estimator is ready"
+    assert st.command(link, st.CMD_ARM_DISARM, 1).result == st.MAV_RESULT_ACCEPTED
+
+
 def _rates(msgs, types):
     """Rate of each type from the messages' own time_boot_ms, and their count."""
     out = {}

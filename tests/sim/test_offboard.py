@@ -1,13 +1,13 @@
-"""Offboard as PX4 does it: refused without a setpoint stream (with a STATUSTEXT), accepted after
-a second of setpoints, flown with rates + thrust, and on setpoint loss: hold, then land, then
-disarm."""
+"""Offboard as PX4 v1.15 does it: refused without a recent setpoint (with a STATUSTEXT), accepted
+once a valid setpoint arrived less than COM_OF_LOSS_T ago (one is enough: PX4 checks recency, not
+a stream), flown with rates + thrust, and on setpoint loss: hold, then land, then disarm."""
 
 import time
 
 import simtools as st
 
 
-def test_offboard_is_refused_without_a_setpoint_stream(processes, sim_bin, port_scheme):
+def test_offboard_is_refused_without_a_recent_setpoint_and_accepted_after_one(processes, sim_bin, port_scheme):
     link = st.start_fleet(processes, sim_bin, port_scheme).link()
     assert st.wait_msg(link, "ATTITUDE_QUATERNION", timeout_s=3.0) is not None
     assert st.command(link, st.CMD_ARM_DISARM, 1).result == st.MAV_RESULT_ACCEPTED
@@ -21,9 +21,16 @@ def test_offboard_is_refused_without_a_setpoint_stream(processes, sim_bin, port_
     hb = st.wait_msg(link, "HEARTBEAT")
     assert hb.custom_mode == st.MODE_HOLD
 
-    # Half a second of setpoints is not enough either (PX4 >= 1.16 wants more than a second).
-    st.stream_rates(link, 0.0, 0.5)
+    # A setpoint older than COM_OF_LOSS_T (1 s) is no offboard signal.
+    st.send_rates(link, 0.0)
+    time.sleep(1.3)
     assert st.command(link, st.CMD_DO_SET_MODE, 1, 6, 0).result == st.MAV_RESULT_TEMPORARILY_REJECTED
+
+    # One fresh setpoint is (PX4 v1.15's commander: now < t_setpoint + COM_OF_LOSS_T).
+    st.send_rates(link, 0.0)
+    assert st.command(link, st.CMD_DO_SET_MODE, 1, 6, 0).result == st.MAV_RESULT_ACCEPTED
+    hb = st.wait_msg(link, "HEARTBEAT", cond=lambda m: m.custom_mode == st.MODE_OFFBOARD, timeout_s=1.5)
+    assert hb is not None, "HEARTBEAT shows Offboard"
 
 
 def test_stream_offboard_arm_then_climb_under_thrust_above_hover(processes, sim_bin, port_scheme):

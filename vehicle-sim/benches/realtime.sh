@@ -8,8 +8,13 @@
 #   EXTRA="--pack-datagrams" vehicle-sim/benches/realtime.sh   (extra options for every run)
 #
 # Nobody listens on the destination ports (the kernel drops the datagrams after the send), so
-# the figures are the simulator's own cost. Prints each run's report and a summary table:
-# real-time factor, CPU seconds of the simulator thread (getrusage), CPU per vehicle.
+# the figures are the simulator's own cost. Each run checks itself before its figures count:
+# every vehicle must still be armed and airborne at the end (they all flew the whole run) and the
+# loop must never have slipped (given up catching up with the wall clock); datagrams the kernel
+# refused or an impairment dropped are counted and printed beside the figures. A run that fails
+# a check is reported and the script exits 1 after the summary. Prints each run's report and a
+# summary: real-time factor, CPU seconds of the simulator thread (getrusage), CPU per vehicle,
+# peak resident memory (getrusage ru_maxrss), datagrams dropped.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 
@@ -19,9 +24,13 @@ counts=("$@")
 [ ${#counts[@]} -gt 0 ] || counts=(4 100 1000)
 
 cargo build --release -p vehicle-sim --quiet
-bin=target/release/vehicle-sim
+bin=${CARGO_TARGET_DIR:-target}/release/vehicle-sim
+
+# The value after `label` on the report line that starts with it, field `k` counted after it.
+field() { awk -v label="$2" -v k="$3" 'index($0, label) == 1 { n = split(substr($0, length(label) + 1), f, " "); print f[k] }' <<<"$1"; }
 
 summary=()
+failed=0
 for n in "${counts[@]}"; do
     # Ports far from PX4's, one range per role, wide enough for n vehicles.
     args=(--scenario hover --vehicles "$n" --duration-s "$duration" --report --status-period-s 0
@@ -30,12 +39,33 @@ for n in "${counts[@]}"; do
     echo "==> $bin ${args[*]}"
     out=$("$bin" "${args[@]}")
     echo "$out" | sed -n '/^vehicles/,$p'
-    rtf=$(echo "$out" | awk '/^real-time factor/ {print $3}')
-    cpu=$(echo "$out" | awk '/^cpu \(sim thread\)/ {print $4}')
-    core=$(echo "$out" | awk '/^cpu \(sim thread\)/ {print $7}')
-    per=$(echo "$out" | awk '/^cpu per vehicle/ {print $4}')
-    summary+=("$(printf '%6s  %8s  %9s  %8s  %10s' "$n" "$rtf" "$cpu" "$core" "$per")")
+
+    rtf=$(field "$out" "real-time factor" 1)
+    cpu=$(field "$out" "cpu (sim thread)" 1)
+    core=$(field "$out" "cpu (sim thread)" 4)
+    per=$(field "$out" "cpu per vehicle" 1)
+    rss=$(field "$out" "peak memory" 1)
+    armed=$(field "$out" "at the end" 1)
+    airborne=$(field "$out" "at the end" 5)
+    slips=$(field "$out" "late steps" 7)
+    send_errors=$(field "$out" "sent" 5)
+    impaired=$(field "$out" "sent" 8)
+    dropped=$((send_errors + impaired))
+
+    problems=()
+    [ "$armed" = "$n" ] || problems+=("only $armed of $n armed at the end")
+    [ "$airborne" = "$n" ] || problems+=("only $airborne of $n airborne at the end")
+    [ "$slips" = "0" ] || problems+=("the loop slipped $slips times")
+    verdict=ok
+    if [ ${#problems[@]} -gt 0 ]; then
+        verdict=FAILED
+        failed=1
+        printf 'CHECK FAILED for N = %s: %s\n' "$n" "$(printf '%s; ' "${problems[@]}")" >&2
+    fi
+    summary+=("$(printf '%6s  %8s  %9s  %8s  %10s  %9s  %8s  %s' \
+        "$n" "$rtf" "$cpu" "$core" "$per" "$rss" "$dropped" "$verdict")")
 done
 echo
-printf '%6s  %8s  %9s  %8s  %10s\n' N RTF "CPU s" "% core" "us/veh/s"
+printf '%6s  %8s  %9s  %8s  %10s  %9s  %8s  %s\n' N RTF "CPU s" "% core" "us/veh/s" "RSS MiB" dropped check
 printf '%s\n' "${summary[@]}"
+exit "$failed"

@@ -279,6 +279,31 @@ mod tests {
     }
 
     #[test]
+    fn px4_sih_holds_position_at_half_throttle() {
+        let airframe = Airframe::px4_sih();
+        let p0 = Vector3::new(0.0, 0.0, -10.0);
+        let mut v = VehiclePhysics::new(airframe.clone(), RigidBodyState::at_rest(p0), false);
+        let mut c = Commander::new(CommanderParams::default(), FlightMode::Hold, true);
+        c.set_ready();
+        let mut ap = Autopilot::new(
+            c,
+            RateControl::new(crate::px4_sih::rate_gains()),
+            PositionControl::new(PositionGains::default()),
+            airframe.hover_thrust(),
+        );
+        fly(&mut ap, &mut v, 0.0, 10.0);
+        assert!(
+            (v.state().p_m - p0).norm() < 0.05,
+            "held at {}",
+            v.state().p_m
+        );
+        // The throttle the hold loop settles on: PX4's MPC_THR_HOVER of 0.5 for this airframe
+        // (0.49 with g = 9.81 against 4 x 5 N).
+        let thrust = ap.output().thrust;
+        assert!((thrust - 0.5).abs() < 0.01, "hover throttle {thrust}");
+    }
+
+    #[test]
     fn hold_recovers_a_displacement() {
         let airframe = Airframe::quad();
         let mut v = VehiclePhysics::new(

@@ -1,4 +1,8 @@
 //! The command line: every option of `vehicle-sim`, turned into a [`SimConfig`].
+//!
+//! Every number is parsed against its range from `bounds.rs`, so a bad value is refused by the
+//! parser with the option's name, the accepted range and the value, before anything runs; the
+//! assembled configuration is then checked once more by [`SimConfig::validate`].
 
 use std::net::IpAddr;
 use std::path::PathBuf;
@@ -6,9 +10,13 @@ use std::path::PathBuf;
 use clap::Parser;
 use nalgebra::Vector3;
 
+use crate::bounds::{self, Bound};
 use crate::config::{SimConfig, TruthLogConfig};
 use crate::faults::{parse_vehicle_at, Fault, Impairment, ScheduledFault, VelocityFields};
-use crate::scenario::{self, LocalOrigin, ScenarioKind};
+use crate::scenario::{self, AirframeKind, LocalOrigin, ScenarioKind};
+
+/// `--status-period-s`: 0 means "never", anything else is a period.
+const STATUS_PERIOD_OR_ZERO_S: Bound = Bound::closed(0.0, bounds::STATUS_PERIOD_S.max, "s");
 
 fn parse_param(s: &str) -> Result<(String, f64), String> {
     let (name, value) = s
@@ -21,34 +29,34 @@ fn parse_param(s: &str) -> Result<(String, f64), String> {
     Ok((name.trim().to_string(), value))
 }
 
-fn parse_vec3(s: &str) -> Result<[f64; 3], String> {
+fn parse_wind(s: &str) -> Result<[f64; 3], String> {
     let parts: Vec<&str> = s.split(',').collect();
     if parts.len() != 3 {
         return Err(format!(
-            "expected three comma-separated numbers N,E,D, got {s:?}"
+            "expected three comma-separated numbers N,E,D each in {}, got {s:?}",
+            bounds::WIND_MPS
         ));
     }
     let mut v = [0.0; 3];
     for (slot, p) in v.iter_mut().zip(parts) {
-        *slot = p
-            .trim()
-            .parse()
-            .map_err(|_| format!("{p:?} is not a number"))?;
+        *slot = bounds::WIND_MPS.parse(p)?;
     }
     Ok(v)
 }
 
 /// Multirotor simulator that speaks MAVLink 2 over UDP the way PX4 SITL does.
 ///
-/// Vehicle i (from 0) is system id i+1, component 1. Its onboard link sends from
+/// Vehicle i (from 0) is system id 1 + ((B - 1 + i) mod 254) with B = --system-id-base (1 by
+/// default: ids 1..254, then 1 again), component 1. Its onboard link sends from
 /// 127.0.0.1:(14580+i) to 127.0.0.1:(14540+i) and takes commands on 14580+i; its monitoring link
 /// sends from 18570+i to 14550. After the first datagram from a peer, a link answers that peer.
 /// The default ports fit ten vehicles; move them with --port-offset or the *-base options.
 #[derive(Debug, Parser)]
 #[command(name = "vehicle-sim", version, about, long_about)]
 pub struct Cli {
-    /// Number of vehicles [default: 1 for ground/hover, 4 for paper, the file's count for a file].
-    #[arg(long, value_name = "N")]
+    /// Number of vehicles, 1..=65000 [default: 1 for ground/hover, 4 for paper, the file's count
+    /// for a file].
+    #[arg(long, value_name = "N", value_parser = bounds::VEHICLES.parser::<usize>())]
     pub vehicles: Option<usize>,
 
     /// ground: disarmed quadrotors on a 3 m grid; hover: quadrotors armed in Hold at 10 m;
@@ -61,41 +69,49 @@ pub struct Cli {
     )]
     pub scenario: ScenarioKind,
 
-    /// Physics and controller rate.
-    #[arg(long, default_value_t = 250.0, value_name = "HZ")]
+    /// Airframe of the ground and hover scenarios: quad (1.5 kg, on a grid) or px4-sih (PX4
+    /// v1.15 SIH's default quadrotor and PX4's rate gains, every vehicle on one spot with one
+    /// local origin, as PX4 SIH instances start) [default: quad].
+    #[arg(long, value_name = "quad|px4-sih")]
+    pub airframe: Option<AirframeKind>,
+
+    /// Physics and controller rate, in [50, 20000].
+    #[arg(long, default_value_t = 250.0, value_name = "HZ", value_parser = bounds::PHYSICS_HZ.parser())]
     pub physics_hz: f64,
 
-    /// Simulated seconds per wall second (1 = real time).
-    #[arg(long, default_value_t = 1.0)]
+    /// Simulated seconds per wall second (1 = real time), in [0.01, 1000].
+    #[arg(long, default_value_t = 1.0, value_parser = bounds::SPEED.parser())]
     pub speed: f64,
 
-    /// Stop after this much simulated time [default: run until Ctrl-C].
-    #[arg(long, value_name = "S")]
+    /// Stop after this much simulated time, in (0, 1e9] [default: run until Ctrl-C].
+    #[arg(long, value_name = "S", value_parser = bounds::DURATION_S.parser())]
     pub duration_s: Option<f64>,
 
     /// Seconds until the vehicles are "ready" (estimator aligned): before, no
-    /// ATTITUDE_QUATERNION/ATTITUDE/LOCAL_POSITION_NED/HOME_POSITION, arming and mode changes refused.
-    #[arg(long, default_value_t = 2.0, value_name = "S")]
+    /// ATTITUDE_QUATERNION/ATTITUDE/LOCAL_POSITION_NED/HOME_POSITION, arming and mode changes
+    /// refused. In [0, 1e6].
+    #[arg(long, default_value_t = 2.0, value_name = "S", value_parser = bounds::READY_DELAY_S.parser())]
     pub ready_delay_s: f64,
 
-    /// Rate of ATTITUDE_QUATERNION, ATTITUDE and LOCAL_POSITION_NED on the onboard link.
-    #[arg(long, default_value_t = 50.0, value_name = "HZ")]
+    /// Rate of ATTITUDE_QUATERNION, ATTITUDE and LOCAL_POSITION_NED on the onboard link
+    /// (0 = off, at most the physics rate).
+    #[arg(long, default_value_t = 50.0, value_name = "HZ", value_parser = bounds::RATE_HZ.parser())]
     pub telemetry_hz: f64,
 
     /// Rate of the same three messages on the monitoring (GCS) link.
-    #[arg(long, default_value_t = 10.0, value_name = "HZ")]
+    #[arg(long, default_value_t = 10.0, value_name = "HZ", value_parser = bounds::RATE_HZ.parser())]
     pub gcs_telemetry_hz: f64,
 
     /// Rate of SYS_STATUS on both links.
-    #[arg(long, default_value_t = 2.0, value_name = "HZ")]
+    #[arg(long, default_value_t = 2.0, value_name = "HZ", value_parser = bounds::RATE_HZ.parser())]
     pub sys_status_hz: f64,
 
     /// Rate of EXTENDED_SYS_STATE on both links.
-    #[arg(long, default_value_t = 1.0, value_name = "HZ")]
+    #[arg(long, default_value_t = 1.0, value_name = "HZ", value_parser = bounds::RATE_HZ.parser())]
     pub extended_sys_state_hz: f64,
 
     /// Rate of HOME_POSITION on both links.
-    #[arg(long, default_value_t = 0.5, value_name = "HZ")]
+    #[arg(long, default_value_t = 0.5, value_name = "HZ", value_parser = bounds::RATE_HZ.parser())]
     pub home_position_hz: f64,
 
     /// Pack the messages a link sends in one physics step into one datagram
@@ -112,24 +128,28 @@ pub struct Cli {
     pub remote_ip: IpAddr,
 
     /// Adds this to every port of the scheme (both links, both ends).
-    #[arg(long, default_value_t = 0, value_name = "K")]
+    #[arg(long, default_value_t = 0, value_name = "K", value_parser = bounds::LOCAL_PORT.parser::<u16>())]
     pub port_offset: u16,
 
     /// Onboard link: vehicle i binds this + i (0 = OS-chosen ports).
-    #[arg(long, default_value_t = 14580, value_name = "PORT")]
+    #[arg(long, default_value_t = 14580, value_name = "PORT", value_parser = bounds::LOCAL_PORT.parser::<u16>())]
     pub onboard_local_base: u16,
 
     /// Onboard link: vehicle i sends to this + i.
-    #[arg(long, default_value_t = 14540, value_name = "PORT")]
+    #[arg(long, default_value_t = 14540, value_name = "PORT", value_parser = bounds::REMOTE_PORT.parser::<u16>())]
     pub onboard_remote_base: u16,
 
     /// Monitoring link: vehicle i binds this + i (0 = OS-chosen ports).
-    #[arg(long, default_value_t = 18570, value_name = "PORT")]
+    #[arg(long, default_value_t = 18570, value_name = "PORT", value_parser = bounds::LOCAL_PORT.parser::<u16>())]
     pub gcs_local_base: u16,
 
     /// Monitoring link: every vehicle sends to this port.
-    #[arg(long, default_value_t = 14550, value_name = "PORT")]
+    #[arg(long, default_value_t = 14550, value_name = "PORT", value_parser = bounds::REMOTE_PORT.parser::<u16>())]
     pub gcs_port: u16,
+
+    /// System id of vehicle 0, in 1..=254; vehicle i gets 1 + ((B - 1 + i) mod 254).
+    #[arg(long, default_value_t = 1, value_name = "B", value_parser = bounds::SYSTEM_ID_BASE.parser::<u8>())]
+    pub system_id_base: u8,
 
     /// No monitoring link.
     #[arg(long)]
@@ -145,46 +165,46 @@ pub struct Cli {
     #[arg(long, default_value = "real", value_name = "real|zero|nan|noise")]
     pub velocity_fields: VelocityFields,
 
-    /// Std of the noise published by --velocity-fields noise.
-    #[arg(long, default_value_t = 1.0, value_name = "MPS")]
+    /// Std of the noise published by --velocity-fields noise, in [0, 1000].
+    #[arg(long, default_value_t = 1.0, value_name = "MPS", value_parser = bounds::VELOCITY_NOISE_STD_MPS.parser())]
     pub velocity_noise_std_mps: f64,
 
-    /// Std of the Gaussian noise on LOCAL_POSITION_NED x, y, z.
-    #[arg(long, default_value_t = 0.0, value_name = "M")]
+    /// Std of the Gaussian noise on LOCAL_POSITION_NED x, y, z, in [0, 1000] (0 = none).
+    #[arg(long, default_value_t = 0.0, value_name = "M", value_parser = bounds::POSITION_NOISE_STD_M.parser())]
     pub position_noise_std_m: f64,
 
-    /// Std of a random rotation applied to the published attitude.
-    #[arg(long, default_value_t = 0.0, value_name = "RAD")]
+    /// Std of a random rotation applied to the published attitude, in [0, pi] (0 = none).
+    #[arg(long, default_value_t = 0.0, value_name = "RAD", value_parser = bounds::ATTITUDE_NOISE_STD_RAD.parser())]
     pub attitude_noise_std_rad: f64,
 
-    /// Std of the Gaussian noise on the published body rates.
-    #[arg(long, default_value_t = 0.0, value_name = "RADPS")]
+    /// Std of the Gaussian noise on the published body rates, in [0, 100] (0 = none).
+    #[arg(long, default_value_t = 0.0, value_name = "RADPS", value_parser = bounds::RATE_NOISE_STD_RADPS.parser())]
     pub rate_noise_std_radps: f64,
 
-    /// Uplink (to the vehicles): probability a datagram is lost.
-    #[arg(long, default_value_t = 0.0, value_name = "P")]
+    /// Uplink (to the vehicles): probability a datagram is lost, in [0, 1].
+    #[arg(long, default_value_t = 0.0, value_name = "P", value_parser = bounds::PROBABILITY.parser())]
     pub up_loss: f64,
-    /// Uplink: fixed latency.
-    #[arg(long, default_value_t = 0.0, value_name = "S")]
+    /// Uplink: fixed latency, in [0, 60].
+    #[arg(long, default_value_t = 0.0, value_name = "S", value_parser = bounds::LATENCY_S.parser())]
     pub up_latency_s: f64,
-    /// Uplink: extra delay uniform in [0, J) per datagram (may reorder).
-    #[arg(long, default_value_t = 0.0, value_name = "S")]
+    /// Uplink: extra delay uniform in [0, J) per datagram (may reorder), J in [0, 60].
+    #[arg(long, default_value_t = 0.0, value_name = "S", value_parser = bounds::LATENCY_S.parser())]
     pub up_jitter_s: f64,
-    /// Uplink: probability a datagram is delivered twice.
-    #[arg(long, default_value_t = 0.0, value_name = "P")]
+    /// Uplink: probability a datagram is delivered twice, in [0, 1].
+    #[arg(long, default_value_t = 0.0, value_name = "P", value_parser = bounds::PROBABILITY.parser())]
     pub up_duplicate: f64,
 
-    /// Downlink (from the vehicles): probability a datagram is lost.
-    #[arg(long, default_value_t = 0.0, value_name = "P")]
+    /// Downlink (from the vehicles): probability a datagram is lost, in [0, 1].
+    #[arg(long, default_value_t = 0.0, value_name = "P", value_parser = bounds::PROBABILITY.parser())]
     pub down_loss: f64,
-    /// Downlink: fixed latency.
-    #[arg(long, default_value_t = 0.0, value_name = "S")]
+    /// Downlink: fixed latency, in [0, 60].
+    #[arg(long, default_value_t = 0.0, value_name = "S", value_parser = bounds::LATENCY_S.parser())]
     pub down_latency_s: f64,
-    /// Downlink: extra delay uniform in [0, J) per datagram (may reorder).
-    #[arg(long, default_value_t = 0.0, value_name = "S")]
+    /// Downlink: extra delay uniform in [0, J) per datagram (may reorder), J in [0, 60].
+    #[arg(long, default_value_t = 0.0, value_name = "S", value_parser = bounds::LATENCY_S.parser())]
     pub down_jitter_s: f64,
-    /// Downlink: probability a datagram is delivered twice.
-    #[arg(long, default_value_t = 0.0, value_name = "P")]
+    /// Downlink: probability a datagram is delivered twice, in [0, 1].
+    #[arg(long, default_value_t = 0.0, value_name = "P", value_parser = bounds::PROBABILITY.parser())]
     pub down_duplicate: f64,
 
     /// Cut both links of vehicle K (index from 0) at time T, for D seconds or for good
@@ -196,63 +216,88 @@ pub struct Cli {
     #[arg(long, value_name = "K@T+D")]
     pub nan_attitude: Vec<String>,
 
-    /// Mean wind, NED m/s (acts through each vehicle's linear drag).
-    #[arg(long, value_name = "N,E,D", value_parser = parse_vec3)]
+    /// Mean wind, NED m/s, each in [-100, 100] (acts through each vehicle's linear drag).
+    #[arg(long, value_name = "N,E,D", value_parser = parse_wind)]
     pub wind_ned_mps: Option<[f64; 3]>,
 
-    /// Std of the wind gusts per axis.
-    #[arg(long, value_name = "MPS")]
+    /// Std of the wind gusts per axis, in [0, 100].
+    #[arg(long, value_name = "MPS", value_parser = bounds::GUST_STD_MPS.parser())]
     pub gust_std_mps: Option<f64>,
 
-    /// Correlation time of the gusts.
-    #[arg(long, value_name = "S")]
+    /// Correlation time of the gusts, in [0.01, 1e4].
+    #[arg(long, value_name = "S", value_parser = bounds::GUST_TAU_S.parser())]
     pub gust_tau_s: Option<f64>,
 
-    /// Linear drag of every vehicle, N per m/s of airspeed [default: the airframe's].
-    #[arg(long, value_name = "N_PER_MPS")]
+    /// Linear drag of every vehicle, N per m/s of airspeed, in [0, 100] [default: the
+    /// airframe's].
+    #[arg(long, value_name = "N_PER_MPS", value_parser = bounds::DRAG_N_PER_MPS.parser())]
     pub drag_n_per_mps: Option<f64>,
 
     /// Write the truth (position, velocity, attitude, rates, thrust, mode, armed) as CSV.
     #[arg(long, value_name = "FILE")]
     pub truth_log: Option<PathBuf>,
 
-    /// Write the truth log every N physics steps.
-    #[arg(long, default_value_t = 1, value_name = "N")]
+    /// Write the truth log every N physics steps, in 1..=1000000.
+    #[arg(long, default_value_t = 1, value_name = "N", value_parser = bounds::TRUTH_LOG_EVERY.parser::<u32>())]
     pub truth_log_every: u32,
 
-    /// Print a status line per vehicle this often (0 = never).
-    #[arg(long, default_value_t = 5.0, value_name = "S")]
+    /// Print a status line per vehicle this often, in [0, 1e6] (0 = never).
+    #[arg(long, default_value_t = 5.0, value_name = "S", value_parser = STATUS_PERIOD_OR_ZERO_S.parser())]
     pub status_period_s: f64,
 
-    /// Status lines name at most this many vehicles, then one summary line.
-    #[arg(long, default_value_t = 16, value_name = "N")]
+    /// Status lines name at most this many vehicles, then one summary line (0..=65000).
+    #[arg(long, default_value_t = 16, value_name = "N", value_parser = bounds::STATUS_MAX_VEHICLES.parser::<usize>())]
     pub status_max_vehicles: usize,
 
     /// Set a parameter on every vehicle at start (repeatable), e.g. --param COM_OF_LOSS_T=0.5.
     /// Names: COM_OF_LOSS_T COM_DISARM_LAND COM_DISARM_PRFLT SIM_OBL_HOLD_T MPC_THR_HOVER
     /// MPC_LAND_SPEED MC_ROLL_P MC_PITCH_P MC_YAW_P SIM_MASS SIM_THRUST_MAX SIM_TORQ_MAX_XY
-    /// SIM_TORQ_MAX_Z SIM_MOTOR_TAU SIM_DRAG SIM_RATE_P SIM_RATE_I SIM_RATE_D SIM_RATE_FF
-    /// SIM_YAWRATE_P SIM_YAWRATE_I.
+    /// SIM_TORQ_MAX_Z SIM_MOTOR_TAU SIM_DRAG SIM_ANG_DRAG SIM_RATE_P SIM_RATE_I SIM_RATE_D
+    /// SIM_RATE_FF SIM_YAWRATE_P SIM_YAWRATE_I.
     #[arg(long, value_name = "NAME=VALUE", value_parser = parse_param)]
     pub param: Vec<(String, f64)>,
 
-    /// Seed of every random draw (noise, gusts, impairments).
-    #[arg(long, default_value_t = 1)]
+    /// Seed of every random draw (noise, gusts, impairments), 0..=2^64-1.
+    #[arg(long, default_value_t = 1, value_parser = bounds::SEED.parser::<u64>())]
     pub seed: u64,
 
-    /// At the end, print the real-time factor, CPU time and link counters.
+    /// At the end, print the real-time factor, CPU time, peak memory, the fleet's state and the
+    /// link counters.
     #[arg(long)]
     pub report: bool,
 }
 
 impl Cli {
-    /// The configuration these options describe.
-    pub fn to_config(&self) -> Result<SimConfig, String> {
-        let mut cfg = match &self.scenario {
-            ScenarioKind::Ground => SimConfig::ground(self.vehicles.unwrap_or(1)),
-            ScenarioKind::Hover => SimConfig::hover(self.vehicles.unwrap_or(1)),
-            ScenarioKind::Paper => SimConfig::paper(self.vehicles.unwrap_or(4))?,
-            ScenarioKind::File(path) => {
+    /// The vehicles of the built-in scenarios, with `--airframe`.
+    fn builtin_vehicles(&self) -> Result<SimConfig, String> {
+        let kind = self.airframe.unwrap_or(AirframeKind::Quad);
+        let n = self.vehicles.unwrap_or(1);
+        match (&self.scenario, kind) {
+            (ScenarioKind::Paper, _) if self.airframe.is_some() => Err(
+                "--airframe applies to the ground and hover scenarios; the paper scenario flies \
+                 its own airframe"
+                    .into(),
+            ),
+            (ScenarioKind::File(path), _) if self.airframe.is_some() => Err(format!(
+                "--airframe applies to the ground and hover scenarios; {} names its airframes \
+                 (airframe = \"px4-sih\" in [defaults] or a [[vehicle]])",
+                path.display()
+            )),
+            (ScenarioKind::Ground | ScenarioKind::Hover, AirframeKind::Paper) => Err(
+                "--airframe paper has no ground contact: fly it with --scenario paper or a \
+                 scenario file (accepted here: quad, px4-sih)"
+                    .into(),
+            ),
+            (ScenarioKind::Ground, kind) => Ok(SimConfig {
+                vehicles: scenario::ground_with(n, kind),
+                ..SimConfig::default()
+            }),
+            (ScenarioKind::Hover, kind) => Ok(SimConfig {
+                vehicles: scenario::hover_with(n, kind),
+                ..SimConfig::default()
+            }),
+            (ScenarioKind::Paper, _) => SimConfig::paper(self.vehicles.unwrap_or(4)),
+            (ScenarioKind::File(path), _) => {
                 let cfg = SimConfig::from_file(path)?;
                 if let Some(n) = self.vehicles {
                     if n != cfg.vehicles.len() {
@@ -263,9 +308,14 @@ impl Cli {
                         ));
                     }
                 }
-                cfg
+                Ok(cfg)
             }
-        };
+        }
+    }
+
+    /// The configuration these options describe.
+    pub fn to_config(&self) -> Result<SimConfig, String> {
+        let mut cfg = self.builtin_vehicles()?;
         if cfg.vehicles.is_empty() {
             return Err("--vehicles must be at least 1".into());
         }
@@ -287,6 +337,7 @@ impl Cli {
         cfg.telemetry.extended_sys_state_hz = self.extended_sys_state_hz;
         cfg.telemetry.home_position_hz = self.home_position_hz;
         cfg.pack_datagrams = self.pack_datagrams;
+        cfg.system_id_base = self.system_id_base;
 
         let k = self.port_offset;
         let shift = |base: u16, what: &str| -> Result<u16, String> {
@@ -367,13 +418,19 @@ impl Cli {
             path: path.clone(),
             every_steps: self.truth_log_every,
         });
-        if self.truth_log.is_some() && self.truth_log_every == 0 {
-            return Err("--truth-log-every must be at least 1".into());
-        }
         cfg.status_period_s = (self.status_period_s > 0.0).then_some(self.status_period_s);
         cfg.status_max_vehicles = self.status_max_vehicles;
         cfg.params = self.param.clone();
         cfg.seed = self.seed;
+        for f in &cfg.faults {
+            f.validate(cfg.vehicles.len()).map_err(|e| {
+                let option = match f.fault {
+                    Fault::NanAttitude { .. } => "--nan-attitude",
+                    _ => "--link-cut",
+                };
+                format!("{option}: {e}")
+            })?;
+        }
         cfg.validate()?;
         Ok(cfg)
     }
@@ -447,5 +504,69 @@ mod tests {
         assert_eq!(c.ports.gcs_remote_port, 15550);
         assert!(cli(&["--param", "NOPE=1"]).to_config().is_err());
         assert!(cli(&["--link-cut", "3@1"]).to_config().is_err());
+    }
+
+    #[test]
+    fn airframe_px4_sih_with_four_vehicles_is_the_shipped_four_instance_scenario() {
+        let from_option = cli(&["--airframe", "px4-sih", "--vehicles", "4"])
+            .to_config()
+            .unwrap();
+        let file = concat!(env!("CARGO_MANIFEST_DIR"), "/scenarios/px4-sih-4.toml");
+        let from_file = cli(&["--scenario", file]).to_config().unwrap();
+        assert_eq!(from_option, from_file);
+        assert_eq!(from_option.vehicles.len(), 4);
+        let first = &from_option.vehicles[0];
+        assert_eq!(first.airframe, crate::px4_sih::airframe());
+        assert_eq!(first.rate_gains, crate::px4_sih::rate_gains());
+        assert!(
+            from_option
+                .vehicles
+                .iter()
+                .all(|v| v.spawn.p_m == first.spawn.p_m && v.origin_ned_m == first.origin_ned_m),
+            "one spawn point, one local origin"
+        );
+    }
+
+    #[test]
+    fn airframe_is_refused_where_the_scenario_fixes_it() {
+        for args in [
+            &["--scenario", "paper", "--airframe", "px4-sih"][..],
+            &["--airframe", "paper"][..],
+        ] {
+            let e = cli(args).to_config().unwrap_err();
+            assert!(e.contains("--airframe"), "{args:?}: {e}");
+        }
+        let e = Cli::try_parse_from(["vehicle-sim", "--airframe", "iris"]).unwrap_err();
+        assert!(e.to_string().contains("px4-sih"), "{e}");
+    }
+
+    #[test]
+    fn system_id_base_sets_the_ids_and_0_or_255_are_refused_by_the_parser() {
+        let c = cli(&["--system-id-base", "254", "--vehicles", "2"])
+            .to_config()
+            .unwrap();
+        assert_eq!((c.system_id(0), c.system_id(1)), (254, 1));
+        for bad in ["0", "255", "-1", "1.5"] {
+            let arg = format!("--system-id-base={bad}");
+            let e = Cli::try_parse_from(["vehicle-sim", arg.as_str()]).unwrap_err();
+            let text = e.to_string();
+            assert!(
+                text.contains("--system-id-base") && text.contains("1..=254"),
+                "{bad}: {text}"
+            );
+        }
+    }
+
+    #[test]
+    fn a_negative_status_period_is_refused_not_taken_for_never() {
+        let e = Cli::try_parse_from(["vehicle-sim", "--status-period-s=-1"]).unwrap_err();
+        assert!(e.to_string().contains("--status-period-s"), "{e}");
+        assert_eq!(
+            cli(&["--status-period-s", "0"])
+                .to_config()
+                .unwrap()
+                .status_period_s,
+            None
+        );
     }
 }

@@ -1,6 +1,10 @@
 //! The vehicle's state machine, after PX4's `commander`: arming, flight modes, the offboard proof
 //! of life, the offboard-loss failsafe (hold, then land) and the disarm after landing.
 //!
+//! Offboard follows PX4 v1.15's commander (`HealthAndArmingChecks/checks/offboardCheck.cpp`): the
+//! offboard signal is present while `now < t_last_setpoint + COM_OF_LOSS_T`, so a single valid
+//! setpoint makes OFFBOARD available for COM_OF_LOSS_T; there is no minimum stream length.
+//!
 //! Pure and free of MAVLink types: requests come in as method calls with the current time, and
 //! each answer is a [`Verdict`] — a MAV_RESULT value plus, on refusal, the STATUSTEXT PX4 would
 //! send. Time-driven changes come out of [`Commander::update`] as [`Notice`]s.
@@ -167,11 +171,6 @@ impl Default for CommanderParams {
     }
 }
 
-/// Setpoint gap that breaks the stream: PX4 wants at least 2 Hz of proof of life.
-pub const SETPOINT_STREAM_GAP_S: f64 = 0.5;
-/// How long the setpoints must have streamed before OFFBOARD may be entered (PX4 ≥ 1.16).
-pub const OFFBOARD_ENTRY_STREAM_S: f64 = 1.0;
-
 /// The state machine of one vehicle.
 #[derive(Debug, Clone)]
 pub struct Commander {
@@ -179,7 +178,6 @@ pub struct Commander {
     armed: bool,
     mode: FlightMode,
     ready: bool,
-    stream_start_s: Option<f64>,
     last_setpoint_s: Option<f64>,
     /// Set while the offboard-loss failsafe is in its hold stage.
     failsafe_since_s: Option<f64>,
@@ -194,7 +192,6 @@ impl Commander {
             armed,
             mode,
             ready: false,
-            stream_start_s: None,
             last_setpoint_s: None,
             failsafe_since_s: None,
             took_off: armed,
@@ -226,23 +223,37 @@ impl Commander {
 
     /// A valid offboard setpoint arrived at `t_s`.
     pub fn on_setpoint(&mut self, t_s: f64) {
-        let fresh = self
-            .last_setpoint_s
-            .is_some_and(|last| t_s - last <= SETPOINT_STREAM_GAP_S);
-        if !fresh {
-            self.stream_start_s = Some(t_s);
-        }
         self.last_setpoint_s = Some(t_s);
     }
 
-    /// Setpoints have streamed without a gap for the last second and are still coming.
+    /// PX4's offboard signal: a valid setpoint arrived less than COM_OF_LOSS_T ago.
     pub fn offboard_available(&self, t_s: f64) -> bool {
-        match (self.stream_start_s, self.last_setpoint_s) {
-            (Some(start), Some(last)) => {
-                t_s - last <= SETPOINT_STREAM_GAP_S && last - start >= OFFBOARD_ENTRY_STREAM_S
-            }
-            _ => false,
+        self.last_setpoint_s
+            .is_some_and(|last| t_s < last + self.params.of_loss_t_s)
+    }
+
+    /// Armed in OFFBOARD at once, as if an arm and an offboard switch had just been accepted
+    /// (for in-process tests that skip the command handshake). Readiness is not checked; the
+    /// offboard signal is: without a setpoint within COM_OF_LOSS_T the vehicle would fail safe
+    /// at its next update, so that is refused.
+    pub fn force_arm_offboard(&mut self, t_s: f64) -> Result<(), &'static str> {
+        if !self.offboard_available(t_s) {
+            return Err("no offboard setpoint within COM_OF_LOSS_T");
         }
+        if !self.armed {
+            self.armed = true;
+            self.took_off = false;
+            self.landed_since_s = None;
+        }
+        self.mode = FlightMode::Offboard;
+        self.failsafe_since_s = None;
+        Ok(())
+    }
+
+    /// Whether an arm request would pass the checks now (PX4's `can_arm` for the current mode,
+    /// which its SYS_STATUS reports as MAV_SYS_STATUS_PREARM_CHECK health).
+    pub fn can_arm(&self, t_s: f64) -> bool {
+        self.ready && (self.mode != FlightMode::Offboard || self.offboard_available(t_s))
     }
 
     /// MAV_CMD_COMPONENT_ARM_DISARM with param1 = 1.
@@ -309,18 +320,13 @@ impl Commander {
     /// Time-driven transitions: offboard loss, failsafe hold → land, disarm after landing.
     /// `landed` is the land detector's verdict at `t_s`.
     pub fn update(&mut self, t_s: f64, landed: bool, notices: &mut Vec<Notice>) {
-        if self.mode == FlightMode::Offboard {
-            let lost = self
-                .last_setpoint_s
-                .is_none_or(|last| t_s - last > self.params.of_loss_t_s);
-            if lost {
-                self.mode = FlightMode::Hold;
-                if self.armed {
-                    self.failsafe_since_s = Some(t_s);
-                    notices.push(Notice::critical("Failsafe: offboard control lost, holding"));
-                } else {
-                    notices.push(Notice::info("Offboard control lost"));
-                }
+        if self.mode == FlightMode::Offboard && !self.offboard_available(t_s) {
+            self.mode = FlightMode::Hold;
+            if self.armed {
+                self.failsafe_since_s = Some(t_s);
+                notices.push(Notice::critical("Failsafe: offboard control lost, holding"));
+            } else {
+                notices.push(Notice::info("Offboard control lost"));
             }
         }
         if let Some(since) = self.failsafe_since_s {
@@ -401,29 +407,62 @@ mod tests {
     }
 
     #[test]
-    fn offboard_needs_a_second_of_setpoints() {
+    fn one_setpoint_makes_offboard_available_for_com_of_loss_t_as_in_px4() {
         let mut c = ready_commander();
         let v = c.request_px4_mode(6, 0, 0.0);
         assert_eq!(v.result, CmdResult::TemporarilyRejected);
         assert!(v.notice.unwrap().text.contains("Offboard"));
-        stream(&mut c, 0.0, 0.5);
-        assert_eq!(
-            c.request_px4_mode(6, 0, 0.5).result,
-            CmdResult::TemporarilyRejected
+        c.on_setpoint(0.30);
+        assert!(c.offboard_available(0.30), "at once, no stream needed");
+        assert!(c.offboard_available(1.29));
+        assert!(
+            !c.offboard_available(1.30),
+            "now < t_sp + COM_OF_LOSS_T, strictly"
         );
-        stream(&mut c, 0.55, 1.2);
-        assert_eq!(c.request_px4_mode(6, 0, 1.2).result, CmdResult::Accepted);
+        assert_eq!(c.request_px4_mode(6, 0, 0.31).result, CmdResult::Accepted);
         assert_eq!(c.mode(), FlightMode::Offboard);
     }
 
     #[test]
-    fn a_gap_restarts_the_stream() {
+    fn a_setpoint_older_than_com_of_loss_t_is_no_offboard_signal() {
         let mut c = ready_commander();
+        c.params.of_loss_t_s = 0.5;
         stream(&mut c, 0.0, 1.5);
-        stream(&mut c, 2.5, 3.0);
-        assert!(!c.offboard_available(3.0));
-        stream(&mut c, 3.05, 3.6);
-        assert!(c.offboard_available(3.6));
+        assert!(c.offboard_available(1.99));
+        assert!(!c.offboard_available(2.01));
+        assert_eq!(
+            c.request_px4_mode(6, 0, 2.2).result,
+            CmdResult::TemporarilyRejected
+        );
+        c.on_setpoint(2.3);
+        assert_eq!(c.request_px4_mode(6, 0, 2.3).result, CmdResult::Accepted);
+    }
+
+    #[test]
+    fn can_arm_follows_readiness_and_in_offboard_the_offboard_signal() {
+        let mut c = Commander::new(CommanderParams::default(), FlightMode::Hold, false);
+        assert!(!c.can_arm(0.0), "estimator not ready");
+        c.set_ready();
+        assert!(c.can_arm(0.0));
+        c.on_setpoint(1.0);
+        assert_eq!(c.request_px4_mode(6, 0, 1.0).result, CmdResult::Accepted);
+        assert!(c.can_arm(1.5));
+        assert!(!c.can_arm(2.5), "offboard without a signal cannot arm");
+        assert_eq!(c.request_arm(2.5).result, CmdResult::TemporarilyRejected);
+    }
+
+    #[test]
+    fn forced_offboard_arming_needs_a_recent_setpoint() {
+        let mut c = Commander::new(CommanderParams::default(), FlightMode::Hold, false);
+        assert!(c.force_arm_offboard(0.0).is_err());
+        c.on_setpoint(0.0);
+        c.force_arm_offboard(0.1).unwrap();
+        assert!(c.armed() && c.mode() == FlightMode::Offboard);
+        let mut notices = Vec::new();
+        c.update(0.5, false, &mut notices);
+        assert_eq!(c.mode(), FlightMode::Offboard);
+        c.update(1.0, false, &mut notices);
+        assert_eq!(c.mode(), FlightMode::Hold, "loss after COM_OF_LOSS_T");
     }
 
     #[test]

@@ -5,8 +5,9 @@
 use std::net::{IpAddr, Ipv4Addr, SocketAddr};
 use std::path::PathBuf;
 
+use crate::bounds;
 use crate::faults::{Impairment, ScheduledFault, VelocityFields};
-use crate::scenario::{self, VehicleSpec};
+use crate::scenario::{self, AirframeKind, VehicleSpec};
 use crate::wind::WindConfig;
 
 /// PX4 SITL's ports for instance `i`: sends from 14580+i to 14540+i (onboard link) and from
@@ -83,10 +84,23 @@ impl PortScheme {
         }
     }
 
-    /// Checks that `n` vehicles fit: every range inside 1..=65535, and no port used twice.
+    /// Checks that `n` vehicles fit: every range inside 1..=65535, no destination port 0, and
+    /// no port used twice.
     pub fn validate(&self, n: usize) -> Result<(), String> {
         let n16 =
             u16::try_from(n).map_err(|_| format!("{n} vehicles do not fit in the port space"))?;
+        if self.onboard_remotes.is_none() && self.onboard_remote_base == 0 {
+            return Err(format!(
+                "--onboard-remote-base must be an integer in {}, got 0",
+                bounds::REMOTE_PORT
+            ));
+        }
+        if self.gcs_link && self.gcs_remote_port == 0 {
+            return Err(format!(
+                "--gcs-port must be an integer in {}, got 0",
+                bounds::REMOTE_PORT
+            ));
+        }
         let range = |base: u16, what: &str| -> Result<Option<(u32, u32, String)>, String> {
             if base == 0 {
                 return Ok(None);
@@ -182,6 +196,20 @@ impl Default for TelemetryRates {
     }
 }
 
+/// How many vehicles share the system-id space before the ids repeat: 1..=254, leaving out 0
+/// (broadcast) and 255 (the usual ground-station id).
+pub const SYSTEM_ID_PERIOD: usize = 254;
+
+/// The system id of vehicle `index` when the first vehicle has id `base` (1..=254):
+/// `1 + ((base - 1 + index) mod 254)`. Ids never take 0 or 255 and repeat every 254 vehicles;
+/// each vehicle has a link of its own, so a repeated id never meets its twin on one link.
+/// A `base` outside 1..=254 is treated as 1 ([`SimConfig::validate`] refuses it first).
+pub fn system_id_for(index: usize, base: u8) -> u8 {
+    let base = if (1..=254).contains(&base) { base } else { 1 };
+    let offset = (usize::from(base) - 1 + index % SYSTEM_ID_PERIOD) % SYSTEM_ID_PERIOD;
+    (1 + offset) as u8
+}
+
 /// A complete run description.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SimConfig {
@@ -193,6 +221,8 @@ pub struct SimConfig {
     /// Stop after this much simulated time.
     pub duration_s: Option<f64>,
     pub ports: PortScheme,
+    /// System id of vehicle 0, 1..=254; vehicle `i` is [`system_id_for`]`(i, system_id_base)`.
+    pub system_id_base: u8,
     /// Seconds before the "estimator" is ready: no attitude/position stream and no arming before.
     pub ready_delay_s: f64,
     pub telemetry: TelemetryRates,
@@ -225,6 +255,7 @@ impl Default for SimConfig {
             speed: 1.0,
             duration_s: None,
             ports: PortScheme::default(),
+            system_id_base: 1,
             ready_delay_s: 2.0,
             telemetry: TelemetryRates::default(),
             pack_datagrams: false,
@@ -263,6 +294,15 @@ impl SimConfig {
         }
     }
 
+    /// `n` disarmed PX4 SIH quadrotors on one spot with one local origin, as `n` PX4 SIH
+    /// instances start (`--airframe px4-sih`).
+    pub fn px4_sih(n: usize) -> Self {
+        Self {
+            vehicles: scenario::ground_with(n, AirframeKind::Px4Sih),
+            ..Self::default()
+        }
+    }
+
     /// The first `n` (1..=4) vehicles of the paper's Table I, frozen until flown in offboard.
     pub fn paper(n: usize) -> Result<Self, String> {
         Ok(Self {
@@ -286,91 +326,101 @@ impl SimConfig {
         1.0 / self.physics_hz
     }
 
-    /// Checks the whole configuration, naming the first problem found.
+    /// The system id of vehicle `index` in this run.
+    pub fn system_id(&self, index: usize) -> u8 {
+        system_id_for(index, self.system_id_base)
+    }
+
+    /// Checks the whole configuration, naming the first problem found (the field, the
+    /// command-line option that sets it, the accepted range and the value).
     pub fn validate(&self) -> Result<(), String> {
-        if self.vehicles.is_empty() {
-            return Err("no vehicles".into());
-        }
-        if self.vehicles.len() > 65_000 {
-            return Err(format!(
-                "{} vehicles is more than the port space allows",
-                self.vehicles.len()
-            ));
-        }
-        if !(self.physics_hz >= 50.0 && self.physics_hz <= 20_000.0) {
-            return Err(format!(
-                "physics rate must be in [50, 20000] Hz, got {}",
-                self.physics_hz
-            ));
-        }
-        if !(self.speed > 0.0 && self.speed <= 1000.0) {
-            return Err(format!("speed must be in (0, 1000], got {}", self.speed));
-        }
+        self.validate_simulation()?;
+        self.ports.validate(self.vehicles.len())
+    }
+
+    /// Everything [`SimConfig::validate`] checks except the ports (the lockstep API has none).
+    pub fn validate_simulation(&self) -> Result<(), String> {
+        let n = self.vehicles.len();
+        bounds::VEHICLES
+            .check("the number of vehicles (--vehicles)", n as u64)
+            .map_err(|e| format!("{e}: no vehicles, or more than the port space allows"))?;
+        bounds::PHYSICS_HZ.check("physics_hz (--physics-hz)", self.physics_hz)?;
+        bounds::SPEED.check("speed (--speed)", self.speed)?;
         if let Some(d) = self.duration_s {
-            if d.is_nan() || d <= 0.0 {
-                return Err(format!("duration must be > 0 s, got {d}"));
-            }
+            bounds::DURATION_S.check("duration_s (--duration-s)", d)?;
         }
-        if !(self.ready_delay_s >= 0.0 && self.ready_delay_s.is_finite()) {
-            return Err(format!(
-                "ready delay must be >= 0 s, got {}",
-                self.ready_delay_s
-            ));
-        }
+        bounds::SYSTEM_ID_BASE.check(
+            "system_id_base (--system-id-base)",
+            u64::from(self.system_id_base),
+        )?;
+        bounds::READY_DELAY_S.check("ready_delay_s (--ready-delay-s)", self.ready_delay_s)?;
         let t = &self.telemetry;
+        let rate_bound = bounds::Bound {
+            max: self.physics_hz.min(bounds::RATE_HZ.max),
+            ..bounds::RATE_HZ
+        };
         for (v, what) in [
-            (t.onboard_state_hz, "telemetry rate"),
-            (t.gcs_state_hz, "monitoring-link rate"),
-            (t.sys_status_hz, "SYS_STATUS rate"),
-            (t.extended_sys_state_hz, "EXTENDED_SYS_STATE rate"),
-            (t.home_position_hz, "HOME_POSITION rate"),
+            (
+                t.onboard_state_hz,
+                "telemetry.onboard_state_hz (--telemetry-hz)",
+            ),
+            (
+                t.gcs_state_hz,
+                "telemetry.gcs_state_hz (--gcs-telemetry-hz)",
+            ),
+            (t.sys_status_hz, "telemetry.sys_status_hz (--sys-status-hz)"),
+            (
+                t.extended_sys_state_hz,
+                "telemetry.extended_sys_state_hz (--extended-sys-state-hz)",
+            ),
+            (
+                t.home_position_hz,
+                "telemetry.home_position_hz (--home-position-hz)",
+            ),
         ] {
-            if !(v >= 0.0 && v <= self.physics_hz) {
-                return Err(format!(
-                    "{what} must be in [0, physics rate {}] Hz, got {v}",
-                    self.physics_hz
-                ));
-            }
+            rate_bound
+                .check(what, v)
+                .map_err(|e| format!("{e} (at most the physics rate)"))?;
         }
-        let n = &self.noise;
-        for (v, what) in [
-            (n.position_std_m, "position noise"),
-            (n.attitude_std_rad, "attitude noise"),
-            (n.rate_std_radps, "rate noise"),
-            (n.velocity_noise_std_mps, "velocity noise"),
-        ] {
-            if !(v >= 0.0 && v.is_finite()) {
-                return Err(format!("{what} must be >= 0, got {v}"));
-            }
-        }
-        self.uplink.validate("uplink")?;
-        self.downlink.validate("downlink")?;
-        if !(self.wind.gust_std_mps >= 0.0 && self.wind.gust_tau_s > 0.0) {
-            return Err("wind gusts need gust_std_mps >= 0 and gust_tau_s > 0".into());
-        }
+        let no = &self.noise;
+        bounds::POSITION_NOISE_STD_M.check(
+            "noise.position_std_m (--position-noise-std-m)",
+            no.position_std_m,
+        )?;
+        bounds::ATTITUDE_NOISE_STD_RAD.check(
+            "noise.attitude_std_rad (--attitude-noise-std-rad)",
+            no.attitude_std_rad,
+        )?;
+        bounds::RATE_NOISE_STD_RADPS.check(
+            "noise.rate_std_radps (--rate-noise-std-radps)",
+            no.rate_std_radps,
+        )?;
+        bounds::VELOCITY_NOISE_STD_MPS.check(
+            "noise.velocity_noise_std_mps (--velocity-noise-std-mps)",
+            no.velocity_noise_std_mps,
+        )?;
+        self.uplink.validate("--up")?;
+        self.downlink.validate("--down")?;
+        self.wind
+            .validate(["--wind-ned-mps", "--gust-std-mps", "--gust-tau-s"])?;
         for (i, v) in self.vehicles.iter().enumerate() {
-            scenario::validate_airframe(&v.airframe, &format!("vehicle {i}"))?;
+            scenario::validate_spec(v, &format!("vehicle {i}"))?;
         }
         for f in &self.faults {
-            if let Some(k) = f.fault.vehicle() {
-                if k >= self.vehicles.len() {
-                    return Err(format!(
-                        "fault at {} s names vehicle {k}, but there are {} (indices from 0)",
-                        f.at_s,
-                        self.vehicles.len()
-                    ));
-                }
-            }
+            f.validate(n)?;
         }
         if let Some(p) = self.status_period_s {
-            if p.is_nan() || p <= 0.0 {
-                return Err(format!("status period must be > 0 s, got {p}"));
-            }
+            bounds::STATUS_PERIOD_S.check("status_period_s (--status-period-s)", p)?;
         }
+        bounds::STATUS_MAX_VEHICLES.check(
+            "status_max_vehicles (--status-max-vehicles)",
+            self.status_max_vehicles as u64,
+        )?;
         if let Some(log) = &self.truth_log {
-            if log.every_steps == 0 {
-                return Err("truth log decimation must be >= 1 step".into());
-            }
+            bounds::TRUTH_LOG_EVERY.check(
+                "truth_log.every_steps (--truth-log-every)",
+                u64::from(log.every_steps),
+            )?;
         }
         for (name, value) in &self.params {
             let mut probe = crate::params::Params::new(|_| 0.0);
@@ -378,7 +428,7 @@ impl SimConfig {
                 .set(name, *value)
                 .map_err(|e| format!("--param: {e}"))?;
         }
-        self.ports.validate(self.vehicles.len())
+        Ok(())
     }
 }
 
@@ -421,5 +471,39 @@ mod tests {
         let mut c = SimConfig::ground(2);
         c.params.push(("COM_OF_LOSS_T".into(), -5.0));
         assert!(c.validate().unwrap_err().contains("COM_OF_LOSS_T"));
+    }
+
+    #[test]
+    fn system_ids_of_a_thousand_vehicles_stay_in_1_to_254_and_wrap() {
+        let ids: Vec<u8> = (0..1000).map(|i| system_id_for(i, 1)).collect();
+        assert!(
+            ids.iter().all(|id| (1..=254).contains(id)),
+            "an id left 1..=254"
+        );
+        assert_eq!(ids[0], 1);
+        assert_eq!(ids[253], 254);
+        assert_eq!(ids[254], 1, "wraps instead of reaching 255");
+        assert_eq!(ids[255], 2, "and never 0");
+        for (i, id) in ids.iter().enumerate().skip(254) {
+            assert_eq!(*id, ids[i - 254], "period 254 at {i}");
+        }
+        let mut c = SimConfig::ground(1000);
+        c.system_id_base = 200;
+        assert_eq!(c.system_id(0), 200);
+        assert_eq!(c.system_id(54), 254);
+        assert_eq!(c.system_id(55), 1);
+    }
+
+    #[test]
+    fn system_id_base_0_and_255_are_refused_with_the_range() {
+        for base in [0u8, 255] {
+            let mut c = SimConfig::ground(1);
+            c.system_id_base = base;
+            let e = c.validate().unwrap_err();
+            assert!(
+                e.contains("--system-id-base") && e.contains("1..=254"),
+                "{e}"
+            );
+        }
     }
 }

@@ -8,6 +8,8 @@ use std::str::FromStr;
 
 use serde::Deserialize;
 
+use crate::bounds;
+
 /// What `vx, vy, vz` of LOCAL_POSITION_NED publish. The truth log always has the true velocity.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -57,28 +59,13 @@ impl Impairment {
         self.loss <= 0.0 && self.latency_s <= 0.0 && self.jitter_s <= 0.0 && self.duplicate <= 0.0
     }
 
-    pub fn validate(&self, what: &str) -> Result<(), String> {
-        let p = |v: f64, n: &str| {
-            if (0.0..=1.0).contains(&v) {
-                Ok(())
-            } else {
-                Err(format!("{what} {n} must be in [0, 1], got {v}"))
-            }
-        };
-        p(self.loss, "loss")?;
-        p(self.duplicate, "duplication")?;
-        if !(self.latency_s >= 0.0 && self.latency_s.is_finite()) {
-            return Err(format!(
-                "{what} latency must be >= 0 s, got {}",
-                self.latency_s
-            ));
-        }
-        if !(self.jitter_s >= 0.0 && self.jitter_s.is_finite()) {
-            return Err(format!(
-                "{what} jitter must be >= 0 s, got {}",
-                self.jitter_s
-            ));
-        }
+    /// Checks every value; `prefix` names the direction as the command line does (`--up`,
+    /// `--down`), so the messages name the options `--up-loss`, `--up-latency-s`, ...
+    pub fn validate(&self, prefix: &str) -> Result<(), String> {
+        bounds::PROBABILITY.check(&format!("{prefix}-loss"), self.loss)?;
+        bounds::LATENCY_S.check(&format!("{prefix}-latency-s"), self.latency_s)?;
+        bounds::LATENCY_S.check(&format!("{prefix}-jitter-s"), self.jitter_s)?;
+        bounds::PROBABILITY.check(&format!("{prefix}-duplicate"), self.duplicate)?;
         Ok(())
     }
 }
@@ -126,23 +113,69 @@ pub struct ScheduledFault {
     pub fault: Fault,
 }
 
-/// Parses the CLI form `K@T` or `K@T+D` (vehicle index, start time, duration in seconds).
+impl Fault {
+    /// Checks the vehicle index against a fleet of `n` and every duration and impairment.
+    pub fn validate(&self, n: usize) -> Result<(), String> {
+        if let Some(k) = self.vehicle() {
+            if k >= n {
+                return Err(format!(
+                    "a fault names vehicle {k}, but there are {n} (indices in 0..={})",
+                    n.saturating_sub(1)
+                ));
+            }
+        }
+        match *self {
+            Fault::LinkCut {
+                duration_s: Some(d),
+                ..
+            }
+            | Fault::NanAttitude { duration_s: d, .. } => {
+                bounds::FAULT_DURATION_S.check("a fault's duration", d)?;
+            }
+            Fault::Impair { uplink, downlink } => {
+                uplink.validate("--up")?;
+                downlink.validate("--down")?;
+            }
+            _ => {}
+        }
+        Ok(())
+    }
+}
+
+impl ScheduledFault {
+    /// [`Fault::validate`] plus the start time.
+    pub fn validate(&self, n: usize) -> Result<(), String> {
+        bounds::FAULT_AT_S.check("a fault's start time", self.at_s)?;
+        self.fault
+            .validate(n)
+            .map_err(|e| format!("fault at {} s: {e}", self.at_s))
+    }
+}
+
+/// Parses the CLI form `K@T` or `K@T+D` (vehicle index, start time, duration in seconds), each
+/// number checked against its range.
 pub fn parse_vehicle_at(s: &str) -> Result<(usize, f64, Option<f64>), String> {
-    let err =
-        || format!("expected VEHICLE@TIME_S or VEHICLE@TIME_S+DURATION_S (e.g. 1@10+5), got {s:?}");
-    let (k, rest) = s.split_once('@').ok_or_else(err)?;
-    let vehicle = k.trim().parse::<usize>().map_err(|_| err())?;
+    let form = "VEHICLE@TIME_S or VEHICLE@TIME_S+DURATION_S (e.g. 1@10+5)";
+    let (k, rest) = s
+        .split_once('@')
+        .ok_or_else(|| format!("expected {form}, got {s:?}"))?;
+    let vehicle = k.trim().parse::<usize>().map_err(|_| {
+        format!("the vehicle index must be an integer in 0..=(vehicles - 1) (in {form}), got {k:?}")
+    })?;
     let (t, d) = match rest.split_once('+') {
         Some((t, d)) => (t, Some(d)),
         None => (rest, None),
     };
-    let at_s = t.trim().parse::<f64>().map_err(|_| err())?;
+    let at_s = bounds::FAULT_AT_S
+        .parse(t)
+        .map_err(|e| format!("the start time: {e} (in {form})"))?;
     let duration_s = d
-        .map(|d| d.trim().parse::<f64>().map_err(|_| err()))
+        .map(|d| {
+            bounds::FAULT_DURATION_S
+                .parse(d)
+                .map_err(|e| format!("the duration: {e} (in {form})"))
+        })
         .transpose()?;
-    if at_s.is_nan() || at_s < 0.0 || duration_s.is_some_and(|d| d.is_nan() || d <= 0.0) {
-        return Err(err());
-    }
     Ok((vehicle, at_s, duration_s))
 }
 

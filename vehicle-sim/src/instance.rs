@@ -1,5 +1,5 @@
 //! One simulated vehicle, as much as a PX4 SITL instance is: physics, flight stack, parameters,
-//! its two MAVLink links, its faults and its random numbers. The world (`sim.rs`) owns a list of
+//! its MAVLink links, its faults and its random numbers. The world (`world.rs`) owns a list of
 //! these and lends each one an [`Env`] for the shared pieces (time, impairments, delay queue).
 
 use mavlink::MessageData;
@@ -77,7 +77,7 @@ pub struct Instance {
 
 impl Instance {
     pub fn new(index: usize, spec: &VehicleSpec, cfg: &SimConfig, links: Vec<Link>) -> Self {
-        let system_id = (index + 1) as u8;
+        let system_id = cfg.system_id(index);
         let airframe = spec.airframe.clone();
         let physics = VehiclePhysics::new(airframe.clone(), spec.spawn, spec.frozen_until_offboard);
         let c = CommanderParams::default();
@@ -98,6 +98,7 @@ impl Instance {
             ParamId::SimTorqMaxZ => airframe.params.torque_max_nm.z,
             ParamId::SimMotorTau => airframe.motor_tau_s,
             ParamId::SimDrag => airframe.drag_n_per_mps,
+            ParamId::SimAngDrag => airframe.angular_drag_nm_per_radps,
             ParamId::SimRateP => spec.rate_gains.p.x,
             ParamId::SimRateI => spec.rate_gains.i.x,
             ParamId::SimRateD => spec.rate_gains.d.x,
@@ -164,6 +165,7 @@ impl Instance {
         );
         airframe.motor_tau_s = p.get(ParamId::SimMotorTau);
         airframe.drag_n_per_mps = p.get(ParamId::SimDrag);
+        airframe.angular_drag_nm_per_radps = p.get(ParamId::SimAngDrag);
         self.physics.set_airframe(airframe);
 
         let ap = &mut self.autopilot;

@@ -1,5 +1,6 @@
 //! `vehicle_sim`: a multirotor simulator that speaks MAVLink 2 over UDP the way PX4 SITL does,
-//! for any number of vehicles in one process, paced to the wall clock.
+//! for any number of vehicles in one process, paced to the wall clock — or stepped by the caller
+//! in lockstep, without sockets ([`Lockstep`]).
 //!
 //! # Using it from code
 //!
@@ -25,48 +26,78 @@
 //! println!("{report}");
 //! ```
 //!
+//! The same vehicles without sockets or a clock, one physics step per call (see [`lockstep`]):
+//!
+//! ```
+//! use vehicle_sim::{Lockstep, SimConfig};
+//!
+//! let mut sim = Lockstep::new(SimConfig::paper(4).unwrap()).unwrap();
+//! sim.step_until(0.5);
+//! let mut telemetry = 0;
+//! sim.drain_outgoing(|_vehicle, _datagram| telemetry += 1);   // what the onboard links sent
+//! assert!(telemetry > 0 && sim.truth().iter().all(|t| t.frozen));
+//! ```
+//!
 //! # Layout
 //!
 //! One concern per file; the pure pieces (no sockets, no clock) carry their own unit tests.
 //!
 //! - [`model`]: the rigid body of the paper's eqs. (1)-(2), fixed-step RK4. Pure.
-//! - [`vehicle`]: the airframe around it: motor lag, thrust/torque limits, linear drag against the
-//!   wind, ground contact and the landed state. Pure.
+//! - [`vehicle`]: the airframe around it: motor lag, thrust/torque limits, linear drag against
+//!   the wind, angular damping, ground contact and the landed state. Pure.
+//! - [`px4_sih`]: PX4 v1.15 SIH's default quadrotor (`--airframe px4-sih`) and PX4's default
+//!   rate gains converted through PX4's control allocation into this simulator's units. Pure.
 //! - [`wind`]: mean wind plus Ornstein-Uhlenbeck gusts. Pure.
 //! - [`rate_control`]: PX4-like body-rate PID with feed-forward (`RateControl`). Pure.
 //! - [`attitude_control`]: PX4-like quaternion attitude controller (tilt first, then yaw). Pure.
 //! - [`position_control`]: hold/land position and velocity control, thrust-to-attitude math. Pure.
-//! - [`commander`]: arming, PX4 modes and their custom-mode encoding, offboard proof of life,
-//!   offboard-loss failsafe (hold, then land), disarm after landing. Pure.
+//! - [`commander`]: arming, PX4 modes and their custom-mode encoding, PX4 v1.15's offboard signal
+//!   (a setpoint within COM_OF_LOSS_T), offboard-loss failsafe (hold, then land), disarm after
+//!   landing. Pure.
 //! - [`autopilot`]: picks the controller chain for the mode and produces the rotor command. Pure.
 //! - [`params`]: the parameters exposed over the parameter protocol (PX4 names where they exist).
-//! - [`scenario`]: `ground`, `hover`, `paper` and TOML scenario files → per-vehicle specs.
-//! - [`config`]: [`SimConfig`], everything a run is started with, and its validation.
+//! - [`bounds`]: the accepted range of every number a run takes, shared by the command line,
+//!   [`SimConfig::validate`] and scenario files. Pure.
+//! - [`scenario`]: `ground`, `hover`, `paper`, the airframes (`quad`, `paper`, `px4-sih`) and TOML
+//!   scenario files → per-vehicle specs.
+//! - [`config`]: [`SimConfig`], everything a run is started with, its validation, and
+//!   [`system_id_for`], the one rule for system ids.
 //! - [`faults`]: link impairments, link cuts, NaN attitude, velocity-field modes.
 //! - [`frame`]: MAVLink 1/2 framing into reusable buffers; tolerant decoding with counters.
 //! - [`streams`]: per-link message intervals (SET_MESSAGE_INTERVAL semantics) and staggering.
-//! - [`link`]: one UDP endpoint: peer tracking, sequence numbers, impairments, delay queue.
+//! - [`link`]: one endpoint: its transport (UDP socket or in-memory outbox), peer tracking,
+//!   sequence numbers, impairments, delay queue.
 //! - [`instance`]: one vehicle = physics + flight stack + params + links + faults.
 //! - [`telemetry`]: the periodic messages, built from the truth through the "estimator".
 //! - [`protocol`]: what a vehicle answers: commands and ACKs, setpoints, params, timesync.
 //! - [`truth`]: [`VehicleTruth`] snapshots and the CSV truth log.
-//! - [`sim`]: the single-threaded paced loop, [`Simulator::spawn`] and [`SimHandle`].
-//! - [`report`]: [`RunReport`] (real-time factor, CPU from getrusage, link counters).
+//! - [`world`]: every vehicle and its one-step advance (faults, delayed datagrams, readiness,
+//!   flight stacks, physics, telemetry, truth), with no clock and no sockets: shared by the two
+//!   drivers below.
+//! - [`sim`]: the single-threaded paced loop over UDP, [`Simulator::spawn`] and [`SimHandle`].
+//! - [`lockstep`]: [`Lockstep`], the same world stepped by the caller: no sockets, no wall clock,
+//!   no threads, bit-identical repeats.
+//! - [`report`]: [`RunReport`] (real-time factor, CPU and peak memory from getrusage, the fleet's
+//!   state at the end, link counters).
 //! - [`cli`]: the command line → [`SimConfig`]; [`shutdown`]: Ctrl-C handling for the binary.
 //!
 //! # Wire behaviour
 //!
-//! Vehicle `i` is system `i+1`, component 1. Its onboard link binds `14580+i` and sends to
+//! Vehicle `i` is system [`system_id_for`]`(i, base)` = `1 + ((base - 1 + i) mod 254)` with
+//! `base` = [`SimConfig::system_id_base`] (1 by default), component 1: ids stay in 1..=254 and
+//! repeat every 254 vehicles, each on its own link. Its onboard link binds `14580+i` and sends to
 //! `14540+i`; its monitoring link binds `18570+i` and sends to `14550`; both answer whoever last
 //! sent them a valid frame ([`PortScheme`] moves every port). HEARTBEAT 1 Hz (quadrotor, PX4,
 //! custom mode = main << 16 | sub << 24); ATTITUDE_QUATERNION, ATTITUDE, LOCAL_POSITION_NED at
 //! 50 Hz on the onboard link and 10 Hz on the monitoring link (PX4's GCS link is also slower, and
-//! 1000 vehicles would otherwise double the send load); SYS_STATUS 2 Hz, EXTENDED_SYS_STATE 1 Hz,
-//! HOME_POSITION 0.5 Hz. The state streams start only once the vehicle is ready
+//! 1000 vehicles would otherwise double the send load); SYS_STATUS 2 Hz (with PX4's
+//! MAV_SYS_STATUS_PREARM_CHECK health bit while arming would be allowed), EXTENDED_SYS_STATE
+//! 1 Hz, HOME_POSITION 0.5 Hz. The state streams start only once the vehicle is ready
 //! ([`SimConfig::ready_delay_s`]).
 
 pub mod attitude_control;
 pub mod autopilot;
+pub mod bounds;
 pub mod cli;
 pub mod commander;
 pub mod config;
@@ -74,10 +105,12 @@ pub mod faults;
 pub mod frame;
 pub mod instance;
 pub mod link;
+pub mod lockstep;
 pub mod model;
 pub mod params;
 pub mod position_control;
 pub mod protocol;
+pub mod px4_sih;
 pub mod rate_control;
 pub mod report;
 pub mod rng;
@@ -89,12 +122,16 @@ pub mod telemetry;
 pub mod truth;
 pub mod vehicle;
 pub mod wind;
+pub mod world;
 
 pub use commander::FlightMode;
-pub use config::{NoiseConfig, PortScheme, SimConfig, TelemetryRates, TruthLogConfig};
+pub use config::{
+    system_id_for, NoiseConfig, PortScheme, SimConfig, TelemetryRates, TruthLogConfig,
+};
 pub use faults::{Fault, Impairment, ScheduledFault, VelocityFields};
+pub use lockstep::Lockstep;
 pub use report::RunReport;
-pub use scenario::{LocalOrigin, VehicleSpec};
+pub use scenario::{AirframeKind, LocalOrigin, VehicleSpec};
 pub use sim::{SimHandle, Simulator, VehicleEndpoints};
 pub use truth::VehicleTruth;
 pub use vehicle::Airframe;

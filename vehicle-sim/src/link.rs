@@ -1,6 +1,7 @@
-//! One MAVLink endpoint of a vehicle: a non-blocking UDP socket, the peer it talks to, the
-//! outgoing sequence number, the stream table, and the impairments (loss, latency, jitter,
-//! duplication, cut) applied to each datagram on its way.
+//! One MAVLink endpoint of a vehicle: its transport (a non-blocking UDP socket for the paced
+//! simulator, an in-memory outbox for the lockstep API), the peer it talks to, the outgoing
+//! sequence number, the stream table, and the impairments (loss, latency, jitter, duplication,
+//! cut) applied to each datagram on its way.
 //!
 //! The peer starts as the configured destination and becomes whoever last sent a valid frame,
 //! as PX4's UDP links do. Outgoing frames are encoded into one reusable buffer; a delayed
@@ -165,11 +166,53 @@ pub struct TxPath<'a> {
     pub link: usize,
 }
 
+/// Datagrams a link has sent and nobody has taken yet, in send order, in one flat buffer.
+#[derive(Debug, Default)]
+pub struct Outbox {
+    bytes: Vec<u8>,
+    ends: Vec<usize>,
+}
+
+impl Outbox {
+    fn push(&mut self, datagram: &[u8]) {
+        self.bytes.extend_from_slice(datagram);
+        self.ends.push(self.bytes.len());
+    }
+
+    /// Hands every datagram to `f` in send order and empties the box (keeping its capacity).
+    pub fn drain(&mut self, mut f: impl FnMut(&[u8])) {
+        let mut start = 0;
+        for &end in &self.ends {
+            f(&self.bytes[start..end]);
+            start = end;
+        }
+        self.bytes.clear();
+        self.ends.clear();
+    }
+
+    pub fn len(&self) -> usize {
+        self.ends.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.ends.is_empty()
+    }
+}
+
+/// Where a link's datagrams go.
+#[derive(Debug)]
+pub enum Transport {
+    /// A non-blocking UDP socket, polled by the paced loop.
+    Udp(mio::net::UdpSocket),
+    /// An outbox the lockstep API drains; incoming datagrams are handed in directly.
+    Memory(Outbox),
+}
+
 /// One endpoint.
 #[derive(Debug)]
 pub struct Link {
     pub kind: LinkKind,
-    pub socket: mio::net::UdpSocket,
+    pub transport: Transport,
     pub local: SocketAddr,
     pub peer: SocketAddr,
     pub streams: StreamTable,
@@ -193,9 +236,37 @@ impl Link {
         let std_socket = std::net::UdpSocket::bind(bind)?;
         std_socket.set_nonblocking(true)?;
         let local = std_socket.local_addr()?;
-        Ok(Self {
+        let transport = Transport::Udp(mio::net::UdpSocket::from_std(std_socket));
+        Ok(Self::with_transport(
+            kind, transport, local, peer, streams, system_id, pack,
+        ))
+    }
+
+    /// A link without a socket: what it sends collects in an [`Outbox`].
+    pub fn in_memory(
+        kind: LinkKind,
+        peer: SocketAddr,
+        streams: StreamTable,
+        system_id: u8,
+        pack: bool,
+    ) -> Self {
+        let local = SocketAddr::from(([0, 0, 0, 0], 0));
+        let transport = Transport::Memory(Outbox::default());
+        Self::with_transport(kind, transport, local, peer, streams, system_id, pack)
+    }
+
+    fn with_transport(
+        kind: LinkKind,
+        transport: Transport,
+        local: SocketAddr,
+        peer: SocketAddr,
+        streams: StreamTable,
+        system_id: u8,
+        pack: bool,
+    ) -> Self {
+        Self {
             kind,
-            socket: mio::net::UdpSocket::from_std(std_socket),
+            transport,
             local,
             peer,
             streams,
@@ -204,7 +275,23 @@ impl Link {
             seq: 0,
             out: Vec::with_capacity(MAX_PACKED_LEN + MAX_FRAME_LEN),
             pack,
-        })
+        }
+    }
+
+    /// The UDP socket, for a link that has one.
+    pub fn udp_socket_mut(&mut self) -> Option<&mut mio::net::UdpSocket> {
+        match &mut self.transport {
+            Transport::Udp(s) => Some(s),
+            Transport::Memory(_) => None,
+        }
+    }
+
+    /// The outbox, for an in-memory link.
+    pub fn outbox_mut(&mut self) -> Option<&mut Outbox> {
+        match &mut self.transport {
+            Transport::Memory(o) => Some(o),
+            Transport::Udp(_) => None,
+        }
     }
 
     fn next_header(&mut self) -> FrameHeader {
@@ -289,24 +376,29 @@ impl Link {
     }
 
     fn send_now(&mut self) {
-        match self.socket.send_to(&self.out, self.peer) {
-            Ok(n) => {
-                self.stats.tx_datagrams += 1;
-                self.stats.tx_bytes += n as u64;
-            }
-            Err(_) => self.stats.tx_errors += 1,
-        }
+        transmit(&mut self.transport, &mut self.stats, &self.out, self.peer);
     }
 
     /// Sends a datagram released from the delay queue.
     pub fn send_raw(&mut self, bytes: &[u8], to: SocketAddr) {
-        match self.socket.send_to(bytes, to) {
-            Ok(n) => {
-                self.stats.tx_datagrams += 1;
-                self.stats.tx_bytes += n as u64;
-            }
-            Err(_) => self.stats.tx_errors += 1,
+        transmit(&mut self.transport, &mut self.stats, bytes, to);
+    }
+}
+
+fn transmit(transport: &mut Transport, stats: &mut LinkStats, bytes: &[u8], to: SocketAddr) {
+    let sent = match transport {
+        Transport::Udp(socket) => socket.send_to(bytes, to),
+        Transport::Memory(outbox) => {
+            outbox.push(bytes);
+            Ok(bytes.len())
         }
+    };
+    match sent {
+        Ok(n) => {
+            stats.tx_datagrams += 1;
+            stats.tx_bytes += n as u64;
+        }
+        Err(_) => stats.tx_errors += 1,
     }
 }
 
@@ -405,6 +497,36 @@ mod tests {
         let mut frames = 0;
         frame::for_each_frame(&buf[..n], &mut counters, |_| frames += 1);
         assert_eq!(frames, 3);
+    }
+
+    #[test]
+    fn an_in_memory_link_keeps_its_datagrams_in_send_order() {
+        let streams = StreamTable::new([f64::INFINITY; crate::streams::STREAM_COUNT], 0.0, 0.0);
+        let peer = SocketAddr::from((Ipv4Addr::LOCALHOST, 9));
+        let mut link = Link::in_memory(LinkKind::Onboard, peer, streams, 7, false);
+        let mut rng = fastrand::Rng::with_seed(1);
+        let mut delay = DelayQueue::default();
+        let none = Impairment::default();
+        let mut tx = TxPath {
+            t_s: 0.0,
+            impairment: &none,
+            cut: false,
+            rng: &mut rng,
+            delay: &mut delay,
+            vehicle: 0,
+            link: 0,
+        };
+        for _ in 0..3 {
+            link.send(&heartbeat(), &mut tx);
+        }
+        let mut seqs = Vec::new();
+        let mut rx = RxCounters::default();
+        link.outbox_mut().unwrap().drain(|d| {
+            frame::for_each_frame(d, &mut rx, |f| seqs.push(f.header.sequence));
+        });
+        assert_eq!(seqs, vec![0, 1, 2]);
+        assert!(link.outbox_mut().unwrap().is_empty());
+        assert_eq!(link.stats.tx_datagrams, 3);
     }
 
     #[test]

@@ -20,9 +20,16 @@ fn main() -> ExitCode {
     let result = Simulator::run_blocking(config, &shutdown::STOP, |endpoints| {
         let first = &endpoints[0];
         let last = &endpoints[n - 1];
+        let ids = if usize::from(first.system_id) + n - 1 > vehicle_sim::config::SYSTEM_ID_PERIOD {
+            format!(
+                "system ids {}..254 then again from 1 (they repeat every 254 vehicles)",
+                first.system_id
+            )
+        } else {
+            format!("system ids {}..{}", first.system_id, last.system_id)
+        };
         println!(
-            "vehicle-sim: {n} vehicle(s), system ids 1..{}; onboard {}..{} -> {}..{}{}",
-            last.system_id,
+            "vehicle-sim: {n} vehicle(s), {ids}; onboard {}..{} -> {}..{}{}",
             first.onboard_local,
             last.onboard_local.port(),
             first.onboard_remote,

@@ -206,10 +206,26 @@ impl RigidBody {
     /// Advances by `dt_s` with `input` (saturated to the vehicle's limits) and an external force
     /// held over the step. Returns the wrench actually applied.
     pub fn step(&mut self, input: &Wrench, f_ext_n: &Vector3<f64>, dt_s: f64) -> Wrench {
+        self.step_with_torque(input, f_ext_n, &Vector3::zeros(), dt_s)
+    }
+
+    /// [`RigidBody::step`] plus an external body torque (aerodynamic damping), N·m, held over the
+    /// step and added after the rotors' limits (it is not produced by the rotors).
+    pub fn step_with_torque(
+        &mut self,
+        input: &Wrench,
+        f_ext_n: &Vector3<f64>,
+        tau_ext_nm: &Vector3<f64>,
+        dt_s: f64,
+    ) -> Wrench {
         let applied = input.saturated(&self.params);
+        let total = Wrench {
+            thrust_n: applied.thrust_n,
+            torque_nm: applied.torque_nm + tau_ext_nm,
+        };
         let params = &self.params;
         self.state = rk4_step(&self.state, dt_s, |s| {
-            derivative(s, &applied, f_ext_n, params)
+            derivative(s, &total, f_ext_n, params)
         });
         applied
     }

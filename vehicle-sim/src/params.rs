@@ -7,6 +7,8 @@
 
 use thiserror::Error;
 
+use crate::bounds::{self, Bound};
+
 /// Every parameter, in wire order (the PARAM_VALUE index).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum ParamId {
@@ -26,6 +28,7 @@ pub enum ParamId {
     SimTorqMaxZ,
     SimMotorTau,
     SimDrag,
+    SimAngDrag,
     SimRateP,
     SimRateI,
     SimRateD,
@@ -44,6 +47,11 @@ pub struct ParamDef {
     pub max: f64,
     pub read_only: bool,
     pub doc: &'static str,
+}
+
+/// A real parameter whose range is a shared [`Bound`] (the same range a scenario file accepts).
+const fn bounded(id: ParamId, name: &'static str, b: Bound, doc: &'static str) -> ParamDef {
+    real(id, name, b.min, b.max, doc)
 }
 
 const fn real(id: ParamId, name: &'static str, min: f64, max: f64, doc: &'static str) -> ParamDef {
@@ -128,92 +136,86 @@ pub const PARAMS: &[ParamDef] = &[
         name: "MAV_SYS_ID",
         is_int: true,
         min: 1.0,
-        max: 255.0,
+        max: 254.0,
         read_only: true,
-        doc: "system id (fixed by the vehicle index)",
+        doc: "system id (fixed by the vehicle index and --system-id-base)",
     },
-    real(
+    bounded(
         ParamId::SimMass,
         "SIM_MASS",
-        0.05,
-        100.0,
+        bounds::MASS_KG,
         "vehicle mass, kg",
     ),
-    real(
+    bounded(
         ParamId::SimThrustMax,
         "SIM_THRUST_MAX",
-        0.1,
-        2000.0,
+        bounds::THRUST_MAX_N,
         "total thrust at full throttle, N",
     ),
-    real(
+    bounded(
         ParamId::SimTorqMaxXy,
         "SIM_TORQ_MAX_XY",
-        0.001,
-        500.0,
+        bounds::TORQUE_MAX_NM,
         "roll/pitch torque limit, N m",
     ),
-    real(
+    bounded(
         ParamId::SimTorqMaxZ,
         "SIM_TORQ_MAX_Z",
-        0.001,
-        500.0,
+        bounds::TORQUE_MAX_NM,
         "yaw torque limit, N m",
     ),
-    real(
+    bounded(
         ParamId::SimMotorTau,
         "SIM_MOTOR_TAU",
-        0.0,
-        1.0,
+        bounds::MOTOR_TAU_S,
         "motor (thrust and torque) lag time constant, s",
     ),
-    real(
+    bounded(
         ParamId::SimDrag,
         "SIM_DRAG",
-        0.0,
-        100.0,
+        bounds::DRAG_N_PER_MPS,
         "linear drag, N per m/s of airspeed",
     ),
-    real(
+    bounded(
+        ParamId::SimAngDrag,
+        "SIM_ANG_DRAG",
+        bounds::ANGULAR_DRAG_NM_PER_RADPS,
+        "angular damping, N m per rad/s of body rate (PX4 SIH's SIH_KDW)",
+    ),
+    bounded(
         ParamId::SimRateP,
         "SIM_RATE_P",
-        0.0,
-        500.0,
+        bounds::RATE_P,
         "roll/pitch rate P, rad/s^2 per rad/s",
     ),
-    real(
+    bounded(
         ParamId::SimRateI,
         "SIM_RATE_I",
-        0.0,
-        500.0,
+        bounds::RATE_I,
         "roll/pitch rate I, rad/s^2 per rad",
     ),
-    real(
+    bounded(
         ParamId::SimRateD,
         "SIM_RATE_D",
-        0.0,
-        5.0,
+        bounds::RATE_D,
         "roll/pitch rate D, rad/s^2 per rad/s^2",
     ),
-    real(
+    bounded(
         ParamId::SimRateFf,
         "SIM_RATE_FF",
-        0.0,
-        50.0,
+        bounds::RATE_FF,
         "roll/pitch rate feed-forward, rad/s^2 per rad/s",
     ),
-    real(
+    bounded(
         ParamId::SimYawrateP,
         "SIM_YAWRATE_P",
-        0.0,
-        500.0,
+        bounds::RATE_P,
         "yaw rate P, rad/s^2 per rad/s",
     ),
-    real(
+    bounded(
         ParamId::SimYawrateI,
         "SIM_YAWRATE_I",
-        0.0,
-        500.0,
+        bounds::RATE_I,
         "yaw rate I, rad/s^2 per rad",
     ),
 ];
@@ -225,7 +227,12 @@ pub enum ParamError {
     Unknown(String),
     #[error("{0} is read-only")]
     ReadOnly(&'static str),
-    #[error("{name} = {value} is outside [{min}, {max}]")]
+    #[error(
+        "{name} = {} is outside [{}, {}]",
+        bounds::num(*.value),
+        bounds::num(*.min),
+        bounds::num(*.max)
+    )]
     OutOfRange {
         name: &'static str,
         value: f64,

@@ -1,5 +1,6 @@
 //! How a run went: the counters and timings [`RunReport`] carries back from the simulator
-//! thread, CPU time from `getrusage`, and the text `--report` prints.
+//! thread, CPU time and peak resident memory from `getrusage`, the fleet's state at the end, and
+//! the text `--report` prints.
 
 use std::fmt;
 
@@ -21,15 +22,35 @@ pub fn process_cpu_s() -> f64 {
     rusage_s(libc::RUSAGE_SELF)
 }
 
-fn rusage_s(who: libc::c_int) -> f64 {
+/// Peak resident set size of the whole process so far, bytes (`ru_maxrss`; 0 if unknown).
+pub fn peak_rss_bytes() -> u64 {
+    let Some(u) = rusage(libc::RUSAGE_SELF) else {
+        return 0;
+    };
+    let max_rss = u64::try_from(u.ru_maxrss).unwrap_or(0);
+    // Linux reports kibibytes, macOS bytes.
+    if cfg!(target_os = "macos") {
+        max_rss
+    } else {
+        max_rss * 1024
+    }
+}
+
+fn rusage(who: libc::c_int) -> Option<libc::rusage> {
     let mut u = std::mem::MaybeUninit::<libc::rusage>::zeroed();
     // SAFETY: getrusage writes a complete rusage into the buffer it is given.
     let r = unsafe { libc::getrusage(who, u.as_mut_ptr()) };
     if r != 0 {
-        return f64::NAN;
+        return None;
     }
     // SAFETY: initialised by the successful call above.
-    let u = unsafe { u.assume_init() };
+    Some(unsafe { u.assume_init() })
+}
+
+fn rusage_s(who: libc::c_int) -> f64 {
+    let Some(u) = rusage(who) else {
+        return f64::NAN;
+    };
     let tv = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 * 1e-6;
     tv(u.ru_utime) + tv(u.ru_stime)
 }
@@ -53,6 +74,12 @@ pub struct RunReport {
     pub max_lag_s: f64,
     pub links: LinkStats,
     pub protocol: ProtocolCounters,
+    /// Vehicles armed when the run ended.
+    pub armed_at_end: usize,
+    /// Vehicles armed and off the ground when the run ended.
+    pub airborne_at_end: usize,
+    /// Peak resident memory of the process (`getrusage` ru_maxrss), bytes.
+    pub peak_rss_bytes: u64,
 }
 
 impl RunReport {
@@ -97,6 +124,16 @@ impl fmt::Display for RunReport {
         )?;
         writeln!(
             f,
+            "peak memory         {:.1} MiB resident (ru_maxrss of the process)",
+            self.peak_rss_bytes as f64 / (1024.0 * 1024.0)
+        )?;
+        writeln!(
+            f,
+            "at the end          {} of {} armed, {} airborne",
+            self.armed_at_end, self.vehicles, self.airborne_at_end
+        )?;
+        writeln!(
+            f,
             "late steps          {} (max lag {:.1} ms), slips {} ({:.3} s lost)",
             self.late_steps,
             self.max_lag_s * 1e3,
@@ -131,5 +168,38 @@ impl fmt::Display for RunReport {
             self.protocol.setpoints_ignored,
             self.protocol.not_for_us
         )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn peak_rss_grows_with_what_the_process_touches() {
+        let before = peak_rss_bytes();
+        assert!(before > 0, "ru_maxrss is reported");
+        let touched_bytes = 64 * 1024 * 1024;
+        let block = vec![1u8; touched_bytes];
+        let after = peak_rss_bytes();
+        assert!(block.iter().all(|b| *b == 1));
+        assert!(
+            after >= before.max(touched_bytes as u64),
+            "peak {after} B after touching {touched_bytes} B (was {before} B)"
+        );
+    }
+
+    #[test]
+    fn the_printed_report_carries_memory_and_the_fleet_state() {
+        let r = RunReport {
+            vehicles: 4,
+            armed_at_end: 4,
+            airborne_at_end: 3,
+            peak_rss_bytes: 3 * 1024 * 1024,
+            ..RunReport::default()
+        };
+        let text = r.to_string();
+        assert!(text.contains("peak memory         3.0 MiB"), "{text}");
+        assert!(text.contains("4 of 4 armed, 3 airborne"), "{text}");
     }
 }

@@ -1,8 +1,10 @@
-//! Who flies: the built-in scenarios (`ground`, `hover`, `paper`) and scenario files (TOML) that
-//! set masses, inertias, limits, spawn states, local origins, wind and faults per vehicle.
+//! Who flies: the built-in scenarios (`ground`, `hover`, `paper`), the airframes they fly
+//! (`quad`, `paper`, `px4-sih`), and scenario files (TOML) that set masses, inertias, limits,
+//! spawn states, local origins, wind and faults per vehicle.
 //!
 //! The result is plain data, a list of [`VehicleSpec`] plus the wind and scheduled faults, which
 //! [`crate::SimConfig`] carries and a caller may still edit before starting the simulator.
+//! Every number of a file is checked against its range (`bounds.rs`) with the key in the error.
 //! `vehicle-sim/scenarios/example.toml` documents the file format field by field.
 
 use std::path::Path;
@@ -10,6 +12,7 @@ use std::path::Path;
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 use serde::Deserialize;
 
+use crate::bounds::{self, Bound};
 use crate::commander::FlightMode;
 use crate::faults::{Fault, ScheduledFault};
 use crate::model::RigidBodyState;
@@ -35,16 +38,78 @@ pub struct VehicleSpec {
 
 impl VehicleSpec {
     /// A vehicle of the given airframe at rest at `p_ned_m`, disarmed in Hold, local frame at
-    /// the spawn point.
+    /// the spawn point, with the default rate gains.
     pub fn at_rest(airframe: Airframe, p_ned_m: Vector3<f64>) -> Self {
+        Self::of_kind_at_rest(AirframeKind::Quad, p_ned_m).with_airframe(airframe)
+    }
+
+    /// A vehicle of the airframe `kind` (its airframe and rate gains) at rest at `p_ned_m`,
+    /// disarmed in Hold, local frame at the spawn point.
+    pub fn of_kind_at_rest(kind: AirframeKind, p_ned_m: Vector3<f64>) -> Self {
         Self {
-            airframe,
-            rate_gains: RateGains::default(),
+            airframe: kind.airframe(),
+            rate_gains: kind.rate_gains(),
             spawn: RigidBodyState::at_rest(p_ned_m),
             origin_ned_m: p_ned_m,
             frozen_until_offboard: false,
             armed: false,
             mode: FlightMode::Hold,
+        }
+    }
+
+    fn with_airframe(mut self, airframe: Airframe) -> Self {
+        self.airframe = airframe;
+        self
+    }
+}
+
+/// The airframes a scenario can fly, as named on the command line and in files.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum AirframeKind {
+    /// 1.5 kg quadrotor close to PX4's SITL iris ([`Airframe::quad`]).
+    Quad,
+    /// The paper's 3 kg vehicle, no ground ([`Airframe::paper`]).
+    Paper,
+    /// PX4 v1.15 SIH's default quadrotor with PX4's default rate gains ([`crate::px4_sih`]).
+    Px4Sih,
+}
+
+impl AirframeKind {
+    pub fn airframe(self) -> Airframe {
+        match self {
+            AirframeKind::Quad => Airframe::quad(),
+            AirframeKind::Paper => Airframe::paper(),
+            AirframeKind::Px4Sih => Airframe::px4_sih(),
+        }
+    }
+
+    /// The rate-loop gains this airframe flies with unless a scenario sets its own.
+    pub fn rate_gains(self) -> RateGains {
+        match self {
+            AirframeKind::Quad | AirframeKind::Paper => RateGains::default(),
+            AirframeKind::Px4Sih => crate::px4_sih::rate_gains(),
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            AirframeKind::Quad => "quad",
+            AirframeKind::Paper => "paper",
+            AirframeKind::Px4Sih => "px4-sih",
+        }
+    }
+}
+
+impl std::str::FromStr for AirframeKind {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "quad" => Ok(Self::Quad),
+            "paper" => Ok(Self::Paper),
+            "px4-sih" => Ok(Self::Px4Sih),
+            other => Err(format!(
+                "unknown airframe {other:?}: expected quad, paper or px4-sih"
+            )),
         }
     }
 }
@@ -90,20 +155,39 @@ pub fn grid_position(i: usize, n: usize, spacing_m: f64) -> Vector3<f64> {
     )
 }
 
+/// Where vehicle `i` of `n` of airframe `kind` starts on the ground. PX4 SIH vehicles all start
+/// at the one home every SIH instance has (SIH_LOC_LAT0/LON0/H0), so they share a point and a
+/// local origin; the others stand on a grid.
+fn ground_point(kind: AirframeKind, i: usize, n: usize) -> Vector3<f64> {
+    match kind {
+        AirframeKind::Px4Sih => Vector3::zeros(),
+        AirframeKind::Quad | AirframeKind::Paper => grid_position(i, n, GRID_SPACING_M),
+    }
+}
+
 /// `n` disarmed quadrotors on the ground, on a grid.
 pub fn ground(n: usize) -> Vec<VehicleSpec> {
+    ground_with(n, AirframeKind::Quad)
+}
+
+/// `n` disarmed vehicles of airframe `kind` on the ground (a grid, or SIH's single home).
+pub fn ground_with(n: usize, kind: AirframeKind) -> Vec<VehicleSpec> {
     (0..n)
-        .map(|i| VehicleSpec::at_rest(Airframe::quad(), grid_position(i, n, GRID_SPACING_M)))
+        .map(|i| VehicleSpec::of_kind_at_rest(kind, ground_point(kind, i, n)))
         .collect()
 }
 
 /// `n` quadrotors armed in Hold at 10 m above a grid (for load tests and demos that start
 /// in the air).
 pub fn hover(n: usize) -> Vec<VehicleSpec> {
+    hover_with(n, AirframeKind::Quad)
+}
+
+/// `n` vehicles of airframe `kind` armed in Hold at 10 m above their ground points.
+pub fn hover_with(n: usize, kind: AirframeKind) -> Vec<VehicleSpec> {
     (0..n)
         .map(|i| {
-            let ground = grid_position(i, n, GRID_SPACING_M);
-            let mut spec = VehicleSpec::at_rest(Airframe::quad(), ground);
+            let mut spec = VehicleSpec::of_kind_at_rest(kind, ground_point(kind, i, n));
             spec.spawn.p_m.z = -HOVER_ALTITUDE_M;
             spec.armed = true;
             spec
@@ -196,13 +280,16 @@ pub struct ScenarioFile {
 #[derive(Debug, Clone, Default, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct AirframeFields {
-    preset: Option<String>,
+    /// `preset` is the older name of the key.
+    #[serde(alias = "preset")]
+    airframe: Option<String>,
     mass_kg: Option<f64>,
     inertia_kgm2: Option<[f64; 3]>,
     thrust_max_n: Option<f64>,
     torque_max_nm: Option<[f64; 3]>,
     motor_tau_s: Option<f64>,
     drag_n_per_mps: Option<f64>,
+    angular_drag_nm_per_radps: Option<f64>,
     ground: Option<bool>,
     ground_z_m: Option<f64>,
     gravity_mps2: Option<f64>,
@@ -236,7 +323,8 @@ struct VehicleFields {
 #[serde(deny_unknown_fields)]
 struct FaultFields {
     kind: String,
-    vehicle: usize,
+    /// Read as a number so that a negative or fractional index is refused with the key's name.
+    vehicle: f64,
     at_s: f64,
     duration_s: Option<f64>,
 }
@@ -254,6 +342,17 @@ struct FileFields {
     faults: Vec<FaultFields>,
 }
 
+fn checked(what: &str, key: &str, b: Bound, v: f64) -> Result<f64, String> {
+    b.check(&format!("{what}: {key}"), v)
+}
+
+fn checked3(what: &str, key: &str, b: Bound, v: [f64; 3]) -> Result<Vector3<f64>, String> {
+    for (i, x) in v.iter().enumerate() {
+        b.check(&format!("{what}: {key}[{i}]"), *x)?;
+    }
+    Ok(Vector3::from(v))
+}
+
 fn apply_airframe(
     base: &AirframeFields,
     over: &AirframeFields,
@@ -261,103 +360,156 @@ fn apply_airframe(
 ) -> Result<(Airframe, RateGains), String> {
     let pick = |f: fn(&AirframeFields) -> Option<f64>| f(over).or(f(base));
     let pick3 = |f: fn(&AirframeFields) -> Option<[f64; 3]>| f(over).or(f(base));
-    let preset = over
-        .preset
+    let kind: AirframeKind = over
+        .airframe
         .as_deref()
-        .or(base.preset.as_deref())
-        .unwrap_or("quad");
-    let mut a = match preset {
-        "quad" => Airframe::quad(),
-        "paper" => Airframe::paper(),
-        other => {
-            return Err(format!(
-                "{what}: unknown preset {other:?} (expected quad or paper)"
-            ))
-        }
-    };
+        .or(base.airframe.as_deref())
+        .unwrap_or("quad")
+        .parse()
+        .map_err(|e| format!("{what}: airframe: {e}"))?;
+    let mut a = kind.airframe();
     if let Some(m) = pick(|f| f.mass_kg) {
-        a.params.mass_kg = m;
+        a.params.mass_kg = checked(what, "mass_kg", bounds::MASS_KG, m)?;
     }
     if let Some(i) = pick3(|f| f.inertia_kgm2) {
-        a.params.inertia_kgm2 = Matrix3::from_diagonal(&Vector3::from(i));
+        a.params.inertia_kgm2 =
+            Matrix3::from_diagonal(&checked3(what, "inertia_kgm2", bounds::INERTIA_KGM2, i)?);
     }
     if let Some(t) = pick(|f| f.thrust_max_n) {
-        a.params.thrust_max_n = t;
+        a.params.thrust_max_n = checked(what, "thrust_max_n", bounds::THRUST_MAX_N, t)?;
     }
     if let Some(t) = pick3(|f| f.torque_max_nm) {
-        a.params.torque_max_nm = Vector3::from(t);
+        a.params.torque_max_nm = checked3(what, "torque_max_nm", bounds::TORQUE_MAX_NM, t)?;
     }
     if let Some(t) = pick(|f| f.motor_tau_s) {
-        a.motor_tau_s = t;
+        a.motor_tau_s = checked(what, "motor_tau_s", bounds::MOTOR_TAU_S, t)?;
     }
     if let Some(d) = pick(|f| f.drag_n_per_mps) {
-        a.drag_n_per_mps = d;
+        a.drag_n_per_mps = checked(what, "drag_n_per_mps", bounds::DRAG_N_PER_MPS, d)?;
+    }
+    if let Some(d) = pick(|f| f.angular_drag_nm_per_radps) {
+        a.angular_drag_nm_per_radps = checked(
+            what,
+            "angular_drag_nm_per_radps",
+            bounds::ANGULAR_DRAG_NM_PER_RADPS,
+            d,
+        )?;
     }
     if let Some(g) = pick(|f| f.gravity_mps2) {
-        a.params.gravity_mps2 = g;
+        a.params.gravity_mps2 = checked(what, "gravity_mps2", bounds::GRAVITY_MPS2, g)?;
     }
     let ground = over.ground.or(base.ground);
-    let ground_z = pick(|f| f.ground_z_m);
+    let ground_z = pick(|f| f.ground_z_m)
+        .map(|z| checked(what, "ground_z_m", bounds::GROUND_Z_M, z))
+        .transpose()?;
     a.ground_z_m = match (ground, ground_z) {
         (Some(false), _) => None,
         (_, Some(z)) => Some(z),
         (Some(true), None) => Some(0.0),
         (None, None) => a.ground_z_m,
     };
-    let mut gains = RateGains::default();
+    let mut gains = kind.rate_gains();
     if let Some(v) = pick3(|f| f.rate_p) {
-        gains.p = Vector3::from(v);
+        gains.p = checked3(what, "rate_p", bounds::RATE_P, v)?;
     }
     if let Some(v) = pick3(|f| f.rate_i) {
-        gains.i = Vector3::from(v);
+        gains.i = checked3(what, "rate_i", bounds::RATE_I, v)?;
     }
     if let Some(v) = pick3(|f| f.rate_d) {
-        gains.d = Vector3::from(v);
+        gains.d = checked3(what, "rate_d", bounds::RATE_D, v)?;
     }
     if let Some(v) = pick3(|f| f.rate_ff) {
-        gains.ff = Vector3::from(v);
+        gains.ff = checked3(what, "rate_ff", bounds::RATE_FF, v)?;
     }
     validate_airframe(&a, what)?;
     Ok((a, gains))
 }
 
-/// Checks that an airframe can be simulated, with the offending value in the error.
+/// Checks that an airframe can be simulated, naming the field, its range and the value.
 pub fn validate_airframe(a: &Airframe, what: &str) -> Result<(), String> {
     let p = &a.params;
-    if !(p.mass_kg > 0.0 && p.mass_kg.is_finite()) {
-        return Err(format!("{what}: mass must be > 0 kg, got {}", p.mass_kg));
-    }
+    checked(what, "mass_kg", bounds::MASS_KG, p.mass_kg)?;
     let d = p.inertia_kgm2.diagonal();
-    if d.iter().any(|v| !(*v > 0.0 && v.is_finite())) {
+    checked3(what, "inertia_kgm2", bounds::INERTIA_KGM2, [d.x, d.y, d.z])?;
+    let off_diagonal = (0..3).any(|r| (0..3).any(|c| r != c && p.inertia_kgm2[(r, c)] != 0.0));
+    if off_diagonal {
         return Err(format!(
-            "{what}: inertia diagonal must be > 0 kg m^2, got {:?}",
-            d.as_slice()
+            "{what}: the inertia must be diagonal (body principal axes)"
         ));
     }
-    if p.thrust_max_n.is_nan() || p.thrust_max_n <= 0.0 {
+    checked(what, "thrust_max_n", bounds::THRUST_MAX_N, p.thrust_max_n)?;
+    let t = p.torque_max_nm;
+    checked3(
+        what,
+        "torque_max_nm",
+        bounds::TORQUE_MAX_NM,
+        [t.x, t.y, t.z],
+    )?;
+    checked(what, "motor_tau_s", bounds::MOTOR_TAU_S, a.motor_tau_s)?;
+    checked(
+        what,
+        "drag_n_per_mps",
+        bounds::DRAG_N_PER_MPS,
+        a.drag_n_per_mps,
+    )?;
+    checked(
+        what,
+        "angular_drag_nm_per_radps",
+        bounds::ANGULAR_DRAG_NM_PER_RADPS,
+        a.angular_drag_nm_per_radps,
+    )?;
+    checked(what, "gravity_mps2", bounds::GRAVITY_MPS2, p.gravity_mps2)?;
+    if let Some(z) = a.ground_z_m {
+        checked(what, "ground_z_m", bounds::GROUND_Z_M, z)?;
+    }
+    Ok(())
+}
+
+/// Checks a whole vehicle: its airframe, rate gains, spawn state and local origin.
+pub fn validate_spec(spec: &VehicleSpec, what: &str) -> Result<(), String> {
+    validate_airframe(&spec.airframe, what)?;
+    let g = &spec.rate_gains;
+    for (key, b, v) in [
+        ("rate_p", bounds::RATE_P, g.p),
+        ("rate_i", bounds::RATE_I, g.i),
+        ("rate_d", bounds::RATE_D, g.d),
+        ("rate_ff", bounds::RATE_FF, g.ff),
+    ] {
+        checked3(what, key, b, [v.x, v.y, v.z])?;
+    }
+    let i_limit_bound = Bound::closed(0.0, 1e4, "rad/s^2");
+    checked3(
+        what,
+        "rate integrator limit",
+        i_limit_bound,
+        [g.i_limit.x, g.i_limit.y, g.i_limit.z],
+    )?;
+    let s = &spec.spawn;
+    checked3(what, "position_ned_m", bounds::POSITION_M, s.p_m.into())?;
+    checked3(
+        what,
+        "velocity_ned_mps",
+        bounds::VELOCITY_MPS,
+        s.v_mps.into(),
+    )?;
+    checked3(
+        what,
+        "rates_radps",
+        bounds::BODY_RATE_RADPS,
+        s.w_radps.into(),
+    )?;
+    let q_norm = s.q.norm();
+    if !(q_norm.is_finite() && (q_norm - 1.0).abs() < 1e-6) {
         return Err(format!(
-            "{what}: thrust_max_n must be > 0 N, got {}",
-            p.thrust_max_n
+            "{what}: the spawn attitude must be a unit quaternion, its norm is {q_norm}"
         ));
     }
-    if p.torque_max_nm.iter().any(|v| v.is_nan() || *v <= 0.0) {
-        return Err(format!(
-            "{what}: torque_max_nm must be > 0 N m, got {:?}",
-            p.torque_max_nm.as_slice()
-        ));
-    }
-    if !(a.motor_tau_s >= 0.0 && a.motor_tau_s < 1.0) {
-        return Err(format!(
-            "{what}: motor_tau_s must be in [0, 1) s, got {}",
-            a.motor_tau_s
-        ));
-    }
-    if a.drag_n_per_mps.is_nan() || a.drag_n_per_mps < 0.0 {
-        return Err(format!(
-            "{what}: drag_n_per_mps must be >= 0, got {}",
-            a.drag_n_per_mps
-        ));
-    }
+    checked3(
+        what,
+        "origin_ned_m",
+        bounds::POSITION_M,
+        spec.origin_ned_m.into(),
+    )?;
     Ok(())
 }
 
@@ -388,16 +540,24 @@ pub fn parse_file(text: &str) -> Result<ScenarioFile, String> {
     for (i, v) in f.vehicles.iter().enumerate() {
         let what = format!("vehicle {i}");
         let (airframe, rate_gains) = apply_airframe(&f.defaults, &v.airframe, &what)?;
-        let q = UnitQuaternion::from_euler_angles(0.0, 0.0, v.yaw_deg.to_radians());
+        let yaw_deg = checked(&what, "yaw_deg", bounds::YAW_DEG, v.yaw_deg)?;
+        let q = UnitQuaternion::from_euler_angles(0.0, 0.0, yaw_deg.to_radians());
         let spawn = RigidBodyState {
-            p_m: Vector3::from(v.position_ned_m),
-            v_mps: Vector3::from(v.velocity_ned_mps),
+            p_m: checked3(
+                &what,
+                "position_ned_m",
+                bounds::POSITION_M,
+                v.position_ned_m,
+            )?,
+            v_mps: checked3(
+                &what,
+                "velocity_ned_mps",
+                bounds::VELOCITY_MPS,
+                v.velocity_ned_mps,
+            )?,
             q: *q.quaternion(),
-            w_radps: Vector3::from(v.rates_radps),
+            w_radps: checked3(&what, "rates_radps", bounds::BODY_RATE_RADPS, v.rates_radps)?,
         };
-        if !spawn.is_finite() {
-            return Err(format!("{what}: spawn state is not finite"));
-        }
         let mut spec = VehicleSpec {
             airframe,
             rate_gains,
@@ -417,32 +577,32 @@ pub fn parse_file(text: &str) -> Result<ScenarioFile, String> {
             f.local_origin.unwrap_or(LocalOrigin::Spawn),
         );
         if let Some(o) = v.origin_ned_m {
-            spec.origin_ned_m = Vector3::from(o);
+            spec.origin_ned_m = checked3(&what, "origin_ned_m", bounds::POSITION_M, o)?;
         }
         vehicles.push(spec);
     }
     let mut faults = Vec::new();
     for (i, ff) in f.faults.iter().enumerate() {
         let what = format!("fault {i}");
-        if ff.vehicle >= vehicles.len() {
-            return Err(format!(
-                "{what}: vehicle {} does not exist ({} vehicles)",
-                ff.vehicle,
-                vehicles.len()
-            ));
-        }
-        if ff.at_s.is_nan() || ff.at_s < 0.0 {
-            return Err(format!("{what}: at_s must be >= 0"));
-        }
+        let last = vehicles.len() as u64 - 1;
+        let vehicle = bounds::check_index(
+            &format!("{what}: vehicle (an index from 0)"),
+            ff.vehicle,
+            bounds::IntBound::new(0, last),
+        )?;
+        let at_s = checked(&what, "at_s", bounds::FAULT_AT_S, ff.at_s)?;
+        let duration_s = ff
+            .duration_s
+            .map(|d| checked(&what, "duration_s", bounds::FAULT_DURATION_S, d))
+            .transpose()?;
         let fault = match ff.kind.as_str() {
             "link_cut" => Fault::LinkCut {
-                vehicle: ff.vehicle,
-                duration_s: ff.duration_s,
+                vehicle,
+                duration_s,
             },
             "nan_attitude" => Fault::NanAttitude {
-                vehicle: ff.vehicle,
-                duration_s: ff
-                    .duration_s
+                vehicle,
+                duration_s: duration_s
                     .ok_or_else(|| format!("{what}: nan_attitude needs duration_s"))?,
             },
             other => {
@@ -451,10 +611,10 @@ pub fn parse_file(text: &str) -> Result<ScenarioFile, String> {
                 ))
             }
         };
-        faults.push(ScheduledFault {
-            at_s: ff.at_s,
-            fault,
-        });
+        faults.push(ScheduledFault { at_s, fault });
+    }
+    if let Some(w) = &f.wind {
+        w.validate(["wind.mean_ned_mps", "wind.gust_std_mps", "wind.gust_tau_s"])?;
     }
     Ok(ScenarioFile {
         vehicles,

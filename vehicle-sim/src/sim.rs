@@ -1,11 +1,12 @@
-//! The simulator: one thread, one loop, every vehicle.
+//! The paced simulator: one thread, one loop, every vehicle, real UDP sockets.
 //!
 //! The loop is paced to the wall clock: physics step `k` is computed when the wall clock reaches
 //! `k·dt` (divided by the speed factor), and the time in between is spent in `epoll` waiting for
 //! datagrams on the vehicles' non-blocking sockets. A loop that falls more than
-//! [`MAX_LAG_S`] behind stops catching up and counts a slip. Each step runs, in order: scheduled
-//! and injected faults, delayed datagrams, readiness, every vehicle's flight stack and physics,
-//! then the telemetry that is due, the truth snapshot, the truth log and the status lines.
+//! [`MAX_LAG_S`] behind stops catching up and counts a slip. Each step is [`World::step`]
+//! (faults, delayed datagrams, readiness, flight stacks and physics, telemetry, truth), shared
+//! with the lockstep API; around it this loop adds the sockets, the injected controls from the
+//! [`SimHandle`], the loop's load, the truth log and the status lines.
 //!
 //! [`Simulator::spawn`] binds every socket before it returns (so a port in use is an error
 //! there, not later) and runs the loop on its own thread; [`SimHandle`] reads the truth, injects
@@ -25,14 +26,11 @@ use nalgebra::Vector3;
 
 use crate::commander::FlightMode;
 use crate::config::SimConfig;
-use crate::faults::{Fault, ScheduledFault};
-use crate::instance::{Env, Instance};
-use crate::link::{DelayQueue, Direction, Link, LinkKind};
-use crate::protocol::{self, ProtocolCounters};
-use crate::report::{thread_cpu_s, RunReport};
-use crate::streams::{interval_for_hz, stagger_phase, StreamTable, STREAM_COUNT};
-use crate::telemetry;
+use crate::faults::Fault;
+use crate::link::{Link, LinkKind};
+use crate::report::{peak_rss_bytes, thread_cpu_s, RunReport};
 use crate::truth::{TruthLog, VehicleTruth};
+use crate::world::{Control, World};
 
 /// Largest backlog the loop catches up on before it gives the time up.
 pub const MAX_LAG_S: f64 = 0.25;
@@ -54,17 +52,6 @@ pub struct VehicleEndpoints {
     pub origin_ned_m: Vector3<f64>,
 }
 
-/// Requests from a [`SimHandle`] to the running loop.
-#[derive(Debug, Clone)]
-enum Control {
-    Inject(Fault),
-    SetParam {
-        vehicle: Option<usize>,
-        name: String,
-        value: f64,
-    },
-}
-
 struct Shared {
     stop: AtomicBool,
     sim_time_bits: AtomicU64,
@@ -79,12 +66,12 @@ impl Simulator {
     /// Binds every vehicle's sockets and starts the loop on a thread of its own.
     pub fn spawn(config: SimConfig) -> Result<SimHandle> {
         let (control_tx, control_rx) = mpsc::channel();
-        let world = World::new(config, control_rx)?;
-        let shared = world.shared.clone();
-        let endpoints = world.endpoints();
+        let paced = Paced::new(config, control_rx)?;
+        let shared = paced.shared.clone();
+        let endpoints = paced.endpoints();
         let thread = std::thread::Builder::new()
             .name("vehicle-sim".into())
-            .spawn(move || world.run(None))
+            .spawn(move || paced.run(None))
             .context("cannot start the simulator thread")?;
         Ok(SimHandle {
             shared,
@@ -102,9 +89,9 @@ impl Simulator {
         on_start: impl FnOnce(&[VehicleEndpoints]),
     ) -> Result<RunReport> {
         let (_control_tx, control_rx) = mpsc::channel();
-        let world = World::new(config, control_rx)?;
-        on_start(&world.endpoints());
-        world.run(Some(stop)).map_err(|e| anyhow!(e))
+        let paced = Paced::new(config, control_rx)?;
+        on_start(&paced.endpoints());
+        paced.run(Some(stop)).map_err(|e| anyhow!(e))
     }
 }
 
@@ -152,14 +139,13 @@ impl SimHandle {
 
     /// Applies a fault at the next physics step.
     pub fn inject(&self, fault: Fault) -> Result<()> {
+        let n = self.endpoints.len();
         if let Some(k) = fault.vehicle() {
-            if k >= self.endpoints.len() {
-                bail!(
-                    "no vehicle {k}: there are {} (indices from 0)",
-                    self.endpoints.len()
-                );
+            if k >= n {
+                bail!("no vehicle {k}: there are {n} (indices from 0)");
             }
         }
+        fault.validate(n).map_err(|e| anyhow!(e))?;
         self.control
             .send(Control::Inject(fault))
             .map_err(|_| anyhow!("the simulator has stopped"))
@@ -256,23 +242,15 @@ fn ensure_fd_limit(sockets: usize) -> Result<()> {
     Ok(())
 }
 
-struct World {
-    cfg: SimConfig,
-    vehicles: Vec<Instance>,
+/// The paced loop around the shared [`World`].
+struct Paced {
+    world: World,
     poll: Poll,
-    env: Env,
     rx_buf: Vec<u8>,
-    tick: u64,
-    faults: Vec<ScheduledFault>,
-    next_fault: usize,
     truth_log: Option<TruthLog>,
-    truth_scratch: Vec<VehicleTruth>,
-    ready_done: bool,
     next_status_s: f64,
-    counters: ProtocolCounters,
     control: mpsc::Receiver<Control>,
     shared: Arc<Shared>,
-    wind_calm: bool,
     busy_s: f64,
     busy_window_start: Instant,
 }
@@ -281,7 +259,7 @@ fn token(vehicle: usize, link: usize) -> Token {
     Token(vehicle * 2 + link)
 }
 
-impl World {
+impl Paced {
     fn new(cfg: SimConfig, control: mpsc::Receiver<Control>) -> Result<Self> {
         cfg.validate()
             .map_err(|e| anyhow!("invalid configuration: {e}"))?;
@@ -289,41 +267,28 @@ impl World {
         let links_per_vehicle = if cfg.ports.gcs_link { 2 } else { 1 };
         ensure_fd_limit(n * links_per_vehicle)?;
         let poll = Poll::new().context("cannot create the poller")?;
-        let ports = &cfg.ports;
-        let tel = cfg.telemetry;
-        let onboard_defaults: [f64; STREAM_COUNT] = [
-            1.0,
-            interval_for_hz(tel.onboard_state_hz),
-            interval_for_hz(tel.onboard_state_hz),
-            interval_for_hz(tel.onboard_state_hz),
-            interval_for_hz(tel.sys_status_hz),
-            interval_for_hz(tel.extended_sys_state_hz),
-            interval_for_hz(tel.home_position_hz),
-        ];
-        let mut gcs_defaults = onboard_defaults;
-        for slot in &mut gcs_defaults[1..=3] {
-            *slot = interval_for_hz(tel.gcs_state_hz);
-        }
-
-        let mut vehicles = Vec::with_capacity(n);
-        for (i, spec) in cfg.vehicles.iter().enumerate() {
-            let system_id = (i + 1) as u8;
+        let ports = cfg.ports.clone();
+        let pack = cfg.pack_datagrams;
+        let next_status_s = cfg.status_period_s.unwrap_or(f64::INFINITY);
+        let world = World::new(cfg, |plan| {
+            let i = plan.index;
             let port = |base: u16| if base == 0 { 0 } else { base + i as u16 };
             let mut links = Vec::with_capacity(links_per_vehicle);
             let bind = SocketAddr::new(ports.bind_ip, port(ports.onboard_local_base));
-            let phase = stagger_phase(i);
             let mut onboard = Link::bind(
                 LinkKind::Onboard,
                 bind,
                 ports.onboard_remote(i),
-                StreamTable::new(onboard_defaults, phase, 0.0),
-                system_id,
-                cfg.pack_datagrams,
+                plan.onboard_streams,
+                plan.system_id,
+                pack,
             )
             .with_context(|| format!("vehicle {i}: cannot bind the onboard link to {bind}"))?;
-            poll.registry()
-                .register(&mut onboard.socket, token(i, 0), Interest::READABLE)
-                .context("cannot register a socket")?;
+            if let Some(sock) = onboard.udp_socket_mut() {
+                poll.registry()
+                    .register(sock, token(i, 0), Interest::READABLE)
+                    .context("cannot register a socket")?;
+            }
             links.push(onboard);
             if ports.gcs_link {
                 let bind = SocketAddr::new(ports.bind_ip, port(ports.gcs_local_base));
@@ -331,61 +296,42 @@ impl World {
                     LinkKind::Gcs,
                     bind,
                     SocketAddr::new(ports.remote_ip, ports.gcs_remote_port),
-                    StreamTable::new(gcs_defaults, (phase + 0.5).fract(), 0.0),
-                    system_id,
-                    cfg.pack_datagrams,
+                    plan.gcs_streams,
+                    plan.system_id,
+                    pack,
                 )
                 .with_context(|| {
                     format!("vehicle {i}: cannot bind the monitoring link to {bind}")
                 })?;
-                poll.registry()
-                    .register(&mut gcs.socket, token(i, 1), Interest::READABLE)
-                    .context("cannot register a socket")?;
+                if let Some(sock) = gcs.udp_socket_mut() {
+                    poll.registry()
+                        .register(sock, token(i, 1), Interest::READABLE)
+                        .context("cannot register a socket")?;
+                }
                 links.push(gcs);
             }
-            vehicles.push(Instance::new(i, spec, &cfg, links));
-        }
-
-        let truth_log = match &cfg.truth_log {
+            Ok(links)
+        })?;
+        // Created once every socket is bound, so a port in use leaves no empty log behind.
+        let truth_log = match &world.cfg.truth_log {
             Some(l) => Some(
                 TruthLog::create(&l.path)
                     .with_context(|| format!("cannot create the truth log {}", l.path.display()))?,
             ),
             None => None,
         };
-        let mut faults = cfg.faults.clone();
-        faults.sort_by(|a, b| a.at_s.total_cmp(&b.at_s));
-        let truth_scratch: Vec<VehicleTruth> = vehicles.iter().map(|v| v.truth(0.0)).collect();
         let shared = Arc::new(Shared {
             stop: AtomicBool::new(false),
             sim_time_bits: AtomicU64::new(0f64.to_bits()),
-            truth: Mutex::new(truth_scratch.clone()),
+            truth: Mutex::new(world.truth.clone()),
             running: AtomicBool::new(true),
         });
-        let env = Env {
-            t_s: 0.0,
-            uplink: cfg.uplink,
-            downlink: cfg.downlink,
-            delay: DelayQueue::default(),
-            velocity_fields: cfg.velocity_fields,
-            noise: cfg.noise,
-            load_permille: 0,
-        };
         Ok(Self {
-            wind_calm: cfg.wind.is_calm(),
-            next_status_s: cfg.status_period_s.unwrap_or(f64::INFINITY),
-            cfg,
-            vehicles,
+            world,
             poll,
-            env,
             rx_buf: vec![0u8; 65_536],
-            tick: 0,
-            faults,
-            next_fault: 0,
             truth_log,
-            truth_scratch,
-            ready_done: false,
-            counters: ProtocolCounters::default(),
+            next_status_s,
             control,
             shared,
             busy_s: 0.0,
@@ -394,7 +340,8 @@ impl World {
     }
 
     fn endpoints(&self) -> Vec<VehicleEndpoints> {
-        self.vehicles
+        self.world
+            .vehicles
             .iter()
             .map(|v| VehicleEndpoints {
                 index: v.index,
@@ -415,15 +362,16 @@ impl World {
     }
 
     fn run_loop(&mut self, external_stop: Option<&AtomicBool>) -> Result<RunReport, String> {
-        let dt = self.cfg.dt_s();
-        let speed = self.cfg.speed;
+        let dt = self.world.cfg.dt_s();
+        let speed = self.world.cfg.speed;
+        let duration_s = self.world.cfg.duration_s;
         let start = Instant::now();
         let cpu0 = thread_cpu_s();
         let mut base = start;
         let mut events = Events::with_capacity(1024);
         let mut report = RunReport {
-            vehicles: self.vehicles.len(),
-            physics_hz: self.cfg.physics_hz,
+            vehicles: self.world.vehicles.len(),
+            physics_hz: self.world.cfg.physics_hz,
             ..RunReport::default()
         };
         let stop_requested = |shared: &Shared| {
@@ -434,11 +382,11 @@ impl World {
             if stop_requested(&self.shared) {
                 break;
             }
-            let t_s = self.tick as f64 * dt;
-            if self.cfg.duration_s.is_some_and(|d| t_s >= d - 1e-9) {
+            let t_s = self.world.tick as f64 * dt;
+            if duration_s.is_some_and(|d| t_s >= d - 1e-9) {
                 break;
             }
-            let due = base + Duration::from_secs_f64((self.tick + 1) as f64 * dt / speed);
+            let due = base + Duration::from_secs_f64((self.world.tick + 1) as f64 * dt / speed);
             loop {
                 let now = Instant::now();
                 if now >= due {
@@ -473,7 +421,7 @@ impl World {
         if let Some(log) = &mut self.truth_log {
             log.flush().map_err(|e| format!("truth log: {e}"))?;
         }
-        report.sim_time_s = self.tick as f64 * dt;
+        report.sim_time_s = self.world.tick as f64 * dt;
         report.wall_s = start.elapsed().as_secs_f64();
         report.realtime_factor = if report.wall_s > 0.0 {
             report.sim_time_s / report.wall_s
@@ -481,12 +429,14 @@ impl World {
             0.0
         };
         report.cpu_s = thread_cpu_s() - cpu0;
-        for v in &self.vehicles {
+        for v in &self.world.vehicles {
             for l in &v.links {
                 report.links.add(&l.stats);
             }
         }
-        report.protocol = self.counters;
+        report.protocol = self.world.counters;
+        (report.armed_at_end, report.airborne_at_end) = self.world.armed_and_airborne();
+        report.peak_rss_bytes = peak_rss_bytes();
         Ok(report)
     }
 
@@ -500,7 +450,7 @@ impl World {
         for ev in events.iter() {
             let Token(t) = ev.token();
             let (v, l) = (t / 2, t % 2);
-            if v < self.vehicles.len() && l < self.vehicles[v].links.len() {
+            if v < self.world.vehicles.len() && l < self.world.vehicles[v].links.len() {
                 self.drain_socket(v, l);
             }
         }
@@ -510,9 +460,11 @@ impl World {
     /// Reads a socket until it would block (the poller is edge-triggered).
     fn drain_socket(&mut self, v: usize, l: usize) {
         loop {
-            let received = self.vehicles[v].links[l].socket.recv_from(&mut self.rx_buf);
-            match received {
-                Ok((n, from)) => self.on_datagram(v, l, n, from),
+            let Some(socket) = self.world.vehicles[v].links[l].udp_socket_mut() else {
+                return;
+            };
+            match socket.recv_from(&mut self.rx_buf) {
+                Ok((n, from)) => self.world.receive(v, l, &self.rx_buf[..n], from),
                 Err(e) if e.kind() == io::ErrorKind::WouldBlock => break,
                 Err(e) if e.kind() == io::ErrorKind::Interrupted => continue,
                 // ICMP errors (a peer's port closed) surface here on Linux; nothing to read.
@@ -521,192 +473,44 @@ impl World {
         }
     }
 
-    /// A datagram of `n` bytes in `rx_buf` arrived on link `l` of vehicle `v`.
-    fn on_datagram(&mut self, v: usize, l: usize, n: usize, from: SocketAddr) {
-        let World {
-            vehicles,
-            env,
-            rx_buf,
-            counters,
-            ..
-        } = self;
-        let inst = &mut vehicles[v];
-        if inst.link_cut(env.t_s) {
-            inst.links[l].stats.rx_impaired += 1;
-            return;
-        }
-        let imp = env.uplink;
-        if imp.is_none() {
-            protocol::handle_datagram(inst, l, &rx_buf[..n], from, env, counters);
-            return;
-        }
-        if imp.loss > 0.0 && inst.rng.f64() < imp.loss {
-            inst.links[l].stats.rx_impaired += 1;
-            return;
-        }
-        let copies = if imp.duplicate > 0.0 && inst.rng.f64() < imp.duplicate {
-            2
-        } else {
-            1
-        };
-        for _ in 0..copies {
-            let delay = imp.latency_s + imp.jitter_s * inst.rng.f64();
-            if delay > 0.0 {
-                env.delay
-                    .push(env.t_s + delay, v, l, Direction::Up, from, &rx_buf[..n]);
-            } else {
-                protocol::handle_datagram(inst, l, &rx_buf[..n], from, env, counters);
-            }
-        }
-    }
-
-    fn apply_fault(&mut self, fault: Fault) {
-        let t = self.env.t_s;
-        match fault {
-            Fault::LinkCut {
-                vehicle,
-                duration_s,
-            } => {
-                let v = &mut self.vehicles[vehicle];
-                v.link_cut_from_s = t;
-                v.link_cut_until_s = duration_s.map_or(f64::INFINITY, |d| t + d);
-            }
-            Fault::LinkRestore { vehicle } => {
-                self.vehicles[vehicle].link_cut_until_s = f64::NEG_INFINITY;
-            }
-            Fault::NanAttitude {
-                vehicle,
-                duration_s,
-            } => {
-                let v = &mut self.vehicles[vehicle];
-                v.nan_attitude_from_s = t;
-                v.nan_attitude_until_s = t + duration_s;
-            }
-            Fault::Impair { uplink, downlink } => {
-                self.env.uplink = uplink;
-                self.env.downlink = downlink;
-            }
-            Fault::VelocityFields(vf) => self.env.velocity_fields = vf,
-        }
-    }
-
     fn step(&mut self) -> Result<()> {
-        let dt = self.cfg.dt_s();
-        let t = self.tick as f64 * dt;
-        self.env.t_s = t;
-
-        while self.next_fault < self.faults.len() && self.faults[self.next_fault].at_s <= t + 1e-9 {
-            let f = self.faults[self.next_fault].fault;
-            self.apply_fault(f);
-            self.next_fault += 1;
-        }
         while let Ok(c) = self.control.try_recv() {
-            match c {
-                Control::Inject(f) => self.apply_fault(f),
-                Control::SetParam {
-                    vehicle,
-                    name,
-                    value,
-                } => {
-                    for v in &mut self.vehicles {
-                        if vehicle.is_none_or(|k| k == v.index)
-                            && v.params.set(&name, value).is_ok()
-                        {
-                            v.apply_params();
-                        }
-                    }
-                }
-            }
+            self.world.queue(c);
         }
-        self.release_delayed(t);
-
-        if !self.ready_done && t >= self.cfg.ready_delay_s {
-            self.ready_done = true;
-            for v in &mut self.vehicles {
-                v.autopilot.commander.set_ready();
-            }
-        }
-
-        let wind = self.cfg.wind;
-        for v in &mut self.vehicles {
-            v.step(t, dt, &wind, self.wind_calm);
-            protocol::send_notices(v, &mut self.env);
-        }
-
-        self.tick += 1;
-        let t1 = self.tick as f64 * dt;
-        self.env.t_s = t1;
-        self.shared
-            .sim_time_bits
-            .store(t1.to_bits(), Ordering::Release);
-
         let elapsed = self.busy_window_start.elapsed().as_secs_f64();
         if elapsed >= 1.0 {
-            self.env.load_permille = ((self.busy_s / elapsed) * 1000.0).min(1000.0) as u16;
+            self.world.env.load_permille = ((self.busy_s / elapsed) * 1000.0).min(1000.0) as u16;
             self.busy_s = 0.0;
             self.busy_window_start = Instant::now();
         }
-        let pack = self.cfg.pack_datagrams;
-        for v in &mut self.vehicles {
-            telemetry::send_due(v, &mut self.env);
-            if pack {
-                v.flush(&mut self.env);
-            }
-        }
-
-        for (slot, v) in self.truth_scratch.iter_mut().zip(&self.vehicles) {
-            *slot = v.truth(t1);
-        }
+        self.world.step();
+        let t1 = self.world.t_s();
+        self.shared
+            .sim_time_bits
+            .store(t1.to_bits(), Ordering::Release);
         if let Ok(mut shared) = self.shared.truth.lock() {
-            shared.copy_from_slice(&self.truth_scratch);
+            shared.copy_from_slice(&self.world.truth);
         }
-        if let (Some(log), Some(cfg)) = (&mut self.truth_log, &self.cfg.truth_log) {
-            if self.tick.is_multiple_of(u64::from(cfg.every_steps)) {
-                for t in &self.truth_scratch {
+        if let (Some(log), Some(cfg)) = (&mut self.truth_log, &self.world.cfg.truth_log) {
+            if self.world.tick.is_multiple_of(u64::from(cfg.every_steps)) {
+                for t in &self.world.truth {
                     log.write(t).context("cannot write the truth log")?;
                 }
             }
         }
         if t1 + 1e-9 >= self.next_status_s {
             self.print_status(t1);
-            self.next_status_s += self.cfg.status_period_s.unwrap_or(f64::INFINITY);
+            self.next_status_s += self.world.cfg.status_period_s.unwrap_or(f64::INFINITY);
         }
         Ok(())
-    }
-
-    fn release_delayed(&mut self, t: f64) {
-        while let Some(d) = self.env.delay.pop_due(t) {
-            match d.direction {
-                Direction::Down => {
-                    if let Some(link) = self
-                        .vehicles
-                        .get_mut(d.vehicle)
-                        .and_then(|v| v.links.get_mut(d.link))
-                    {
-                        link.send_raw(&d.bytes, d.addr);
-                    }
-                }
-                Direction::Up => {
-                    let World {
-                        vehicles,
-                        env,
-                        counters,
-                        ..
-                    } = self;
-                    if let Some(inst) = vehicles.get_mut(d.vehicle) {
-                        protocol::handle_datagram(inst, d.link, &d.bytes, d.addr, env, counters);
-                    }
-                }
-            }
-            self.env.delay.recycle(d);
-        }
     }
 
     fn print_status(&self, t_s: f64) {
         let stdout = io::stdout();
         let mut out = stdout.lock();
-        let max = self.cfg.status_max_vehicles;
-        for tr in self.truth_scratch.iter().take(max) {
+        let max = self.world.cfg.status_max_vehicles;
+        let truth = &self.world.truth;
+        for tr in truth.iter().take(max) {
             let mode = match (tr.main_mode, tr.sub_mode) {
                 (6, _) => FlightMode::Offboard.name(),
                 (4, 6) => FlightMode::Land.name(),
@@ -724,20 +528,16 @@ impl World {
                 if tr.frozen { " frozen" } else { "" },
             );
         }
-        let n = self.truth_scratch.len();
+        let n = truth.len();
         if n > max {
-            let armed = self.truth_scratch.iter().filter(|t| t.armed).count();
-            let offboard = self
-                .truth_scratch
-                .iter()
-                .filter(|t| t.main_mode == 6)
-                .count();
-            let landed = self.truth_scratch.iter().filter(|t| t.landed).count();
+            let armed = truth.iter().filter(|t| t.armed).count();
+            let offboard = truth.iter().filter(|t| t.main_mode == 6).count();
+            let landed = truth.iter().filter(|t| t.landed).count();
             let _ = writeln!(
                 out,
                 "[{t_s:8.1} s] ... {} more; all {n}: {armed} armed, {offboard} in Offboard, {landed} landed, load {:.0} %",
                 n - max,
-                f64::from(self.env.load_permille) / 10.0
+                f64::from(self.world.env.load_permille) / 10.0
             );
         }
         let _ = out.flush();

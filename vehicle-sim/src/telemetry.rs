@@ -117,11 +117,17 @@ pub fn sys_status(inst: &Instance, env: &Env) -> SYS_STATUS_DATA {
         | MavSysStatusSensor::MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
         | MavSysStatusSensor::MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
         | MavSysStatusSensor::MAV_SYS_STATUS_AHRS;
-    let health = if inst.autopilot.commander.ready() {
+    let c = &inst.autopilot.commander;
+    let mut health = if c.ready() {
         sensors
     } else {
         sensors & !MavSysStatusSensor::MAV_SYS_STATUS_AHRS
     };
+    // PX4 reports "arming would be allowed in this mode" in the health word only; MAVSDK's
+    // `is_armable` reads exactly this bit.
+    if c.can_arm(env.t_s) {
+        health |= MavSysStatusSensor::MAV_SYS_STATUS_PREARM_CHECK;
+    }
     let errors: u64 = inst.links.iter().map(|l| l.stats.rx.errors()).sum();
     SYS_STATUS_DATA {
         onboard_control_sensors_present: sensors,

@@ -11,8 +11,9 @@ use nalgebra::{UnitQuaternion, Vector3};
 /// The true state of one vehicle at `t_s`.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct VehicleTruth {
-    /// Index from 0 (system id − 1).
+    /// Index from 0.
     pub index: usize,
+    /// [`crate::config::system_id_for`] of the index.
     pub system_id: u8,
     /// Simulated time, s.
     pub t_s: f64,

@@ -1,5 +1,6 @@
 //! The physical vehicle around the rigid body: motor lag, actuator limits, linear drag against
-//! the wind, ground contact and the landed state. Pure: the caller passes `dt` and the wind.
+//! the wind, angular damping, ground contact and the landed state. Pure: the caller passes `dt`
+//! and the wind.
 //!
 //! Ground contact is a flat NED plane at `ground_z_m` (positive down). Touching it is inelastic;
 //! while the thrust cannot lift the vehicle it rests level on its legs (position, velocity and
@@ -21,6 +22,8 @@ pub struct Airframe {
     pub motor_tau_s: f64,
     /// Linear drag, N per m/s of velocity relative to the air. Wind acts only through it.
     pub drag_n_per_mps: f64,
+    /// Angular damping, N m per rad/s of body rate (PX4 SIH's SIH_KDW). 0 = none.
+    pub angular_drag_nm_per_radps: f64,
     /// NED z of the ground plane, m; `None` for no ground (the paper scenario flies at z > 0).
     pub ground_z_m: Option<f64>,
 }
@@ -38,25 +41,34 @@ impl Airframe {
             },
             motor_tau_s: 0.02,
             drag_n_per_mps: 0.0,
+            angular_drag_nm_per_radps: 0.0,
             ground_z_m: None,
         }
     }
 
     /// A 1.5 kg quadrotor close to PX4's SITL iris: 4 × 7.5 N, `I = diag(0.029, 0.029, 0.055)`,
-    /// 0.6/0.6/0.15 N·m torque limits, 20 ms motor lag, light drag, ground at z = 0.
+    /// 0.6/0.6/0.15 N·m torque limits, 20 ms motor lag, ground at z = 0, and PX4 SIH's drag per
+    /// kilogram (1 N/(m/s) per kg, so 1.5 N/(m/s)): the same terminal speeds as a SIH vehicle.
     pub fn quad() -> Self {
+        let mass_kg = 1.5;
         Self {
             params: VehicleParams {
-                mass_kg: 1.5,
+                mass_kg,
                 inertia_kgm2: nalgebra::Matrix3::from_diagonal(&Vector3::new(0.029, 0.029, 0.055)),
                 thrust_max_n: 30.0,
                 torque_max_nm: Vector3::new(0.6, 0.6, 0.15),
                 gravity_mps2: 9.81,
             },
             motor_tau_s: 0.02,
-            drag_n_per_mps: 0.25,
+            drag_n_per_mps: mass_kg * crate::px4_sih::DRAG_N_PER_MPS_PER_KG,
+            angular_drag_nm_per_radps: 0.0,
             ground_z_m: Some(0.0),
         }
+    }
+
+    /// PX4 v1.15 SIH's default quadrotor (see [`crate::px4_sih`]).
+    pub fn px4_sih() -> Self {
+        crate::px4_sih::airframe()
     }
 
     /// Normalised thrust that balances gravity.
@@ -176,8 +188,10 @@ impl VehiclePhysics {
             self.rest_on_ground();
         } else {
             let f_ext_n = (wind_ned_mps - self.body.state.v_mps) * self.airframe.drag_n_per_mps;
+            let tau_ext_nm = -self.body.state.w_radps * self.airframe.angular_drag_nm_per_radps;
             let actuator = self.actuator;
-            self.body.step(&actuator, &f_ext_n, dt_s);
+            self.body
+                .step_with_torque(&actuator, &f_ext_n, &tau_ext_nm, dt_s);
             self.resolve_ground_contact();
         }
         self.angular_accel = (self.body.state.w_radps - w_before) / dt_s;
@@ -374,6 +388,110 @@ mod tests {
             (v.state().v_mps.x - 2.0).abs() < 0.01,
             "vx {}",
             v.state().v_mps.x
+        );
+    }
+
+    /// Flies `airframe` from rest high up with the body tilted by `roll_rad` and no torque, at the
+    /// thrust whose vertical part balances gravity, and returns the velocity after `seconds`.
+    fn velocity_under_constant_tilt(
+        airframe: &Airframe,
+        roll_rad: f64,
+        seconds: f64,
+    ) -> Vector3<f64> {
+        let q = UnitQuaternion::from_euler_angles(roll_rad, 0.0, 0.0);
+        let s = RigidBodyState {
+            q: *q.quaternion(),
+            ..RigidBodyState::at_rest(Vector3::new(0.0, 0.0, -1000.0))
+        };
+        let cmd = Wrench {
+            thrust_n: airframe.params.hover_thrust_n() / roll_rad.cos(),
+            torque_nm: Vector3::zeros(),
+        };
+        let mut v = VehiclePhysics::new(airframe.clone(), s, true);
+        v.release(&cmd);
+        for _ in 0..(seconds / 0.004).round() as usize {
+            v.step(&cmd, &Vector3::zeros(), 0.004);
+        }
+        v.state().v_mps
+    }
+
+    #[test]
+    fn px4_sih_terminal_velocity_under_a_constant_tilt_is_set_by_a_1_n_per_mps_drag() {
+        let a = Airframe::px4_sih();
+        let roll = 10f64.to_radians();
+        // Tilted thrust m g tan(roll) sideways against drag k v: time constant m / k = 1 s.
+        let v = velocity_under_constant_tilt(&a, roll, 25.0);
+        let sideways_force_n = a.params.hover_thrust_n() * roll.tan();
+        let measured_drag = sideways_force_n / v.y.abs();
+        assert!(
+            (measured_drag - 1.0).abs() < 1e-6,
+            "drag {measured_drag} N/(m/s) from v = {v}"
+        );
+        assert!(v.z.abs() < 1e-6 && v.x.abs() < 1e-9, "level flight: {v}");
+    }
+
+    #[test]
+    fn the_built_in_quad_has_px4_sih_drag_per_kilogram_so_the_same_terminal_speed() {
+        let roll = 10f64.to_radians();
+        let sih = velocity_under_constant_tilt(&Airframe::px4_sih(), roll, 25.0);
+        let quad = velocity_under_constant_tilt(&Airframe::quad(), roll, 25.0);
+        assert!(
+            (sih.y - quad.y).abs() < 1e-6,
+            "SIH {} m/s, quad {} m/s",
+            sih.y,
+            quad.y
+        );
+    }
+
+    #[test]
+    fn px4_sih_motor_lag_has_a_50_ms_time_constant_measured_from_a_step() {
+        let a = Airframe::px4_sih();
+        let hover = hover_command(&a);
+        let mut v = VehiclePhysics::new(
+            a.clone(),
+            RigidBodyState::at_rest(Vector3::new(0.0, 0.0, -100.0)),
+            true,
+        );
+        v.release(&hover);
+        let step_n = 6.0;
+        let cmd = Wrench {
+            thrust_n: hover.thrust_n + step_n,
+            torque_nm: Vector3::zeros(),
+        };
+        let dt = 0.004;
+        let target = hover.thrust_n + step_n * (1.0 - (-1.0f64).exp());
+        let (mut t, mut before) = (0.0, hover.thrust_n);
+        let t63 = loop {
+            let now = v.step(&cmd, &Vector3::zeros(), dt).applied.thrust_n;
+            t += dt;
+            if now >= target {
+                break t - dt * (now - target) / (now - before);
+            }
+            before = now;
+            assert!(t < 1.0, "never reached 63 %");
+        };
+        // Linear interpolation inside one 4 ms step of an exponential: good to a quarter step.
+        assert!((t63 - 0.05).abs() < dt / 4.0, "63 % after {t63} s");
+    }
+
+    #[test]
+    fn px4_sih_angular_drag_slows_a_spin_with_the_time_constant_izz_over_kdw() {
+        let a = Airframe::px4_sih();
+        let spin = RigidBodyState {
+            w_radps: Vector3::new(0.0, 0.0, 1.0),
+            ..RigidBodyState::at_rest(Vector3::new(0.0, 0.0, -100.0))
+        };
+        let mut v = VehiclePhysics::new(a.clone(), spin, true);
+        v.release(&hover_command(&a));
+        let seconds = 1.2;
+        for _ in 0..(seconds / 0.004f64).round() as usize {
+            v.step(&hover_command(&a), &Vector3::zeros(), 0.004);
+        }
+        // I_zz w' = -KDW w: w = exp(-KDW t / I_zz), 1/e after I_zz / KDW = 1.2 s.
+        let w = v.state().w_radps.z;
+        assert!(
+            (w - (-1.0f64).exp()).abs() < 1e-3,
+            "yaw rate {w} after {seconds} s"
         );
     }
 }

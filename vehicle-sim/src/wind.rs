@@ -5,6 +5,7 @@
 use nalgebra::Vector3;
 use serde::Deserialize;
 
+use crate::bounds;
 use crate::rng::gaussian;
 
 /// Wind seen by every vehicle (each vehicle draws its own gusts).
@@ -32,6 +33,17 @@ impl Default for WindConfig {
 impl WindConfig {
     pub fn is_calm(&self) -> bool {
         self.gust_std_mps == 0.0 && self.mean_ned_mps.iter().all(|v| *v == 0.0)
+    }
+
+    /// Checks every value against its range; `names` are what the mean wind, the gust std and
+    /// the gust time are called where they came from (options or file keys).
+    pub fn validate(&self, names: [&str; 3]) -> Result<(), String> {
+        for (axis, v) in ["north", "east", "down"].iter().zip(self.mean_ned_mps) {
+            bounds::WIND_MPS.check(&format!("{} ({axis})", names[0]), v)?;
+        }
+        bounds::GUST_STD_MPS.check(names[1], self.gust_std_mps)?;
+        bounds::GUST_TAU_S.check(names[2], self.gust_tau_s)?;
+        Ok(())
     }
 }
 
