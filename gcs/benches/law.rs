@@ -4,7 +4,7 @@
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 use gcs::law::{
-    CtrlState, Edge, FormationGraph, FormationLaw, Gains, Measurement, Quat, ReferenceKind,
+    Common, CtrlState, Edge, FormationGraph, FormationLaw, Gains, Measurement, Quat, ReferenceKind,
     VehicleModel,
 };
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
@@ -93,8 +93,14 @@ fn bench_rate_step(c: &mut Criterion) {
             let name = if random { "random" } else { "ring" };
             group.bench_with_input(BenchmarkId::new(name, n), &n, |b, _| {
                 b.iter(|| {
-                    law.step_rate(t, 0.02, |s| reference.sample(s), &meas, &mut states)
-                        .unwrap();
+                    law.step_rate(
+                        t,
+                        0.02,
+                        &Common(|s| reference.sample(s)),
+                        &meas,
+                        &mut states,
+                    )
+                    .unwrap();
                     t += 0.02;
                 })
             });

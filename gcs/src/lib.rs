@@ -5,11 +5,15 @@
 //! Layout:
 //! - [`law`]: the paper's control law, pure (no I/O, no clock, no MAVLink types).
 //! - [`paper`]: the paper's Section VII scenario closed offline with the vehicle model.
+//! - [`plan`]: the reference and the formation offsets over time, and the checks on changes.
 //! - [`service`]: the MAVLink ground-control service around the law (links, flight sequence,
 //!   control tick, recording).
+//! - [`api`]: the HTTP/WebSocket API and the embedded dashboard.
 //! - [`cli`]: the `gcs` subcommands.
 
+pub mod api;
 pub mod cli;
 pub mod law;
 pub mod paper;
+pub mod plan;
 pub mod service;

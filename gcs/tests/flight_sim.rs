@@ -1,6 +1,7 @@
-//! The service flying `vehicle-sim` in-process over UDP loopback, the paper scenario at 50 Hz:
-//! convergence with real and with NaN velocity fields (the service never reads them, so the
-//! trajectories must agree), under packet loss and latency, and with a vehicle cut off.
+//! The service flying `vehicle-sim` in-process, the paper scenario at 50 Hz: identical
+//! trajectories with real and NaN velocity fields (lockstep, simulated clock), convergence over
+//! UDP in real time, under packet loss and latency, with a vehicle cut off, and with one vehicle
+//! held, resumed and landed through the service's handle.
 
 mod support;
 
@@ -8,105 +9,70 @@ use std::time::Duration;
 
 use gcs::service::events::EventKind;
 use gcs::service::fleet::Phase;
+use gcs::service::handle::VehicleAction;
+use support::lockstep::LockstepFlight;
 use support::{demo_config_ephemeral, formation_error, start, velocity_error, Sample};
 use vehicle_sim::faults::{Impairment, VelocityFields};
-use vehicle_sim::Fault;
+use vehicle_sim::{Fault, SimConfig};
 
 const ALL: [usize; 4] = [0, 1, 2, 3];
 
-fn final_errors(cfg: &gcs::service::Config, samples: &[Sample], among: &[usize]) -> (f64, f64) {
+fn final_errors(samples: &[Sample], among: &[usize]) -> (f64, f64) {
     let last = samples.last().unwrap();
-    (
-        formation_error(cfg, last, among),
-        velocity_error(last, among),
-    )
+    (formation_error(last, among), velocity_error(last, among))
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn paper_scenario_converges_with_real_and_with_nan_velocity_fields() {
-    let cfg = demo_config_ephemeral();
-    let (real, nan) = tokio::join!(
-        start(cfg.clone(), |c| c.velocity_fields = VelocityFields::Real),
-        start(cfg.clone(), |c| c.velocity_fields = VelocityFields::Nan),
-    );
-    let every = Duration::from_millis(250);
-    let (a, b) = tokio::join!(
-        real.record_until(60.0, every),
-        nan.record_until(60.0, every)
-    );
-    let (fe_a, ve_a) = final_errors(&cfg, &a, &ALL);
-    let (fe_b, ve_b) = final_errors(&cfg, &b, &ALL);
-    eprintln!("real velocity fields: formation {fe_a:.4} m, velocity {ve_a:.4} m/s");
-    eprintln!("NaN velocity fields:  formation {fe_b:.4} m, velocity {ve_b:.4} m/s");
-    assert!(
-        fe_a < 0.05 && ve_a < 0.05,
-        "real: formation {fe_a} m, velocity {ve_a} m/s"
-    );
-    assert!(
-        fe_b < 0.05 && ve_b < 0.05,
-        "NaN: formation {fe_b} m, velocity {ve_b} m/s"
-    );
-    // The NaN run really published NaN: nothing was dropped for it because nothing read it.
-    for j in 0..4 {
-        assert_eq!(
-            nan.service.shared.store.get(j).drops.non_finite,
-            0,
-            "a velocity field was inspected"
-        );
-    }
-    // Same law time, same trajectory, up to the scheduling of two real-time runs: the service
-    // never reads the velocity fields, so nothing else differs. Alone on the machine the two
-    // runs stay within 0.1 m of each other (0.02 m once converged); with other flights competing
-    // for the two cores, a few ms of tick jitter during the transient (rates at their limit) has
-    // been seen to grow into 1.3 m, which then persists as an offset of the whole formation
-    // (nothing in the law anchors absolute position). Velocities carry no such memory, so after
-    // convergence they must agree closely; a service that used the NaN fields would not fly.
-    let mut worst_dp: f64 = 0.0;
-    let mut worst_dv_late: f64 = 0.0;
-    let mut worst_at = 0.0;
-    let mut compared = 0;
-    for sa in a.iter().filter(|s| s.t_law_s > 1.0) {
-        let sb = b
-            .iter()
-            .min_by(|x, y| {
-                (x.t_law_s - sa.t_law_s)
-                    .abs()
-                    .total_cmp(&(y.t_law_s - sa.t_law_s).abs())
-            })
-            .unwrap();
-        let dt = sb.t_law_s - sa.t_law_s;
-        if dt.abs() > 0.05 {
-            continue;
-        }
-        compared += 1;
-        for j in 0..4 {
-            let pb = sb.truth[j].p_ned_m - sb.truth[j].v_ned_mps * dt;
-            let d = (sa.truth[j].p_ned_m - pb).norm();
-            if d > worst_dp {
-                worst_dp = d;
-                worst_at = sa.t_law_s;
-            }
-            if sa.t_law_s > 20.0 {
-                worst_dv_late =
-                    worst_dv_late.max((sa.truth[j].v_ned_mps - sb.truth[j].v_ned_mps).norm());
-            }
+/// The claim "the service never reads a velocity field" as identity: the same deterministic
+/// tick schedule (lockstep, simulated clock) with real and with NaN velocity fields on the wire
+/// gives the same trajectories to 1e-9 m.
+#[test]
+fn real_and_nan_velocity_fields_fly_identical_trajectories_in_lockstep() {
+    let run = |fields: VelocityFields| {
+        let mut sim = SimConfig::paper(4).unwrap();
+        sim.velocity_fields = fields;
+        sim.ready_delay_s = 0.2;
+        let mut f = LockstepFlight::new(demo_config_ephemeral(), sim);
+        f.engage(5.0);
+        let mut path = Vec::new();
+        f.run_until(30.0, |f| {
+            path.push(f.truth().iter().map(|t| t.p_ned_m).collect::<Vec<_>>())
+        });
+        (path, f.velocity_fields, f.formation_error_m())
+    };
+    let (real, real_counts, fe_real) = run(VelocityFields::Real);
+    let (nan, nan_counts, _) = run(VelocityFields::Nan);
+    // The NaN run really carried NaN on the wire, in every position frame; the real one none.
+    assert!(nan_counts.position_frames > 1000, "{nan_counts:?}");
+    assert_eq!(nan_counts.nan_velocity_frames, nan_counts.position_frames);
+    assert_eq!(real_counts.nan_velocity_frames, 0);
+    assert_eq!(real.len(), nan.len());
+    let mut worst: f64 = 0.0;
+    for (a, b) in real.iter().zip(&nan) {
+        for (p, q) in a.iter().zip(b) {
+            worst = worst.max((p - q).norm());
         }
     }
     eprintln!(
-        "the two runs: largest position difference {worst_dp:.4} m (t = {worst_at:.1} s), \
-         largest velocity difference after 20 s {worst_dv_late:.4} m/s, {compared} instants compared"
+        "{} ticks compared, largest position difference {worst:.3e} m; formation error at 30 s {fe_real:.4} m",
+        real.len()
     );
-    assert!(compared > 100, "too few instants matched: {compared}");
+    assert!(worst <= 1e-9, "trajectories differ by {worst} m");
+    // And it is a flight worth comparing: the formation converged.
+    assert!(fe_real < 0.05, "formation error {fe_real} m");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn paper_scenario_converges_over_udp_in_real_time() {
+    let cfg = demo_config_ephemeral();
+    let f = start(cfg.clone(), |c| c.velocity_fields = VelocityFields::Nan).await;
+    let s = f.record_until(60.0, Duration::from_millis(500)).await;
+    let (fe, ve) = final_errors(&s, &ALL);
+    eprintln!("over UDP, NaN velocity fields: formation {fe:.4} m, velocity {ve:.4} m/s");
     assert!(
-        worst_dp < 2.5,
-        "trajectories differ by {worst_dp} m at t = {worst_at} s"
+        fe < 0.05 && ve < 0.05,
+        "formation {fe} m, velocity {ve} m/s"
     );
-    assert!(
-        worst_dv_late < 0.05,
-        "velocities differ by {worst_dv_late} m/s after convergence"
-    );
-    real.service.stop().await;
-    nan.service.stop().await;
+    f.service.stop().await;
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -124,7 +90,7 @@ async fn converges_with_ten_percent_loss_and_20_ms_latency_each_way() {
     })
     .await;
     let s = f.record_until(60.0, Duration::from_millis(500)).await;
-    let (fe, ve) = final_errors(&cfg, &s, &ALL);
+    let (fe, ve) = final_errors(&s, &ALL);
     eprintln!("10 % loss, 20 ms each way: formation {fe:.4} m, velocity {ve:.4} m/s");
     // Looser than the clean run: 40 ms of round-trip delay and lost setpoints cost some accuracy.
     assert!(fe < 0.15, "formation error {fe} m");
@@ -145,7 +111,7 @@ async fn a_vehicle_cut_off_at_20_s_leaves_the_others_in_formation() {
         })
         .unwrap();
     let s = f.record_until(60.0, Duration::from_millis(500)).await;
-    let (fe, ve) = final_errors(&cfg, &s, &[0, 2]);
+    let (fe, ve) = final_errors(&s, &[0, 2]);
     eprintln!("after the cut: formation of uav1/uav3 {fe:.4} m, velocity {ve:.4} m/s");
     assert!(fe < 0.05, "uav1/uav3 formation error {fe} m");
     assert!(ve < 0.05, "uav1/uav3 velocity error {ve} m/s");
@@ -183,19 +149,42 @@ async fn hold_resume_and_land_one_vehicle_while_the_others_fly() {
     let f = start(cfg.clone(), |_| {}).await;
     f.record_until(8.0, Duration::from_millis(200)).await;
     let svc = &f.service;
-    let uav4 = svc.vehicle("uav4").unwrap();
-    assert!(svc.vehicle("uav9").is_err());
-    svc.hold(uav4).unwrap();
-    assert!(svc.hold(uav4).is_err(), "holding twice must be refused");
-    let held = wait_for(|| {
+    let h = &f.handle;
+    let uav4 = h.vehicle_index("uav4").unwrap();
+    assert!(h.vehicle_index("uav9").is_err());
+    let held = h
+        .vehicle_command("uav4", VehicleAction::Hold)
+        .await
+        .unwrap();
+    assert!(held.ok, "{held:?}");
+    assert!(
+        held.results
+            .iter()
+            .any(|r| r.command == "MAV_CMD_DO_SET_MODE" && r.result == "MAV_RESULT_ACCEPTED"),
+        "the answer carries the vehicle's COMMAND_ACK: {held:?}"
+    );
+    let again = h
+        .vehicle_command("uav4", VehicleAction::Hold)
+        .await
+        .unwrap_err();
+    assert_eq!(
+        again.kind,
+        gcs::service::handle::ErrorKind::Conflict,
+        "holding twice must be refused"
+    );
+    let in_hold = wait_for(|| {
         f.sim
             .vehicle_truth(uav4)
             .is_some_and(|t| t.main_mode == 4 && t.sub_mode == 3)
     })
     .await;
-    assert!(held, "uav4 never switched to PX4 Hold");
+    assert!(in_hold, "uav4 never switched to PX4 Hold");
     f.record_until(14.0, Duration::from_millis(200)).await;
-    svc.resume(uav4).unwrap();
+    let resumed = h
+        .vehicle_command("uav4", VehicleAction::Resume)
+        .await
+        .unwrap();
+    assert!(resumed.ok, "{resumed:?}");
     let back = wait_for(|| svc.phases()[uav4] == Phase::Flying).await;
     assert!(
         back,
@@ -203,13 +192,17 @@ async fn hold_resume_and_land_one_vehicle_while_the_others_fly() {
         svc.shared.events.history()
     );
     let s = f.record_until(40.0, Duration::from_millis(500)).await;
-    let (fe, ve) = final_errors(&cfg, &s, &ALL);
+    let (fe, ve) = final_errors(&s, &ALL);
     eprintln!("after hold and resume of uav4: formation {fe:.4} m, velocity {ve:.4} m/s");
     assert!(
         fe < 0.05 && ve < 0.05,
         "formation {fe} m, velocity {ve} m/s"
     );
-    svc.land(uav4);
+    let landed = h
+        .vehicle_command("uav4", VehicleAction::Land)
+        .await
+        .unwrap();
+    assert!(landed.ok, "{landed:?}");
     let landing = wait_for(|| {
         f.sim
             .vehicle_truth(uav4)

@@ -45,6 +45,7 @@ fn case() -> impl Strategy<Value = Case> {
                     psi: c,
                     xi_hat: d,
                     u: e,
+                    ..CtrlState::default()
                 }
             });
         let meas = (wide_v3(), v3(3.2), v3(20.0)).prop_map(|(p, e, w)| Measurement {

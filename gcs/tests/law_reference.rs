@@ -105,6 +105,7 @@ fn torque_mode_matches_the_independent_implementation() {
                 psi: v3(&inp["psi"][j]),
                 xi_hat: v3(&inp["xi_hat"][j]),
                 u: v3(&inp["u"][j]),
+                ..CtrlState::default()
             })
             .collect();
         law.evaluate(

@@ -3,7 +3,7 @@
 //! the service's 50 Hz with the measurements held over each tick. With `Ω ≡ 0` the paper's
 //! Lyapunov argument holds term by term, so the formation must converge as in torque mode.
 
-use gcs::law::{CtrlState, FormationLaw, Measurement, OutputMode, VehicleModel};
+use gcs::law::{Common, CtrlState, FormationLaw, Measurement, OutputMode, VehicleModel};
 use gcs::paper::{measure, table_i};
 use nalgebra::{Quaternion, Vector3};
 use vehicle_sim::model::{RigidBodyState, VehicleParams};
@@ -58,6 +58,7 @@ fn rate_mode_with_an_ideal_inner_loop_converges_at_50_hz() {
     let sub = 20;
     let mut t = 0.0;
     let mut worst_thrust: f64 = 0.0;
+    let mut worst_lag: f64 = 0.0;
     for _ in 0..(60.0 / tick_s) as usize {
         let sp: Vec<(f64, V3)> = law
             .evals()
@@ -71,14 +72,28 @@ fn rate_mode_with_an_ideal_inner_loop_converges_at_50_hz() {
             worst_thrust = worst_thrust.max(sp[j].0);
         }
         measure(&plants, &mut meas);
-        law.step_rate(t, tick_s, |s| reference.sample(s), &meas, &mut states)
-            .unwrap();
+        law.step_rate(
+            t,
+            tick_s,
+            &Common(|s| reference.sample(s)),
+            &meas,
+            &mut states,
+        )
+        .unwrap();
         t += tick_s;
-        // Ω is the inner loop's tracking error; the ideal loop keeps it at the one-tick lag only.
-        for e in law.evals() {
-            assert!(e.omega_err.norm().is_finite());
+        // Ω is the inner loop's tracking error. The ideal loop flew last tick's setpoint exactly,
+        // so the measured rate is that setpoint and Ω is precisely the one-tick lag of ω_c.
+        for (j, e) in law.evals().iter().enumerate() {
+            let lag = sp[j].1 - e.rate_sp;
+            assert!(
+                (e.omega_err - lag).norm() <= 1e-9 * (1.0 + lag.norm()),
+                "vehicle {j} at t = {t}: Ω = {:?}, ω_c lag {lag:?}",
+                e.omega_err
+            );
+            worst_lag = worst_lag.max(lag.norm());
         }
     }
+    eprintln!("largest one-tick change of ω_c: {worst_lag:.3e} rad/s");
     let vd = reference.sample(t).v;
     let g = law.graph();
     let mut formation: f64 = 0.0;

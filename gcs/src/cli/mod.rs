@@ -1,12 +1,78 @@
-//! The command-line front ends, one file per subcommand; `main.rs` only parses and dispatches.
+//! The command-line front ends, one file per subcommand; `main.rs` only calls [`main`].
+//!
+//! Every number an option takes is range-checked before anything starts, with the option and the
+//! accepted range in the error ([`RunArgs::validate`](run::RunArgs::validate) and its siblings),
+//! and `gcs run` / `gcs demo` end with an [`Exit`] code that says how the flight went.
 
 pub mod demo;
 pub mod paper;
 pub mod run;
 
+use std::net::SocketAddr;
 use std::time::Duration;
 
+use clap::{Args, Parser, Subcommand};
+
+use crate::service::config::Range;
+use crate::service::fleet::Phase;
 use crate::service::Service;
+
+/// Velocity-free formation flight over MAVLink: the law of "Formation Control of VTOL UAVs
+/// Without Linear-Velocity Measurements" as a ground-control service. It reads only position
+/// (LOCAL_POSITION_NED x, y, z) and attitude (ATTITUDE_QUATERNION) and sends body-rate + thrust
+/// setpoints (SET_ATTITUDE_TARGET). Exit status: 0 every vehicle flew and landed; 1 an error
+/// (configuration, sockets, the law refused); 2 a command-line error; 3 a vehicle was lost,
+/// failed or never flew; 4 a landing was not confirmed (timeout, or a second Ctrl-C).
+#[derive(Debug, Parser)]
+#[command(name = "gcs", version, about)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Fly the formation of a configuration file over MAVLink (PX4 SITL, vehicles, vehicle-sim),
+    /// with the HTTP/WebSocket API and the dashboard.
+    Run(run::RunArgs),
+    /// Start the bundled simulator and the service together, with the dashboard, nothing to edit.
+    Demo(demo::DemoArgs),
+    /// Reproduce the paper's Section VII offline (torque mode, Table I): CSV, Fig. 1, Fig. 2 and a
+    /// summary.
+    Paper(paper::PaperArgs),
+}
+
+/// How a flight ended, as the process's exit status.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Exit {
+    /// Every vehicle flew and is down.
+    Ok = 0,
+    /// The service could not start or failed (configuration, sockets, the law).
+    Error = 1,
+    /// The command line was wrong (clap's own code).
+    Usage = 2,
+    /// A vehicle was lost, failed, or never flew; every vehicle that flew is down.
+    VehicleTrouble = 3,
+    /// Not every landing was confirmed (timeout, or a second Ctrl-C).
+    LandingIncomplete = 4,
+}
+
+/// Parses the command line and runs the subcommand.
+pub fn main() -> std::process::ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Run(args) => run::main(args),
+        Command::Demo(args) => demo::main(args),
+        Command::Paper(args) => paper::main(args).map(|()| Exit::Ok),
+    };
+    match result {
+        Ok(exit) => std::process::ExitCode::from(exit as u8),
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::from(Exit::Error as u8)
+        }
+    }
+}
 
 /// Starts the `tracing` subscriber: `RUST_LOG` when set, `info` otherwise.
 pub fn init_tracing() {
@@ -19,15 +85,74 @@ pub fn init_tracing() {
         .try_init();
 }
 
-/// Flies until Ctrl-C (or `duration_s`), then lands every airborne vehicle before returning; a
-/// second Ctrl-C stops waiting for the landings.
+/// Checks a numeric option's value.
+pub fn check(option: &str, x: f64, range: Range) -> anyhow::Result<f64> {
+    range
+        .check(option, x)
+        .map_err(|e| anyhow::anyhow!("{}: {}", e.key, e.reason))
+}
+
+/// The longest `--duration-s` accepted, s (about 115 days).
+pub const MAX_DURATION_S: f64 = 1e7;
+/// Accepted `--duration-s`.
+pub const DURATION: Range = Range::above(0.0, MAX_DURATION_S);
+/// Accepted `--land-timeout-s`.
+pub const LAND_TIMEOUT: Range = Range::above(0.0, 86_400.0);
+
+/// The API options of `run` and `demo`.
+#[derive(Debug, Clone, Args)]
+pub struct ApiArgs {
+    /// Serve the HTTP/WebSocket API and the dashboard on ADDR (IP:PORT); default: the
+    /// configuration's `service.api`, else 127.0.0.1:8080. A non-loopback address needs a token.
+    #[arg(long, value_name = "ADDR")]
+    pub api: Option<SocketAddr>,
+    /// No API and no dashboard.
+    #[arg(long, conflicts_with = "api")]
+    pub no_api: bool,
+    /// Require `Authorization: Bearer TOKEN` on every mutating request and the WebSocket
+    /// (overrides `service.api_token_file`).
+    #[arg(long, value_name = "TOKEN")]
+    pub api_token: Option<String>,
+}
+
+/// Starts the API as the options and the configuration say; returns where it listens.
+pub async fn start_api(service: &Service, args: &ApiArgs) -> anyhow::Result<Option<SocketAddr>> {
+    let cfg = &service.config;
+    let addr = match (args.no_api, args.api, cfg.api) {
+        (true, _, _) => return Ok(None),
+        (_, Some(a), _) => a,
+        (_, None, Some(a)) => a,
+        (_, None, None) => return Ok(None),
+    };
+    let token = match (&args.api_token, &cfg.api_token_file) {
+        (Some(t), _) => Some(t.clone()),
+        (None, Some(path)) => {
+            let t = std::fs::read_to_string(path)
+                .map_err(|e| anyhow::anyhow!("service.api_token_file {}: {e}", path.display()))?;
+            Some(t.trim().to_string())
+        }
+        (None, None) => None,
+    };
+    let opts = crate::api::ApiOptions {
+        addr,
+        token,
+        cors_origin: cfg.api_cors_origin.clone(),
+    };
+    let bound = crate::api::serve(service.handle(), opts).await?;
+    Ok(Some(bound))
+}
+
+/// Flies until Ctrl-C (or `duration_s`, or a shutdown through the handle), then lands every
+/// airborne vehicle before returning how it went; a second Ctrl-C stops waiting for the
+/// landings.
 pub async fn fly_until_stopped(
     service: Service,
     duration_s: Option<f64>,
     land_timeout_s: f64,
     stats_json: Option<&std::path::Path>,
-) {
+) -> Exit {
     let started = std::time::Instant::now();
+    let handle = service.handle();
     let stop = async {
         match duration_s {
             Some(d) => tokio::time::sleep(Duration::from_secs_f64(d)).await,
@@ -37,19 +162,36 @@ pub async fn fly_until_stopped(
     tokio::select! {
         _ = tokio::signal::ctrl_c() => tracing::info!("Ctrl-C: landing every vehicle (Ctrl-C again to exit now)"),
         _ = stop => tracing::info!("duration reached: landing every vehicle (Ctrl-C to exit now)"),
+        _ = handle.shut_down() => tracing::error!("the service stopped: PX4's offboard-loss failsafe takes over the vehicles"),
     }
     // The flight's figures, before the landing's idle ticks dilute them.
     let summary = service.summary(started.elapsed().as_secs_f64());
-    tokio::select! {
-        all = service.land_all(Duration::from_secs_f64(land_timeout_s)) => {
-            if all {
-                tracing::info!("every vehicle is down");
-            } else {
-                tracing::warn!("not every vehicle reported landed within {land_timeout_s} s");
+    let mut landed = false;
+    if !handle.is_shut_down() {
+        tokio::select! {
+            all = service.land_all(Duration::from_secs_f64(land_timeout_s)) => {
+                landed = all;
+                if all {
+                    tracing::info!("every vehicle is down");
+                } else {
+                    tracing::warn!("not every vehicle reported landed within {land_timeout_s} s");
+                }
             }
+            _ = tokio::signal::ctrl_c() => tracing::warn!("second Ctrl-C: exiting without waiting for the landings"),
         }
-        _ = tokio::signal::ctrl_c() => tracing::warn!("second Ctrl-C: exiting without waiting for the landings"),
     }
+    let phases = service.phases();
+    let trouble = service.shared.fleet.troubled();
+    let names: Vec<String> = service
+        .config
+        .vehicles
+        .iter()
+        .map(|v| v.name.clone())
+        .collect();
+    let failures = service
+        .shared
+        .task_failures
+        .load(std::sync::atomic::Ordering::Relaxed);
     service.stop().await;
     println!("{summary}");
     if let Some(path) = stats_json {
@@ -62,4 +204,49 @@ pub async fn fly_until_stopped(
             Err(e) => tracing::error!("--stats-json: {e}"),
         }
     }
+    let exit = if !landed || phases.iter().any(|p| p.airborne_possible()) {
+        Exit::LandingIncomplete
+    } else if !trouble.is_empty() || failures > 0 || phases.contains(&Phase::Failed) {
+        Exit::VehicleTrouble
+    } else {
+        Exit::Ok
+    };
+    match exit {
+        Exit::Ok => {}
+        Exit::LandingIncomplete => {
+            let up: Vec<&str> = phases
+                .iter()
+                .zip(&names)
+                .filter(|(p, _)| p.airborne_possible())
+                .map(|(_, n)| n.as_str())
+                .collect();
+            eprintln!(
+                "exit {}: landing not confirmed{}",
+                exit as u8,
+                if up.is_empty() {
+                    String::new()
+                } else {
+                    format!(" for {}", up.join(", "))
+                }
+            );
+        }
+        _ => {
+            let who: Vec<&str> = trouble.iter().map(|&j| names[j].as_str()).collect();
+            eprintln!(
+                "exit {}: vehicles lost, failed or never flown: {}{}",
+                exit as u8,
+                if who.is_empty() {
+                    "-".into()
+                } else {
+                    who.join(", ")
+                },
+                if failures > 0 {
+                    format!("; {failures} service task(s) failed")
+                } else {
+                    String::new()
+                }
+            );
+        }
+    }
+    exit
 }

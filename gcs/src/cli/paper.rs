@@ -7,7 +7,9 @@ use std::time::Instant;
 use anyhow::{bail, Context};
 use clap::Args;
 
+use super::check;
 use crate::paper::{self, plots, PaperOptions};
+use crate::service::config::Range;
 
 /// Options of `gcs paper`.
 #[derive(Debug, Args)]
@@ -15,13 +17,13 @@ pub struct PaperArgs {
     /// Directory for the CSV time series and the figures (created if missing).
     #[arg(long, default_value = "out/paper")]
     pub out: PathBuf,
-    /// Simulated duration, s.
+    /// Simulated duration, s, in (0, 1e5].
     #[arg(long, default_value_t = 60.0)]
     pub duration: f64,
-    /// Integration step (RK4, plant and controller together), s.
+    /// Integration step (RK4, plant and controller together), s, in [1e-6, 0.1].
     #[arg(long, default_value_t = 1e-3)]
     pub dt: f64,
-    /// Interval between recorded samples (CSV rows, figure points), s.
+    /// Interval between recorded samples (CSV rows, figure points), s, in [--dt, --duration].
     #[arg(long, default_value_t = 1e-2)]
     pub sample_dt: f64,
     /// Skip the figures (CSV and summary only).
@@ -29,23 +31,40 @@ pub struct PaperArgs {
     pub no_figures: bool,
 }
 
-pub fn main(args: PaperArgs) -> anyhow::Result<()> {
-    for (name, v) in [
-        ("--duration", args.duration),
-        ("--dt", args.dt),
-        ("--sample-dt", args.sample_dt),
-    ] {
-        if !(v.is_finite() && v > 0.0) {
-            bail!("{name} must be a positive number of seconds, got {v}");
+impl PaperArgs {
+    /// Range-checks every number before anything runs: the run's length, its step, and the
+    /// number of steps and samples they imply (which bound its time and memory).
+    pub fn validate(&self) -> anyhow::Result<()> {
+        check("--duration", self.duration, Range::above(0.0, 1e5))?;
+        check("--dt", self.dt, Range::closed(1e-6, 0.1))?;
+        check(
+            "--sample-dt",
+            self.sample_dt,
+            Range::closed(self.dt, self.duration.max(self.dt)),
+        )?;
+        if self.dt > self.duration {
+            bail!(
+                "--dt ({}) is longer than --duration ({})",
+                self.dt,
+                self.duration
+            );
         }
+        let steps = self.duration / self.dt;
+        if steps > 1e9 {
+            bail!("--duration / --dt = {steps:.3e} steps; at most 1e9 are accepted");
+        }
+        let samples = self.duration / self.sample_dt;
+        if samples > 1e7 {
+            bail!(
+                "--duration / --sample-dt = {samples:.3e} samples; at most 1e7 are kept in memory"
+            );
+        }
+        Ok(())
     }
-    if args.dt > args.duration {
-        bail!(
-            "--dt ({}) is longer than --duration ({})",
-            args.dt,
-            args.duration
-        );
-    }
+}
+
+pub fn main(args: PaperArgs) -> anyhow::Result<()> {
+    args.validate()?;
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
     let opts = PaperOptions {

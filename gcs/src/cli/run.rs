@@ -1,11 +1,12 @@
 //! `gcs run --config FILE`: fly the formation of a configuration file (PX4 SITL, real vehicles,
-//! or a `vehicle-sim` started separately).
+//! or a `vehicle-sim` started separately), with the API and the dashboard.
 
 use std::path::PathBuf;
 
 use anyhow::Context;
 use clap::Args;
 
+use super::{check, ApiArgs, Exit, DURATION, LAND_TIMEOUT};
 use crate::service::{Config, Service, ServiceOptions};
 
 /// The gain check, for the fastest reference the service accepts (any later change of `v_d` is
@@ -13,10 +14,14 @@ use crate::service::{Config, Service, ServiceOptions};
 pub fn print_gain_report(config: &Config) {
     println!(
         "gain check for the fastest reference the service accepts (sup‖v̇_d‖ ≤ {:.4} m/s²: the (26) \
-         limit less {:.0} %); the configured reference alone has sup‖v̇_d‖ = {:.4} m/s²",
+         limit less {:.0} %{}); the configured reference alone has sup‖v̇_d‖ = {:.4} m/s²",
         config.accel_limit_mps2(),
         config.accel_margin * 100.0,
-        config.reference.sup_accel_mps2()
+        config.observer.map_or(String::new(), |o| format!(
+            " and the disturbance compensation's {} m/s²",
+            o.max_mps2
+        )),
+        config.reference.sup_accel_mps2().abs()
     );
     println!("{}", crate::service::gain_report(config));
 }
@@ -30,28 +35,51 @@ pub struct RunArgs {
     /// Record a MAVLink telemetry log (flight.tlog) and the law's internals (law.csv) into DIR.
     #[arg(long, value_name = "DIR")]
     pub record: Option<PathBuf>,
-    /// Land every vehicle and exit after this many seconds (default: fly until Ctrl-C).
+    /// Land every vehicle and exit after this many seconds, in (0, 1e7] (default: fly until
+    /// Ctrl-C).
     #[arg(long, value_name = "S")]
     pub duration_s: Option<f64>,
-    /// Longest a landing may take before it is reported as failed, s.
+    /// Longest a landing may take before it is reported as failed, s, in (0, 86400].
     #[arg(long, default_value_t = 180.0, value_name = "S")]
     pub land_timeout_s: f64,
     /// Write the run's figures (tick compute time, jitter, telemetry-in to setpoint-out
-    /// latency, CPU, drop counts) as JSON to FILE when the flight ends.
+    /// latency, CPU, memory, drop counts, vehicles flown) as JSON to FILE when the flight ends.
     #[arg(long, value_name = "FILE")]
     pub stats_json: Option<PathBuf>,
+    /// Wait for `POST /api/fleet/start` before flying (as `service.autostart = false`).
+    #[arg(long)]
+    pub no_autostart: bool,
+    #[command(flatten)]
+    pub api: ApiArgs,
 }
 
-pub fn main(args: RunArgs) -> anyhow::Result<()> {
-    super::init_tracing();
-    let config = Config::load(&args.config)
-        .map_err(|e| anyhow::anyhow!("{}: {e}", args.config.display()))?;
-    if let Some(d) = args.duration_s {
-        anyhow::ensure!(
-            d.is_finite() && d > 0.0,
-            "--duration-s must be a positive number of seconds"
-        );
+impl RunArgs {
+    /// Range-checks every number before anything starts.
+    pub fn validate(&self) -> anyhow::Result<()> {
+        if let Some(d) = self.duration_s {
+            check("--duration-s", d, DURATION)?;
+        }
+        check("--land-timeout-s", self.land_timeout_s, LAND_TIMEOUT)?;
+        Ok(())
     }
+}
+
+pub fn main(args: RunArgs) -> anyhow::Result<Exit> {
+    super::init_tracing();
+    args.validate()?;
+    let mut config = Config::load(&args.config)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", args.config.display()))?;
+    if args.no_autostart {
+        config.autostart = false;
+    }
+    crate::api::check_exposure(
+        if args.api.no_api {
+            None
+        } else {
+            args.api.api.or(config.api)
+        },
+        args.api.api_token.is_some() || config.api_token_file.is_some(),
+    )?;
     print_gain_report(&config);
     let rt = tokio::runtime::Runtime::new().context("starting the async runtime")?;
     rt.block_on(async move {
@@ -61,19 +89,31 @@ pub fn main(args: RunArgs) -> anyhow::Result<()> {
             ..ServiceOptions::default()
         };
         let service = Service::start(config, opts).await?;
+        let api = match super::start_api(&service, &args.api).await {
+            Ok(a) => a,
+            Err(e) => {
+                service.stop().await;
+                return Err(e);
+            }
+        };
         for l in &service.links {
             tracing::info!("{}: link {} (system id {})", l.name, l.address, l.system_id);
+        }
+        if let Some(a) = api {
+            tracing::info!("API and dashboard on http://{a}/");
         }
         if let Some(dir) = &args.record {
             tracing::info!("recording into {}", dir.display());
         }
-        super::fly_until_stopped(
+        if !service.config.autostart {
+            tracing::info!("waiting for POST /api/fleet/start (autostart is off)");
+        }
+        Ok(super::fly_until_stopped(
             service,
             args.duration_s,
             args.land_timeout_s,
             args.stats_json.as_deref(),
         )
-        .await;
-        Ok(())
+        .await)
     })
 }

@@ -1,15 +1,21 @@
 //! The whole law for a formation: one evaluation of every stage for every vehicle (translational
 //! (13)-(14), extraction (6)-(9), attitude error (17), dynamic system (21), `β` (27), then either
-//! the torque (24) or the rate setpoint of DESIGN.md §4), and the RK4 step of the controller state
-//! used by the service in rate mode.
+//! the torque (24) or the rate setpoint of docs/design.md §5), and the RK4 step of the controller
+//! state used by the service in rate mode.
 //!
 //! Stateful in the way PX4's `PositionControl` is: it keeps scratch buffers and the active mask,
 //! while the per-stage math lives in the stateless sibling modules. Inputs are positions,
 //! attitudes and body rates only; there is no velocity anywhere in its signature.
+//!
+//! Every vehicle may fly its own reference `v_dj` with moving offsets `δ_j(t)` (a [`Plan`]): a
+//! formation change blended over time is the paper's closed loop in the coordinates
+//! `p_j − δ_j(t)` with `v_dj = v_d + δ̇_j` (docs/design.md §8). With a [`ObserverConfig`] the
+//! intermediary control is realised as `F − sat(d̂)` (docs/disturbance.md).
 
 use nalgebra::{Matrix3, Vector3};
 
 use super::attitude::{self, AttitudeError, BetaRates};
+use super::disturbance::{self, ObserverConfig, ObserverState};
 use super::extraction::{self, Extraction, ExtractionError};
 use super::gains::{GainError, Gains};
 use super::graph::FormationGraph;
@@ -30,7 +36,7 @@ pub struct VehicleModel {
     pub thrust_max_n: f64,
 }
 
-/// One vehicle's measurement: exactly what DESIGN.md §3 lets the law read.
+/// One vehicle's measurement: exactly what the law may read (docs/design.md §4).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Measurement {
     /// Position in the common NED frame, m.
@@ -50,7 +56,8 @@ impl Measurement {
     }
 }
 
-/// The controller state of one vehicle: `θ, θ̇, ψ` of (13)-(14) and `ξ̂, u` of (21).
+/// The controller state of one vehicle: `θ, θ̇, ψ` of (13)-(14), `ξ̂, u` of (21), and the
+/// disturbance observer's state (which stays at its engagement value when the observer is off).
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct CtrlState {
     pub theta: V3,
@@ -58,10 +65,11 @@ pub struct CtrlState {
     pub psi: V3,
     pub xi_hat: V3,
     pub u: V3,
+    pub obs: ObserverState,
 }
 
 impl CtrlState {
-    /// The state at engagement (DESIGN.md §4): `θ = θ̇ = 0`, `u = 0`, `ξ̂ = ξ = p`, `ψ = ξ`.
+    /// The state at engagement (docs/design.md §6): `θ = θ̇ = 0`, `u = 0`, `ξ̂ = ξ = p`, `ψ = ξ`.
     pub fn engage(p_m: &V3) -> Self {
         Self {
             theta: V3::zeros(),
@@ -69,6 +77,7 @@ impl CtrlState {
             psi: *p_m,
             xi_hat: *p_m,
             u: V3::zeros(),
+            obs: ObserverState::engage(p_m, &V3::zeros()),
         }
     }
 
@@ -81,17 +90,48 @@ impl CtrlState {
             psi: self.psi + d.psi * h,
             xi_hat: self.xi_hat + d.xi_hat * h,
             u: self.u + d.u * h,
+            obs: ObserverState {
+                p_hat: self.obs.p_hat + d.obs.p_hat * h,
+                v_hat: self.obs.v_hat + d.obs.v_hat * h,
+                d_hat: self.obs.d_hat + d.obs.d_hat * h,
+            },
         }
     }
 
     pub fn is_finite(&self) -> bool {
-        [self.theta, self.theta_dot, self.psi, self.xi_hat, self.u]
-            .iter()
-            .all(|v| v.iter().all(|x| x.is_finite()))
+        [
+            self.theta,
+            self.theta_dot,
+            self.psi,
+            self.xi_hat,
+            self.u,
+            self.obs.p_hat,
+            self.obs.v_hat,
+            self.obs.d_hat,
+        ]
+        .iter()
+        .all(|v| v.iter().all(|x| x.is_finite()))
     }
 }
 
-/// Which output stage runs (DESIGN.md §4, step 6).
+/// What the law needs of the reference and the formation at one instant: every vehicle's own
+/// reference `v_dj` and its derivatives, and the offsets `δ_j(t)`.
+pub trait Plan {
+    /// Fills `refs[j]` and `offsets[j]` for law time `t_s`; `offsets` arrives holding the graph's
+    /// fixed offsets, which a plan without a formation change leaves as they are.
+    fn sample_into(&self, t_s: f64, refs: &mut [RefSample], offsets: &mut [V3]);
+}
+
+/// One reference for every vehicle and the graph's fixed offsets: the paper's setting.
+pub struct Common<F>(pub F);
+
+impl<F: Fn(f64) -> RefSample> Plan for Common<F> {
+    fn sample_into(&self, t_s: f64, refs: &mut [RefSample], _offsets: &mut [V3]) {
+        refs.fill((self.0)(t_s));
+    }
+}
+
+/// Which output stage runs (docs/design.md §5).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum OutputMode {
     /// Torque (24), with `Ψ1`, the exact `β̇` and the measured `Ω` in (21): the paper's law.
@@ -109,6 +149,12 @@ pub struct Eval {
     pub f: V3,
     /// `Ḟ` (Appendix).
     pub f_dot: V3,
+    /// `sat(d̂)`: the disturbance estimate the realised control compensates (zero when off).
+    pub d_comp: V3,
+    /// The intermediary control realised through thrust and attitude, `F − sat(d̂)`.
+    pub f_cmd: V3,
+    /// The observer's state derivative (zero when off).
+    pub obs_dot: ObserverState,
     /// `T`, eq. (6), N.
     pub thrust_n: f64,
     /// `q_d`, eq. (7).
@@ -162,6 +208,9 @@ impl Default for Eval {
             xi: z,
             f: z,
             f_dot: z,
+            d_comp: z,
+            f_cmd: z,
+            obs_dot: ObserverState::default(),
             thrust_n: 0.0,
             q_d: Quat::IDENTITY,
             xi_mat: m,
@@ -214,7 +263,15 @@ impl Eval {
             psi: self.psi_dot,
             xi_hat: self.z_hat,
             u: self.u_dot,
+            obs: self.obs_dot,
         }
+    }
+
+    /// The law's own estimate of the vehicle's velocity, `ξ̂̇ + θ̇ = ẑ + θ̇` (ẑ tracks
+    /// `ξ̇ = v − θ̇`, eq. (22)): built from controller states, never from a measurement.
+    #[inline]
+    pub fn velocity_estimate(&self, s: &CtrlState) -> V3 {
+        self.z_hat + s.theta_dot
     }
 }
 
@@ -240,6 +297,12 @@ pub enum LawError {
     },
     #[error("vehicle {vehicle}: controller state became non-finite")]
     NonFinite { vehicle: usize },
+    #[error(transparent)]
+    Observer(#[from] disturbance::ObserverError),
+    #[error(
+        "the disturbance estimate is available in rate mode only (its F̈ would need a velocity)"
+    )]
+    ObserverInTorqueMode,
 }
 
 /// The formation law with its scratch space.
@@ -248,6 +311,7 @@ pub struct FormationLaw {
     graph: FormationGraph,
     gains: Gains,
     models: Vec<VehicleModel>,
+    observer: Option<ObserverConfig>,
     active: Vec<bool>,
     evals: Vec<Eval>,
     /// `χᵀΩ` per vehicle (torque mode).
@@ -256,6 +320,17 @@ pub struct FormationLaw {
     z_lv: Vec<V3>,
     k: [Vec<CtrlState>; 4],
     stage: Vec<CtrlState>,
+    /// The states a step integrates into; committed only when every active vehicle succeeded.
+    next: Vec<CtrlState>,
+    refs: Vec<RefSample>,
+    offsets: Vec<V3>,
+}
+
+/// The per-vehicle inputs of one evaluation besides measurements and states.
+struct Inputs<'a> {
+    mode: OutputMode,
+    refs: &'a [RefSample],
+    offsets: &'a [V3],
 }
 
 impl FormationLaw {
@@ -285,15 +360,19 @@ impl FormationLaw {
         }
         let blank = || vec![CtrlState::default(); n];
         Ok(Self {
+            offsets: graph.offsets().to_vec(),
             graph,
             gains,
             models,
+            observer: None,
             active: vec![true; n],
             evals: vec![Eval::default(); n],
             chi_t_omega: vec![V3::zeros(); n],
             z_lv: vec![V3::zeros(); n],
             k: [blank(), blank(), blank(), blank()],
             stage: blank(),
+            next: blank(),
+            refs: vec![RefSample::default(); n],
         })
     }
 
@@ -309,7 +388,7 @@ impl FormationLaw {
         &self.graph
     }
 
-    /// Replaces the graph (e.g. new offsets `δ_j`); it must have the same vehicles.
+    /// Replaces the graph (edges, gains `kjk`, offsets `δ_j`); it must have the same vehicles.
     pub fn set_graph(&mut self, graph: FormationGraph) -> Result<(), LawError> {
         if graph.len() != self.graph.len() {
             return Err(LawError::ModelCount {
@@ -325,8 +404,28 @@ impl FormationLaw {
         &self.gains
     }
 
+    /// Replaces the gains (validated as at construction).
+    pub fn set_gains(&mut self, gains: Gains) -> Result<(), LawError> {
+        gains.validate()?;
+        self.gains = gains;
+        Ok(())
+    }
+
     pub fn models(&self) -> &[VehicleModel] {
         &self.models
+    }
+
+    /// Switches the disturbance estimate on (rate mode only) or off.
+    pub fn set_observer(&mut self, observer: Option<ObserverConfig>) -> Result<(), LawError> {
+        if let Some(o) = &observer {
+            o.validate(self.gains.g_mps2)?;
+        }
+        self.observer = observer;
+        Ok(())
+    }
+
+    pub fn observer(&self) -> Option<&ObserverConfig> {
+        self.observer.as_ref()
     }
 
     /// Takes a vehicle in or out of the law; edges to inactive vehicles are ignored, so each
@@ -339,9 +438,20 @@ impl FormationLaw {
         &self.active
     }
 
-    /// The last evaluation of every vehicle (entries of inactive vehicles are stale).
+    /// The last evaluation of every vehicle (entries of inactive vehicles are stale; after a
+    /// failed call every entry is).
     pub fn evals(&self) -> &[Eval] {
         &self.evals
+    }
+
+    /// The offsets `δ_j` of the last evaluation (the graph's own unless a plan moved them).
+    pub fn offsets(&self) -> &[V3] {
+        &self.offsets
+    }
+
+    /// The per-vehicle references of the last evaluation.
+    pub fn references(&self) -> &[RefSample] {
+        &self.refs
     }
 
     fn check_lengths(&self, meas: &[Measurement], states: &[CtrlState]) -> Result<(), LawError> {
@@ -363,7 +473,8 @@ impl FormationLaw {
         Ok(())
     }
 
-    /// Evaluates the law for every active vehicle at one instant; results in [`Self::evals`].
+    /// Evaluates the law for every active vehicle at one instant with one reference for all and
+    /// the graph's offsets (the paper's setting); results in [`Self::evals`].
     pub fn evaluate(
         &mut self,
         mode: OutputMode,
@@ -371,14 +482,50 @@ impl FormationLaw {
         meas: &[Measurement],
         states: &[CtrlState],
     ) -> Result<(), LawError> {
+        let r = *r;
+        self.evaluate_plan(mode, 0.0, &Common(move |_| r), meas, states)
+    }
+
+    /// Evaluates the law for every active vehicle at law time `t_s` of `plan`.
+    pub fn evaluate_plan<P: Plan + ?Sized>(
+        &mut self,
+        mode: OutputMode,
+        t_s: f64,
+        plan: &P,
+        meas: &[Measurement],
+        states: &[CtrlState],
+    ) -> Result<(), LawError> {
         self.check_lengths(meas, states)?;
+        self.sample_plan(plan, t_s);
+        self.evaluate_at(mode, meas, states)
+    }
+
+    fn sample_plan<P: Plan + ?Sized>(&mut self, plan: &P, t_s: f64) {
+        self.offsets.copy_from_slice(self.graph.offsets());
+        plan.sample_into(t_s, &mut self.refs, &mut self.offsets);
+    }
+
+    /// Evaluates `states` with the plan sample held in `self.refs`/`self.offsets`.
+    fn evaluate_at(
+        &mut self,
+        mode: OutputMode,
+        meas: &[Measurement],
+        states: &[CtrlState],
+    ) -> Result<(), LawError> {
+        if mode == OutputMode::Torque && self.observer.is_some() {
+            return Err(LawError::ObserverInTorqueMode);
+        }
         evaluate_into(
             &self.graph,
             &self.gains,
             &self.models,
+            self.observer.as_ref(),
             &self.active,
-            mode,
-            r,
+            &Inputs {
+                mode,
+                refs: &self.refs,
+                offsets: &self.offsets,
+            },
             meas,
             states,
             &mut self.evals,
@@ -389,26 +536,30 @@ impl FormationLaw {
 
     /// Advances the controller state of every active vehicle by `dt_s` from law time `t_s` with
     /// classical RK4 in rate mode (`Ω = 0` in (21)), the measurements held over the step
-    /// (DESIGN.md §4, discrete time), then evaluates the law at the new state so that
-    /// [`Self::evals`] holds the setpoints for `t_s + dt_s`.
-    pub fn step_rate<R>(
+    /// (docs/design.md §6), then evaluates the law at the new state so that [`Self::evals`] holds
+    /// the setpoints for `t_s + dt_s`.
+    ///
+    /// Atomic: the step integrates into scratch space and `states` changes only if every active
+    /// vehicle succeeded, so a caller that takes a failing vehicle out can retry from the same
+    /// `t_s` without integrating the others twice.
+    pub fn step_rate<P: Plan + ?Sized>(
         &mut self,
         t_s: f64,
         dt_s: f64,
-        reference: R,
+        plan: &P,
         meas: &[Measurement],
         states: &mut [CtrlState],
-    ) -> Result<(), LawError>
-    where
-        R: Fn(f64) -> RefSample,
-    {
+    ) -> Result<(), LawError> {
         self.check_lengths(meas, states)?;
         let n = self.len();
         let h = dt_s;
         let stage_times = [t_s, t_s + 0.5 * h, t_s + 0.5 * h, t_s + h];
         let stage_scales = [0.0, 0.5 * h, 0.5 * h, h];
         for s in 0..4 {
-            let r = reference(stage_times[s]);
+            // Stages 2 and 3 share their instant: sample the plan once for both.
+            if s != 2 {
+                self.sample_plan(plan, stage_times[s]);
+            }
             if s == 0 {
                 self.stage.copy_from_slice(states);
             } else {
@@ -417,25 +568,18 @@ impl FormationLaw {
                     self.stage[j] = states[j].add_scaled(&prev[j], scale);
                 }
             }
-            evaluate_into(
-                &self.graph,
-                &self.gains,
-                &self.models,
-                &self.active,
-                OutputMode::Rate,
-                &r,
-                meas,
-                &self.stage,
-                &mut self.evals,
-                &mut self.chi_t_omega,
-                &mut self.z_lv,
-            )?;
+            let stage = std::mem::take(&mut self.stage);
+            let r = self.evaluate_at(OutputMode::Rate, meas, &stage);
+            self.stage = stage;
+            r?;
             for j in 0..n {
                 self.k[s][j] = self.evals[j].state_dot(&self.stage[j]);
             }
         }
-        for (j, x) in states.iter_mut().enumerate() {
+        for j in 0..n {
+            let x = &states[j];
             if !self.active[j] {
+                self.next[j] = *x;
                 continue;
             }
             let [k1, k2, k3, k4] = [&self.k[0][j], &self.k[1][j], &self.k[2][j], &self.k[3][j]];
@@ -447,9 +591,15 @@ impl FormationLaw {
             if !next.is_finite() {
                 return Err(LawError::NonFinite { vehicle: j });
             }
-            *x = next;
+            self.next[j] = next;
         }
-        self.evaluate(OutputMode::Rate, &reference(t_s + h), meas, states)
+        let next = std::mem::take(&mut self.next);
+        let r = self.evaluate_at(OutputMode::Rate, meas, &next);
+        if r.is_ok() {
+            states.copy_from_slice(&next);
+        }
+        self.next = next;
+        r
     }
 }
 
@@ -460,9 +610,9 @@ fn evaluate_into(
     graph: &FormationGraph,
     gains: &Gains,
     models: &[VehicleModel],
+    observer: Option<&ObserverConfig>,
     active: &[bool],
-    mode: OutputMode,
-    r: &RefSample,
+    inputs: &Inputs<'_>,
     meas: &[Measurement],
     states: &[CtrlState],
     evals: &mut [Eval],
@@ -471,6 +621,7 @@ fn evaluate_into(
 ) -> Result<(), LawError> {
     let g = gains;
     let n = graph.len();
+    let mode = inputs.mode;
     for j in 0..n {
         if active[j] {
             evals[j].xi = meas[j].p_m - states[j].theta;
@@ -483,11 +634,13 @@ fn evaluate_into(
         let s = &states[j];
         let m = &meas[j];
         let model = &models[j];
+        let r = &inputs.refs[j];
         let xi = evals[j].xi;
         let mut formation_sum = V3::zeros();
         for &(k, kjk) in graph.neighbours(j) {
             if active[k] {
-                formation_sum += (xi - evals[k].xi - graph.delta_jk(j, k)) * kjk;
+                let delta_jk = inputs.offsets[j] - inputs.offsets[k];
+                formation_sum += (xi - evals[k].xi - delta_jk) * kjk;
             }
         }
         let sat = tr::Saturations::new(&s.theta, &s.theta_dot);
@@ -503,10 +656,20 @@ fn evaluate_into(
             &s.theta_dot,
             &theta_ddot,
         );
-        let ex = extraction::extract(&f, model.mass_kg, g.g_mps2)
+        // The realised control: F − sat(d̂), and its derivative from the observer's equations.
+        let (d_comp, f_cmd, f_cmd_dot) = match observer {
+            Some(o) => {
+                let (d_comp, jac) = disturbance::saturate(&s.obs.d_hat, o.max_mps2);
+                let (_, _, l3) = o.gains();
+                let d_hat_dot = (m.p_m - s.obs.p_hat) * l3;
+                (d_comp, f - d_comp, f_dot - jac * d_hat_dot)
+            }
+            None => (V3::zeros(), f, f_dot),
+        };
+        let ex = extraction::extract(&f_cmd, model.mass_kg, g.g_mps2)
             .map_err(|source| LawError::Extraction { vehicle: j, source })?;
-        let xi_mat = extraction::xi(&f, &ex);
-        let omega_d = xi_mat * f_dot;
+        let xi_mat = extraction::xi(&f_cmd, &ex);
+        let omega_d = xi_mat * f_cmd_dot;
         let att = attitude::attitude_error(&ex.q_d, &m.q, &m.omega_radps, &omega_d);
         let r_q = m.q.rot();
         let beta = attitude::beta(
@@ -523,11 +686,25 @@ fn evaluate_into(
         let xi_tilde = s.xi_hat - xi;
         let z_hat = s.u - xi_tilde * g.l_p;
         let f_att = attitude::f_attitude(&r_q, &ex.q_d);
+        // Φ keeps the designed F: the plant sees F_cmd + d ≈ F once d̂ = d.
         let phi = f - theta_ddot - f_att * (ex.thrust_n / model.mass_kg);
         let psi2 = attitude::psi2(g.k_theta2, &xi_mat, &sat.h_theta_dot);
+        let obs_dot = match observer {
+            Some(o) => {
+                // The thrust the vehicle is actually sent: the normalised setpoint is clamped.
+                let thrust_sent_n = ex.thrust_n.clamp(0.0, model.thrust_max_n);
+                let a_c =
+                    disturbance::commanded_accel(g.g_mps2, thrust_sent_n, model.mass_kg, &r_q);
+                disturbance::state_dot(o, &s.obs, &m.p_m, &a_c)
+            }
+            None => ObserverState::default(),
+        };
         let e = &mut evals[j];
         e.f = f;
         e.f_dot = f_dot;
+        e.d_comp = d_comp;
+        e.f_cmd = f_cmd;
+        e.obs_dot = obs_dot;
         e.thrust_n = ex.thrust_n;
         e.q_d = ex.q_d;
         e.xi_mat = xi_mat;
@@ -548,7 +725,7 @@ fn evaluate_into(
         if mode == OutputMode::Rate {
             e.rate_sp = att.r_tilde * omega_d + beta;
         }
-        // Eq. (21) with Ω = 0 in rate mode (DESIGN.md §4.6).
+        // Eq. (21) with Ω = 0 in rate mode (docs/design.md §5).
         chi_t_omega[j] = match mode {
             OutputMode::Torque => {
                 attitude::chi_t_mul(&model.inertia_kgm2, &att.r_tilde, &psi2, &omega_err)
@@ -576,7 +753,7 @@ fn evaluate_into(
             torque_stage(
                 g,
                 &models[j],
-                r,
+                &inputs.refs[j],
                 &meas[j],
                 &states[j],
                 e,

@@ -1,4 +1,4 @@
-//! The law's gains and the checker of DESIGN.md §5: condition (26), the thrust bound (16) against
+//! The law's gains and the checker of docs/design.md §7: condition (26), the thrust bound (16) against
 //! each vehicle's `T_max`, and the sufficient conditions (28) with the best `σ1, σ2` they allow.
 
 use std::fmt;
@@ -7,8 +7,13 @@ use serde::{Deserialize, Serialize};
 
 use super::translational::f_bound;
 
+/// Largest gain accepted (beyond it the law's numbers only lose precision).
+pub const MAX_GAIN: f64 = 1e6;
+/// Largest gravity accepted, m/s².
+pub const MAX_G_MPS2: f64 = 100.0;
+
 /// Gains of eqs. (13), (14), (21), (24) and (27), shared by every vehicle (as in Table I).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct Gains {
     /// `λ` of (14).
@@ -41,8 +46,12 @@ fn default_g() -> f64 {
 /// A gain that cannot be used at all.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum GainError {
-    #[error("gain {name} = {value} must be finite and > 0")]
-    NotPositive { name: &'static str, value: f64 },
+    #[error("gain {name} = {value} must be finite and in (0, {max}]")]
+    NotPositive {
+        name: &'static str,
+        value: f64,
+        max: f64,
+    },
     #[error(
         "condition (26) fails: √3 (kθ1 + kθ2) = {bound:.4} m/s² is not below g = {g} m/s²; \
          F could break (8) and the thrust could vanish"
@@ -82,8 +91,13 @@ impl Gains {
             ("g_mps2", self.g_mps2),
         ];
         for (name, value) in all {
-            if !(value.is_finite() && value > 0.0) {
-                return Err(GainError::NotPositive { name, value });
+            let max = if name == "g_mps2" {
+                MAX_G_MPS2
+            } else {
+                MAX_GAIN
+            };
+            if !(value.is_finite() && value > 0.0 && value <= max) {
+                return Err(GainError::NotPositive { name, value, max });
             }
         }
         let bound = f_bound(0.0, self.k_theta1, self.k_theta2);
@@ -108,7 +122,7 @@ impl Gains {
 }
 
 /// One vehicle's thrust check (16).
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
 pub struct ThrustCheck {
     pub name: String,
     pub mass_kg: f64,
@@ -119,7 +133,7 @@ pub struct ThrustCheck {
 }
 
 /// What (28) says about the gains.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
 pub struct Condition28 {
     /// `a = T^b/m`, m/s².
     pub a_mps2: f64,
@@ -137,10 +151,12 @@ pub struct Condition28 {
 }
 
 /// The gain checker's report: printed at start, warnings only except for (26).
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
 pub struct GainReport {
     /// `δ_d = sup ‖v̇_d‖` the report assumes, m/s².
     pub delta_d_mps2: f64,
+    /// Largest disturbance compensation `‖sat(d̂)‖` added to `F`, m/s² (0 without it).
+    pub compensation_mps2: f64,
     /// Bound (15) on `‖F‖`, m/s².
     pub f_bound_mps2: f64,
     pub g_mps2: f64,
@@ -156,8 +172,19 @@ impl GainReport {
     /// Checks the gains for a reference with `sup ‖v̇_d‖ = delta_d_mps2` and vehicles
     /// `(name, mass_kg, thrust_max_n)`.
     pub fn new(gains: &Gains, delta_d_mps2: f64, vehicles: &[(String, f64, f64)]) -> Self {
-        let fb = f_bound(delta_d_mps2, gains.k_theta1, gains.k_theta2);
-        let a = gains.thrust_bound_per_mass(delta_d_mps2);
+        Self::new_with_compensation(gains, delta_d_mps2, 0.0, vehicles)
+    }
+
+    /// The same with a disturbance compensation of up to `compensation_mps2` realised in `F`:
+    /// bound (15) grows by it, and so does `T^b/m` in (16) (docs/disturbance.md).
+    pub fn new_with_compensation(
+        gains: &Gains,
+        delta_d_mps2: f64,
+        compensation_mps2: f64,
+        vehicles: &[(String, f64, f64)],
+    ) -> Self {
+        let fb = f_bound(delta_d_mps2, gains.k_theta1, gains.k_theta2) + compensation_mps2;
+        let a = gains.thrust_bound_per_mass(delta_d_mps2) + compensation_mps2;
         let thrust = vehicles
             .iter()
             .map(|(name, m, tmax)| {
@@ -173,6 +200,7 @@ impl GainReport {
             .collect();
         Self {
             delta_d_mps2,
+            compensation_mps2,
             f_bound_mps2: fb,
             g_mps2: gains.g_mps2,
             cond26_ok: fb < gains.g_mps2,
@@ -227,8 +255,16 @@ impl fmt::Display for GainReport {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         writeln!(
             f,
-            "gain check (δ_d = sup‖v̇_d‖ = {:.4} m/s²)",
-            self.delta_d_mps2
+            "gain check (δ_d = sup‖v̇_d‖ = {:.4} m/s²{})",
+            self.delta_d_mps2,
+            if self.compensation_mps2 > 0.0 {
+                format!(
+                    ", disturbance compensation up to {:.4} m/s² added to ‖F‖ and T^b/m",
+                    self.compensation_mps2
+                )
+            } else {
+                String::new()
+            }
         )?;
         writeln!(
             f,
@@ -332,7 +368,8 @@ mod tests {
             neg.validate(),
             Err(GainError::NotPositive {
                 name: "l_v",
-                value: -1.0
+                value: -1.0,
+                max: MAX_GAIN
             })
         );
         assert!((Gains::paper().v_d_dot_limit_mps2() - 2.8718).abs() < 1e-4);

@@ -9,6 +9,12 @@ use std::collections::HashMap;
 
 use nalgebra::Vector3;
 
+/// Largest offset component accepted, m: a formation spans at most tens of kilometres, and
+/// larger numbers only lose precision in `p − δ`.
+pub const MAX_OFFSET_M: f64 = 1e4;
+/// Largest coupling gain `kjk` accepted.
+pub const MAX_GAIN: f64 = 1e6;
+
 /// An undirected edge between two vehicles (by index) with its gain `kjk = kkj > 0`.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Edge {
@@ -24,7 +30,9 @@ pub enum GraphError {
     Empty,
     #[error("{got} offsets given for {expected} vehicles")]
     OffsetCount { expected: usize, got: usize },
-    #[error("offset of vehicle '{vehicle}' is not finite: {value:?}")]
+    #[error(
+        "offset of vehicle '{vehicle}' must be finite and within ±{MAX_OFFSET_M} m: {value:?}"
+    )]
     NonFiniteOffset { vehicle: String, value: [f64; 3] },
     #[error("edge {edge} names vehicle {vehicle}, but the formation has {n} vehicles (0..{n})")]
     UnknownVehicleIndex {
@@ -42,7 +50,7 @@ pub enum GraphError {
     DuplicateName(String),
     #[error("edge {edge} joins vehicle '{vehicle}' to itself")]
     SelfLoop { edge: usize, vehicle: String },
-    #[error("edge {edge} ('{a}'-'{b}') has gain {k}; kjk must be finite and > 0")]
+    #[error("edge {edge} ('{a}'-'{b}') has gain {k}; kjk must be finite and in (0, {MAX_GAIN}]")]
     BadGain {
         edge: usize,
         a: String,
@@ -113,7 +121,7 @@ impl FormationGraph {
                     vehicle: names[e.a].clone(),
                 });
             }
-            if !(e.k.is_finite() && e.k > 0.0) {
+            if !(e.k.is_finite() && e.k > 0.0 && e.k <= MAX_GAIN) {
                 return Err(GraphError::BadGain {
                     edge: i,
                     a: names[e.a].clone(),
@@ -354,7 +362,7 @@ fn check_offsets(names: &[String], offsets_m: &[Vector3<f64>]) -> Result<(), Gra
         });
     }
     for (name, d) in names.iter().zip(offsets_m) {
-        if !d.iter().all(|x| x.is_finite()) {
+        if !d.iter().all(|x| x.is_finite() && x.abs() <= MAX_OFFSET_M) {
             return Err(GraphError::NonFiniteOffset {
                 vehicle: name.clone(),
                 value: [d.x, d.y, d.z],

@@ -1,4 +1,4 @@
-//! The reference velocity `v_d` and its first three derivatives (DESIGN.md §6).
+//! The reference velocity `v_d` and its first three derivatives (docs/design.md §7).
 //!
 //! `F`, `Ḟ` and `Ψ1` use `v̇_d`, `v̈_d`, `v_d⁽³⁾`, so the reference is C³ and `sup ‖v̇_d‖` must keep
 //! (26). A change is therefore never a step: it is a blend from the current reference to the new
@@ -10,6 +10,13 @@ use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 
 type V3 = Vector3<f64>;
+
+/// Largest reference speed component accepted, m/s.
+pub const MAX_SPEED_MPS: f64 = 100.0;
+/// Largest reference frequency accepted, rad/s.
+pub const MAX_OMEGA_RADPS: f64 = 100.0;
+/// Largest phase accepted, rad.
+pub const MAX_PHASE_RAD: f64 = 1e6;
 
 /// `v_d` and its derivatives at one instant.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
@@ -25,7 +32,7 @@ pub struct RefSample {
 }
 
 /// A reference velocity profile.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
 pub enum ReferenceKind {
     /// `v_d = 0`.
@@ -50,6 +57,11 @@ pub enum ReferenceError {
     #[error("reference has a non-finite parameter")]
     NonFinite,
     #[error(
+        "reference {what} = {value} is out of range: speeds within ±{MAX_SPEED_MPS} m/s, \
+         frequencies within ±{MAX_OMEGA_RADPS} rad/s, phases within ±{MAX_PHASE_RAD} rad"
+    )]
+    OutOfRange { what: &'static str, value: f64 },
+    #[error(
         "reference needs sup‖v̇_d‖ = {sup_mps2:.4} m/s², above the {limit_mps2:.4} m/s² that \
          condition (26) leaves with the configured margin"
     )]
@@ -68,6 +80,8 @@ pub enum ReferenceError {
     BadDuration(f64),
     #[error("no transition shorter than {0:.0} s keeps (26) for this change")]
     Unreachable(f64),
+    #[error("a reference blend is under way until t_law = {until_s:.2} s; try again then")]
+    BlendInProgress { until_s: f64 },
 }
 
 impl ReferenceKind {
@@ -181,6 +195,23 @@ pub fn smoothstep7(x: f64) -> [f64; 4] {
 /// Peak of `s'`: `35/16`.
 pub const SMOOTHSTEP7_PEAK_SLOPE: f64 = 35.0 / 16.0;
 
+/// Peak of `|s''|` (at `x = ½ ± 1/√20`): `84 / (5√5)`.
+pub const SMOOTHSTEP7_PEAK_CURVATURE: f64 = 7.513_188_404_399_293;
+
+/// [`smoothstep7`] with its fourth derivative `s⁗ = 840 (1 − 12x + 30x² − 20x³)` as well, which
+/// the torque law needs of an offset blend (`δ⁗` enters `v_dj⁽³⁾`). `s⁗` jumps at both ends: it
+/// is bounded, which is all the paper asks of `v_d⁽³⁾`.
+#[inline]
+pub fn smoothstep7_d4(x: f64) -> [f64; 5] {
+    let [s, s1, s2, s3] = smoothstep7(x);
+    let s4 = if x > 0.0 && x < 1.0 {
+        840.0 * (1.0 - 12.0 * x + 30.0 * x * x - 20.0 * x * x * x)
+    } else {
+        0.0
+    };
+    [s, s1, s2, s3, s4]
+}
+
 #[derive(Debug, Clone, PartialEq)]
 enum Program {
     Base(ReferenceKind),
@@ -276,6 +307,16 @@ impl ReferenceGenerator {
     /// True while a blend is under way at `t_s`.
     pub fn is_blending(&self, t_s: f64) -> bool {
         t_s < self.program.end_s()
+    }
+
+    /// `(start, duration)` of the newest blend, if one is under way at `t_s`.
+    pub fn blend_window(&self, t_s: f64) -> Option<(f64, f64)> {
+        match &self.program {
+            Program::Blend {
+                t0_s, duration_s, ..
+            } if t_s < t0_s + duration_s => Some((*t0_s, *duration_s)),
+            _ => None,
+        }
     }
 
     /// `sup ‖v̇_d‖` of everything this generator can still produce from `t_s` on.
@@ -377,6 +418,24 @@ fn check_kind(kind: &ReferenceKind, limit_mps2: f64) -> Result<(), ReferenceErro
     if !kind.is_finite() {
         return Err(ReferenceError::NonFinite);
     }
+    let (o, a, w, p) = kind.as_sinusoid();
+    for (what, xs, max) in [
+        ("offset/velocity", o, MAX_SPEED_MPS),
+        ("amplitude", a, MAX_SPEED_MPS),
+        ("omega", w, MAX_OMEGA_RADPS),
+        ("phase", p, MAX_PHASE_RAD),
+    ] {
+        if let Some(&value) = xs.iter().find(|x| x.abs() > max) {
+            return Err(ReferenceError::OutOfRange { what, value });
+        }
+    }
+    // Offset plus amplitude is the largest speed the reference reaches on an axis.
+    if let Some(i) = (0..3).find(|&i| o[i].abs() + a[i].abs() > MAX_SPEED_MPS) {
+        return Err(ReferenceError::OutOfRange {
+            what: "peak speed",
+            value: o[i].abs() + a[i].abs(),
+        });
+    }
     let sup = kind.sup_accel_mps2();
     if sup > limit_mps2 {
         return Err(ReferenceError::TooFast {
@@ -437,6 +496,19 @@ mod tests {
             phase_rad: p,
         };
         assert!((gen.sample(4.2).v - ReferenceKind::PaperSinusoid.sample(4.2).v).norm() < 1e-15);
+    }
+
+    #[test]
+    fn smoothstep_fourth_derivative_and_peak_curvature() {
+        let h = 1e-5;
+        for x in [0.1, 0.37, 0.5, 0.8] {
+            let n = (smoothstep7(x + h)[3] - smoothstep7(x - h)[3]) / (2.0 * h);
+            assert!((smoothstep7_d4(x)[4] - n).abs() < 1e-4, "x={x}");
+        }
+        let peak = (0..=100_000)
+            .map(|i| smoothstep7(i as f64 / 100_000.0)[2].abs())
+            .fold(0.0, f64::max);
+        assert!((peak - SMOOTHSTEP7_PEAK_CURVATURE).abs() < 1e-6, "{peak}");
     }
 
     #[test]

@@ -8,7 +8,9 @@ use std::path::Path;
 use nalgebra::{Matrix3, Vector3};
 use serde::Deserialize;
 
-use crate::law::{Edge, FormationGraph, Gains, ReferenceGenerator, ReferenceKind, VehicleModel};
+use crate::law::{
+    Edge, FormationGraph, Gains, ObserverConfig, ReferenceGenerator, ReferenceKind, VehicleModel,
+};
 
 /// A configuration problem: which key, and why.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -72,28 +74,39 @@ struct RawFile {
     #[serde(default)]
     reference: toml::Table,
     gains: Option<Gains>,
+    disturbance: Option<RawDisturbance>,
     #[serde(default, rename = "vehicle")]
     vehicles: Vec<RawVehicle>,
     #[serde(default, rename = "edge")]
     edges: Vec<RawEdge>,
 }
 
+/// Integers are read wide so that an out-of-range id is reported with its key, not as a type
+/// error of the TOML parser.
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 struct RawService {
     rate_hz: f64,
     telemetry_rate_hz: f64,
-    gcs_system_id: u8,
-    gcs_component_id: u8,
+    gcs_system_id: i64,
+    gcs_component_id: i64,
     stale_after_s: f64,
     setpoint_warmup_s: f64,
     command_timeout_s: f64,
-    command_retries: u32,
+    command_retries: i64,
     ready_timeout_s: f64,
     status_every_s: f64,
     max_rate_radps: f64,
-    api: Option<String>,
+    api: String,
+    api_token_file: Option<String>,
+    api_cors_origin: Option<String>,
+    autostart: bool,
+    ws_rate_hz: f64,
+    min_separation_m: f64,
 }
+
+/// The API's default address: loopback only.
+pub const DEFAULT_API: &str = "127.0.0.1:8080";
 
 impl Default for RawService {
     fn default() -> Self {
@@ -109,9 +122,32 @@ impl Default for RawService {
             ready_timeout_s: 120.0,
             status_every_s: 5.0,
             max_rate_radps: 3.5,
-            api: None,
+            api: DEFAULT_API.into(),
+            api_token_file: None,
+            api_cors_origin: None,
+            autostart: true,
+            ws_rate_hz: 20.0,
+            min_separation_m: 1.0,
         }
     }
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawDisturbance {
+    enabled: bool,
+    #[serde(default = "default_bandwidth")]
+    bandwidth_radps: f64,
+    #[serde(default = "default_max_disturbance")]
+    max_mps2: f64,
+}
+
+fn default_bandwidth() -> f64 {
+    3.0
+}
+
+fn default_max_disturbance() -> f64 {
+    1.5
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -119,9 +155,9 @@ impl Default for RawService {
 struct RawVehicle {
     name: String,
     address: String,
-    system_id: u8,
+    system_id: i64,
     #[serde(default = "default_component")]
-    component_id: u8,
+    component_id: i64,
     mass_kg: f64,
     thrust_max_n: f64,
     #[serde(default)]
@@ -131,7 +167,7 @@ struct RawVehicle {
     offset_m: [f64; 3],
 }
 
-fn default_component() -> u8 {
+fn default_component() -> i64 {
     1
 }
 
@@ -173,12 +209,123 @@ pub struct Config {
     pub status_every_s: f64,
     /// Largest body-rate setpoint sent, rad/s: a real rate loop cannot follow more.
     pub max_rate_radps: f64,
+    /// Where the HTTP/WebSocket API listens (`None`: no API).
     pub api: Option<SocketAddr>,
+    pub api_token_file: Option<std::path::PathBuf>,
+    pub api_cors_origin: Option<String>,
+    /// Start flying as soon as the vehicles are ready (else wait for `fleet/start`).
+    pub autostart: bool,
+    pub ws_rate_hz: f64,
+    /// Closest two vehicles' planned offsets may come, m (0 = no check).
+    pub min_separation_m: f64,
+    /// The disturbance estimate (`None`: the paper's law alone).
+    pub observer: Option<ObserverConfig>,
     pub vehicles: Vec<VehicleConfig>,
     pub graph: FormationGraph,
     pub gains: Gains,
     pub reference: ReferenceKind,
     pub accel_margin: f64,
+}
+
+/// An accepted range of a number: `lo` (open or closed) to `hi` (closed).
+#[derive(Debug, Clone, Copy)]
+pub struct Range {
+    pub lo: f64,
+    pub lo_open: bool,
+    pub hi: f64,
+}
+
+impl Range {
+    pub const fn closed(lo: f64, hi: f64) -> Self {
+        Self {
+            lo,
+            lo_open: false,
+            hi,
+        }
+    }
+
+    pub const fn above(lo: f64, hi: f64) -> Self {
+        Self {
+            lo,
+            lo_open: true,
+            hi,
+        }
+    }
+
+    pub fn contains(&self, x: f64) -> bool {
+        x.is_finite()
+            && (if self.lo_open {
+                x > self.lo
+            } else {
+                x >= self.lo
+            })
+            && x <= self.hi
+    }
+
+    /// Checks `x`, naming `key` and the accepted range when it is outside.
+    pub fn check(&self, key: &str, x: f64) -> Result<f64, ConfigError> {
+        if self.contains(x) {
+            Ok(x)
+        } else {
+            Err(bad(
+                key,
+                format!("must be a finite number in {self}, got {x}"),
+            ))
+        }
+    }
+}
+
+impl std::fmt::Display for Range {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "{}{}, {}]",
+            if self.lo_open { "(" } else { "[" },
+            self.lo,
+            self.hi
+        )
+    }
+}
+
+fn int_in(key: &str, x: i64, lo: i64, hi: i64) -> Result<i64, ConfigError> {
+    if (lo..=hi).contains(&x) {
+        Ok(x)
+    } else {
+        Err(bad(
+            key,
+            format!("must be an integer in [{lo}, {hi}], got {x}"),
+        ))
+    }
+}
+
+/// Ranges of the `[service]` numbers (documented in config/demo.toml).
+pub mod ranges {
+    use super::Range;
+    pub const RATE_HZ: Range = Range::closed(1.0, 1000.0);
+    pub const TELEMETRY_RATE_HZ: Range = Range::closed(1.0, 1000.0);
+    pub const STALE_AFTER_S: Range = Range::closed(0.02, 60.0);
+    pub const SETPOINT_WARMUP_S: Range = Range::closed(0.0, 60.0);
+    pub const COMMAND_TIMEOUT_S: Range = Range::closed(0.01, 60.0);
+    pub const READY_TIMEOUT_S: Range = Range::closed(1.0, 86_400.0);
+    pub const STATUS_EVERY_S: Range = Range::closed(0.1, 86_400.0);
+    pub const MAX_RATE_RADPS: Range = Range::above(0.0, 100.0);
+    pub const WS_RATE_HZ: Range = Range::closed(0.1, 100.0);
+    pub const MIN_SEPARATION_M: Range = Range::closed(0.0, 1000.0);
+    pub const MASS_KG: Range = Range::above(0.0, 10_000.0);
+    pub const THRUST_MAX_N: Range = Range::above(0.0, 1e6);
+    pub const INERTIA_KGM2: Range = Range::above(0.0, 1e4);
+    /// Local origins in the common frame, m.
+    pub const ORIGIN_M: Range = Range::closed(-1e6, 1e6);
+    pub const OFFSET_M: Range = Range::closed(
+        -crate::law::graph::MAX_OFFSET_M,
+        crate::law::graph::MAX_OFFSET_M,
+    );
+    pub const EDGE_K: Range = Range::above(0.0, crate::law::graph::MAX_GAIN);
+    pub const ACCEL_MARGIN: Range = Range {
+        lo: 0.0,
+        lo_open: false,
+        hi: 0.99,
+    };
 }
 
 impl Config {
@@ -202,49 +349,66 @@ impl Config {
             bad(key, msg)
         })?;
         let s = raw.service;
-        positive("service.rate_hz", s.rate_hz)?;
-        if s.rate_hz > 1000.0 {
-            return Err(bad(
-                "service.rate_hz",
-                format!(
-                    "{} Hz is above the 1000 Hz this service supports",
-                    s.rate_hz
-                ),
-            ));
-        }
-        positive("service.telemetry_rate_hz", s.telemetry_rate_hz)?;
-        if s.telemetry_rate_hz < s.rate_hz {
+        use ranges::*;
+        let rate_hz = RATE_HZ.check("service.rate_hz", s.rate_hz)?;
+        let telemetry_rate_hz =
+            TELEMETRY_RATE_HZ.check("service.telemetry_rate_hz", s.telemetry_rate_hz)?;
+        if telemetry_rate_hz < rate_hz {
             return Err(bad(
                 "service.telemetry_rate_hz",
                 format!(
-                    "{} Hz is below service.rate_hz = {} Hz: the law would run on repeated samples",
-                    s.telemetry_rate_hz, s.rate_hz
+                    "{telemetry_rate_hz} Hz is below service.rate_hz = {rate_hz} Hz: the law would run on repeated samples"
                 ),
             ));
         }
-        positive("service.stale_after_s", s.stale_after_s)?;
-        positive("service.setpoint_warmup_s", s.setpoint_warmup_s)?;
-        positive("service.command_timeout_s", s.command_timeout_s)?;
-        positive("service.ready_timeout_s", s.ready_timeout_s)?;
-        positive("service.status_every_s", s.status_every_s)?;
-        positive("service.max_rate_radps", s.max_rate_radps)?;
-        if s.gcs_system_id == 0 {
+        let stale_after_s = STALE_AFTER_S.check("service.stale_after_s", s.stale_after_s)?;
+        let setpoint_warmup_s =
+            SETPOINT_WARMUP_S.check("service.setpoint_warmup_s", s.setpoint_warmup_s)?;
+        let command_timeout_s =
+            COMMAND_TIMEOUT_S.check("service.command_timeout_s", s.command_timeout_s)?;
+        let command_retries = int_in("service.command_retries", s.command_retries, 1, 20)? as u32;
+        let ready_timeout_s =
+            READY_TIMEOUT_S.check("service.ready_timeout_s", s.ready_timeout_s)?;
+        let status_every_s = STATUS_EVERY_S.check("service.status_every_s", s.status_every_s)?;
+        let max_rate_radps = MAX_RATE_RADPS.check("service.max_rate_radps", s.max_rate_radps)?;
+        let ws_rate_hz = WS_RATE_HZ.check("service.ws_rate_hz", s.ws_rate_hz)?;
+        let min_separation_m =
+            MIN_SEPARATION_M.check("service.min_separation_m", s.min_separation_m)?;
+        let gcs_system_id = int_in("service.gcs_system_id", s.gcs_system_id, 0, 255)?;
+        if gcs_system_id == 0 {
             return Err(bad(
                 "service.gcs_system_id",
-                "0 is the broadcast id; use 255 or another free id",
+                "0 is the broadcast id; use 255 or another free id in [1, 255]",
             ));
         }
-        let api = s
-            .api
-            .as_deref()
-            .map(|a| {
-                a.parse::<SocketAddr>()
-                    .map_err(|e| bad("service.api", format!("'{a}': {e}")))
-            })
-            .transpose()?;
+        let gcs_system_id = gcs_system_id as u8;
+        let gcs_component_id =
+            int_in("service.gcs_component_id", s.gcs_component_id, 1, 255)? as u8;
+        let api = match s.api.trim() {
+            "off" | "" => None,
+            a => Some(a.parse::<SocketAddr>().map_err(|e| {
+                bad(
+                    "service.api",
+                    format!("'{a}' is not IP:PORT or \"off\": {e}"),
+                )
+            })?),
+        };
+        let api_token_file = s.api_token_file.map(std::path::PathBuf::from);
 
         let gains = raw.gains.unwrap_or_else(Gains::paper);
         gains.validate().map_err(|e| bad("gains", e.to_string()))?;
+        let observer = match raw.disturbance {
+            Some(d) if d.enabled => {
+                let o = ObserverConfig {
+                    bandwidth_radps: d.bandwidth_radps,
+                    max_mps2: d.max_mps2,
+                };
+                o.validate(gains.g_mps2)
+                    .map_err(|e| bad("disturbance", e.to_string()))?;
+                Some(o)
+            }
+            _ => None,
+        };
 
         if raw.vehicles.is_empty() {
             return Err(bad("vehicle", "no [[vehicle]] given"));
@@ -257,39 +421,35 @@ impl Config {
                 return Err(bad(format!("vehicle[{i}].name"), "must not be empty"));
             }
             let address = LinkAddress::parse(&v.address).map_err(|r| bad(key("address"), r))?;
-            if v.system_id == 0 {
+            let system_id = int_in(&key("system_id"), v.system_id, 0, 255)?;
+            if system_id == 0 {
                 return Err(bad(key("system_id"), "0 is the broadcast id"));
             }
-            if v.system_id == s.gcs_system_id {
+            if system_id == gcs_system_id as i64 {
                 return Err(bad(
                     key("system_id"),
-                    format!(
-                        "{} is the GCS's own system id (service.gcs_system_id)",
-                        v.system_id
-                    ),
+                    format!("{system_id} is the GCS's own system id (service.gcs_system_id)"),
                 ));
             }
-            positive(&key("mass_kg"), v.mass_kg)?;
-            positive(&key("thrust_max_n"), v.thrust_max_n)?;
-            let hover = v.mass_kg * gains.g_mps2;
-            if v.thrust_max_n <= hover {
+            let component_id = int_in(&key("component_id"), v.component_id, 1, 255)? as u8;
+            let mass_kg = MASS_KG.check(&key("mass_kg"), v.mass_kg)?;
+            let thrust_max_n = THRUST_MAX_N.check(&key("thrust_max_n"), v.thrust_max_n)?;
+            let hover = mass_kg * gains.g_mps2;
+            if thrust_max_n <= hover {
                 return Err(bad(
                     key("thrust_max_n"),
-                    format!(
-                        "{} N cannot lift {} kg (hover needs {hover:.2} N)",
-                        v.thrust_max_n, v.mass_kg
-                    ),
+                    format!("{thrust_max_n} N cannot lift {mass_kg} kg (hover needs {hover:.2} N)"),
                 ));
             }
             let inertia = v.inertia_kgm2.unwrap_or([0.03, 0.03, 0.05]);
             for (a, x) in inertia.iter().enumerate() {
-                positive(&format!("{}[{a}]", key("inertia_kgm2")), *x)?;
+                INERTIA_KGM2.check(&format!("{}[{a}]", key("inertia_kgm2")), *x)?;
             }
-            for (a, x) in v.origin_ned_m.iter().chain(v.offset_m.iter()).enumerate() {
-                if !x.is_finite() {
-                    let f = if a < 3 { "origin_ned_m" } else { "offset_m" };
-                    return Err(bad(key(f), "must be finite"));
-                }
+            for (a, x) in v.origin_ned_m.iter().enumerate() {
+                ORIGIN_M.check(&format!("{}[{a}]", key("origin_ned_m")), *x)?;
+            }
+            for (a, x) in v.offset_m.iter().enumerate() {
+                OFFSET_M.check(&format!("{}[{a}]", key("offset_m")), *x)?;
             }
             for (j, other) in vehicles.iter().enumerate() {
                 let o: &VehicleConfig = other;
@@ -308,16 +468,35 @@ impl Config {
             vehicles.push(VehicleConfig {
                 name: v.name.clone(),
                 address,
-                system_id: v.system_id,
-                component_id: v.component_id,
-                mass_kg: v.mass_kg,
-                thrust_max_n: v.thrust_max_n,
+                system_id: system_id as u8,
+                component_id,
+                mass_kg,
+                thrust_max_n,
                 inertia_kgm2: Matrix3::from_diagonal(&Vector3::from(inertia)),
                 origin_ned_m: Vector3::from(v.origin_ned_m),
             });
             offsets.push((v.name.clone(), Vector3::from(v.offset_m)));
         }
+        if min_separation_m > 0.0 {
+            for (a, (na, da)) in offsets.iter().enumerate() {
+                for (nb, db) in &offsets[a + 1..] {
+                    let d = (da - db).norm();
+                    if d < min_separation_m {
+                        return Err(bad(
+                            format!("vehicle[{a}] ({na}).offset_m"),
+                            format!(
+                                "{na} and {nb} are {d:.3} m apart in the formation, closer than \
+                                 service.min_separation_m = {min_separation_m} m"
+                            ),
+                        ));
+                    }
+                }
+            }
+        }
         let names: Vec<String> = vehicles.iter().map(|v| v.name.clone()).collect();
+        for (i, e) in raw.edges.iter().enumerate() {
+            EDGE_K.check(&format!("edge[{i}] ({}-{}).k", e.a, e.b), e.k)?;
+        }
         let edges: Vec<(String, String, f64)> = raw
             .edges
             .iter()
@@ -334,38 +513,86 @@ impl Config {
                 .or_else(|| v.as_integer().map(|i| i as f64))
                 .ok_or_else(|| bad("reference.accel_margin", "must be a number"))?,
         };
-        if !(accel_margin.is_finite() && (0.0..1.0).contains(&accel_margin)) {
-            return Err(bad("reference.accel_margin", "must be in [0, 1)"));
-        }
+        let accel_margin = ACCEL_MARGIN.check("reference.accel_margin", accel_margin)?;
         let reference = if table.is_empty() {
             ReferenceKind::Hold
         } else {
             ReferenceKind::deserialize(toml::Value::Table(table))
                 .map_err(|e| bad("reference", e.message().to_string()))?
         };
-        let limit = gains.v_d_dot_limit_mps2() * (1.0 - accel_margin);
+        let limit = accel_limit(&gains, observer.as_ref(), accel_margin);
+        if limit <= 0.0 {
+            return Err(bad(
+                "disturbance.max_mps2",
+                format!(
+                    "with the compensation up to {} m/s², condition (26) leaves no room for \
+                     the reference: √3 (kθ1 + kθ2) + max_mps2 must stay below g",
+                    observer.map_or(0.0, |o| o.max_mps2)
+                ),
+            ));
+        }
         ReferenceGenerator::new(reference.clone(), limit)
             .map_err(|e| bad("reference", e.to_string()))?;
 
         Ok(Config {
-            rate_hz: s.rate_hz,
-            telemetry_rate_hz: s.telemetry_rate_hz,
-            gcs_system_id: s.gcs_system_id,
-            gcs_component_id: s.gcs_component_id,
-            stale_after_s: s.stale_after_s,
-            setpoint_warmup_s: s.setpoint_warmup_s,
-            command_timeout_s: s.command_timeout_s,
-            command_retries: s.command_retries,
-            ready_timeout_s: s.ready_timeout_s,
-            status_every_s: s.status_every_s,
-            max_rate_radps: s.max_rate_radps,
+            rate_hz,
+            telemetry_rate_hz,
+            gcs_system_id,
+            gcs_component_id,
+            stale_after_s,
+            setpoint_warmup_s,
+            command_timeout_s,
+            command_retries,
+            ready_timeout_s,
+            status_every_s,
+            max_rate_radps,
             api,
+            api_token_file,
+            api_cors_origin: s.api_cors_origin,
+            autostart: s.autostart,
+            ws_rate_hz,
+            min_separation_m,
+            observer,
             vehicles,
             graph,
             gains,
             reference,
             accel_margin,
         })
+    }
+
+    /// The checks that tie several fields together, for a configuration changed in code after
+    /// parsing (`gcs demo --scenario ground` builds its own from the demo file).
+    pub fn check_derived(&self) -> Result<(), ConfigError> {
+        self.gains
+            .validate()
+            .map_err(|e| bad("gains", e.to_string()))?;
+        if let Some(o) = &self.observer {
+            o.validate(self.gains.g_mps2)
+                .map_err(|e| bad("disturbance", e.to_string()))?;
+        }
+        for (i, v) in self.vehicles.iter().enumerate() {
+            let hover = v.mass_kg * self.gains.g_mps2;
+            if v.thrust_max_n <= hover || v.thrust_max_n.is_nan() {
+                return Err(bad(
+                    format!("vehicle[{i}] ({}).thrust_max_n", v.name),
+                    format!(
+                        "{} N cannot lift {} kg (hover needs {hover:.2} N)",
+                        v.thrust_max_n, v.mass_kg
+                    ),
+                ));
+            }
+        }
+        let limit = self.accel_limit_mps2();
+        if limit <= 0.0 {
+            return Err(bad(
+                "disturbance.max_mps2",
+                "condition (26) leaves no room for the reference with this compensation",
+            ));
+        }
+        ReferenceGenerator::new(self.reference.clone(), limit)
+            .map_err(|e| bad("reference", e.to_string()))?;
+        Ok(())
     }
 
     /// The law's view of the vehicles.
@@ -380,9 +607,10 @@ impl Config {
             .collect()
     }
 
-    /// `sup ‖v̇_d‖` allowed: the (26) limit less the margin.
+    /// `sup ‖v̇_dj‖` allowed: the (26) limit, less the disturbance compensation's share, less the
+    /// margin.
     pub fn accel_limit_mps2(&self) -> f64 {
-        self.gains.v_d_dot_limit_mps2() * (1.0 - self.accel_margin)
+        accel_limit(&self.gains, self.observer.as_ref(), self.accel_margin)
     }
 
     pub fn edges(&self) -> &[Edge] {
@@ -390,12 +618,10 @@ impl Config {
     }
 }
 
-fn positive(key: &str, x: f64) -> Result<(), ConfigError> {
-    if x.is_finite() && x > 0.0 {
-        Ok(())
-    } else {
-        Err(bad(key, format!("must be a finite number > 0, got {x}")))
-    }
+/// `(g − √3 (kθ1 + kθ2) − max_mps2) (1 − margin)`: with `‖F − sat(d̂)‖ ≤ ‖F‖ + max_mps2`, this
+/// keeps (26) for the realised control.
+pub fn accel_limit(gains: &Gains, observer: Option<&ObserverConfig>, margin: f64) -> f64 {
+    (gains.v_d_dot_limit_mps2() - observer.map_or(0.0, |o| o.max_mps2)) * (1.0 - margin)
 }
 
 #[cfg(test)]
@@ -433,7 +659,7 @@ mod tests {
     fn errors_name_the_key_and_the_reason() {
         let e = with("mass_kg = 3.0", "mass_kg = -3.0").unwrap_err();
         assert_eq!(e.key, "vehicle[0] (uav1).mass_kg");
-        assert!(e.reason.contains("> 0"));
+        assert!(e.reason.contains("in (0, 10000]"), "{e}");
         let e = with(
             "address = \"udpin:127.0.0.1:14540\"",
             "address = \"tcpout:1.2.3.4:5\"",

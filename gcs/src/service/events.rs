@@ -10,32 +10,81 @@ use serde::Serialize;
 use tokio::sync::broadcast;
 
 /// What happened.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
 #[serde(tag = "kind", rename_all = "snake_case")]
 pub enum EventKind {
     Connected,
     Ready,
-    ModeChanged { mode: String },
-    CommandFailed { command: String, reason: String },
+    ModeChanged {
+        mode: String,
+    },
+    /// A command's COMMAND_ACK (or why none came).
+    CommandResult {
+        command: String,
+        result: String,
+    },
+    CommandFailed {
+        command: String,
+        reason: String,
+    },
     Engaged,
-    Stale { age_s: f64 },
+    Stale {
+        age_s: f64,
+    },
     Back,
-    ThrustClamped { thrust_n: f64, thrust_max_n: f64 },
-    GraphSplit { components: String },
+    ThrustClamped {
+        thrust_n: f64,
+        thrust_max_n: f64,
+    },
+    GraphSplit {
+        components: String,
+    },
     GraphJoined,
-    Holding { reason: String },
+    Holding {
+        reason: String,
+    },
     Landing,
     Landed,
     Disarmed,
-    LawError { reason: String },
-    StatusText { severity: u8, text: String },
-    ReferenceChanged { reference: String, duration_s: f64 },
-    Info { text: String },
+    LawError {
+        reason: String,
+    },
+    StatusText {
+        severity: u8,
+        text: String,
+    },
+    ReferenceChanged {
+        reference: String,
+        duration_s: f64,
+    },
+    FormationChanged {
+        duration_s: f64,
+        offsets_m: Vec<[f64; 3]>,
+    },
+    GainsChanged,
+    /// A blend of the reference or the offsets ended.
+    TransitionDone {
+        what: String,
+    },
+    /// The tick was held up: the interval since the last one was far beyond the period.
+    Stall {
+        interval_s: f64,
+    },
+    /// A task of the service panicked or ended; its vehicle is marked failed.
+    TaskFailed {
+        task: String,
+        reason: String,
+    },
+    Info {
+        text: String,
+    },
 }
 
 /// One event.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
 pub struct Event {
+    /// Increasing from 1, for `GET /api/events?since=ID`.
+    pub id: u64,
     /// Seconds since the service started.
     pub t_s: f64,
     /// The vehicle concerned, if one is.
@@ -44,13 +93,14 @@ pub struct Event {
     pub kind: EventKind,
 }
 
-const HISTORY: usize = 2000;
+/// Events kept for `GET /api/events`.
+pub const HISTORY: usize = 2000;
 
 /// Where events go.
 #[derive(Debug)]
 pub struct Events {
     start: Instant,
-    history: Mutex<VecDeque<Event>>,
+    history: Mutex<(u64, VecDeque<Event>)>,
     tx: broadcast::Sender<Event>,
 }
 
@@ -59,13 +109,14 @@ impl Events {
         let (tx, _) = broadcast::channel(1024);
         Self {
             start,
-            history: Mutex::new(VecDeque::with_capacity(HISTORY)),
+            history: Mutex::new((0, VecDeque::with_capacity(HISTORY))),
             tx,
         }
     }
 
     pub fn emit(&self, vehicle: Option<&str>, kind: EventKind) {
-        let ev = Event {
+        let mut ev = Event {
+            id: 0,
             t_s: self.start.elapsed().as_secs_f64(),
             vehicle: vehicle.map(str::to_string),
             kind,
@@ -76,8 +127,12 @@ impl Events {
             | EventKind::Stale { .. }
             | EventKind::GraphSplit { .. }
             | EventKind::LawError { .. }
+            | EventKind::Stall { .. }
             | EventKind::ThrustClamped { .. } => {
                 tracing::warn!(target: "gcs::events", "{who}: {:?}", ev.kind)
+            }
+            EventKind::TaskFailed { .. } => {
+                tracing::error!(target: "gcs::events", "{who}: {:?}", ev.kind)
             }
             EventKind::StatusText { severity, text } if *severity <= 4 => {
                 tracing::warn!(target: "gcs::events", "{who} says: {text}")
@@ -85,14 +140,19 @@ impl Events {
             EventKind::StatusText { text, .. } => {
                 tracing::info!(target: "gcs::events", "{who} says: {text}")
             }
+            EventKind::CommandResult { .. } => {
+                tracing::debug!(target: "gcs::events", "{who}: {:?}", ev.kind)
+            }
             _ => tracing::info!(target: "gcs::events", "{who}: {:?}", ev.kind),
         }
         let mut h = self.history.lock().unwrap_or_else(|p| p.into_inner());
-        if h.len() == HISTORY {
-            h.pop_front();
+        h.0 += 1;
+        ev.id = h.0;
+        if h.1.len() == HISTORY {
+            h.1.pop_front();
         }
-        h.push_back(ev.clone());
-        drop(h);
+        h.1.push_back(ev.clone());
+        // Sent under the lock so that subscribers see ids in order.
         let _ = self.tx.send(ev);
     }
 
@@ -102,12 +162,22 @@ impl Events {
 
     /// The most recent events, oldest first.
     pub fn history(&self) -> Vec<Event> {
-        self.history
-            .lock()
-            .unwrap_or_else(|p| p.into_inner())
-            .iter()
+        self.since(0, HISTORY)
+    }
+
+    /// Up to `limit` events with an id above `since`, oldest first.
+    pub fn since(&self, since: u64, limit: usize) -> Vec<Event> {
+        let h = self.history.lock().unwrap_or_else(|p| p.into_inner());
+        h.1.iter()
+            .filter(|e| e.id > since)
+            .take(limit)
             .cloned()
             .collect()
+    }
+
+    /// The id of the newest event (0 before any).
+    pub fn last_id(&self) -> u64 {
+        self.history.lock().unwrap_or_else(|p| p.into_inner()).0
     }
 
     pub fn elapsed_s(&self) -> f64 {

@@ -9,7 +9,7 @@ use std::time::Instant;
 use serde::Serialize;
 
 /// A vehicle's phase.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, utoipa::ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum Phase {
     /// Waiting for the vehicle's first HEARTBEAT.
@@ -17,6 +17,8 @@ pub enum Phase {
     /// Streams requested; waiting for position and attitude (PX4 sends attitude only once its
     /// estimator has aligned).
     WaitingReady,
+    /// Ready, waiting for `fleet/start` (`service.autostart = false`).
+    Idle,
     /// Hover setpoints streaming before the offboard switch.
     Warmup,
     /// Switching to offboard and arming (setpoints still streaming).
@@ -45,8 +47,26 @@ impl Phase {
     pub fn airborne_possible(self) -> bool {
         !matches!(
             self,
-            Phase::Connecting | Phase::WaitingReady | Phase::Landed | Phase::Failed
+            Phase::Connecting | Phase::WaitingReady | Phase::Idle | Phase::Landed | Phase::Failed
         )
+    }
+
+    /// PX4-style name for logs and the API.
+    pub fn name(self) -> &'static str {
+        match self {
+            Phase::Connecting => "connecting",
+            Phase::WaitingReady => "waiting_ready",
+            Phase::Idle => "idle",
+            Phase::Warmup => "warmup",
+            Phase::Arming => "arming",
+            Phase::Ready => "ready",
+            Phase::Flying => "flying",
+            Phase::Lost => "lost",
+            Phase::Holding => "holding",
+            Phase::Landing => "landing",
+            Phase::Landed => "landed",
+            Phase::Failed => "failed",
+        }
     }
 }
 
@@ -55,6 +75,10 @@ pub struct VehicleState {
     pub phase: Phase,
     pub since: Instant,
     pub land_requested: bool,
+    /// Reached Flying at least once.
+    pub flown: bool,
+    /// Was lost (stale telemetry) or failed at least once.
+    pub troubled: bool,
 }
 
 /// Every vehicle's phase under one lock.
@@ -71,6 +95,8 @@ impl Fleet {
                     phase: Phase::Connecting,
                     since: now,
                     land_requested: false,
+                    flown: false,
+                    troubled: false,
                 };
                 n
             ]),
@@ -103,6 +129,8 @@ impl Fleet {
         if g[j].phase != phase {
             g[j].phase = phase;
             g[j].since = Instant::now();
+            g[j].flown |= phase == Phase::Flying;
+            g[j].troubled |= matches!(phase, Phase::Lost | Phase::Failed);
         }
     }
 
@@ -113,6 +141,8 @@ impl Fleet {
         if g[j].phase == from {
             g[j].phase = to;
             g[j].since = Instant::now();
+            g[j].flown |= to == Phase::Flying;
+            g[j].troubled |= matches!(to, Phase::Lost | Phase::Failed);
             true
         } else {
             false
@@ -135,11 +165,27 @@ impl Fleet {
 
     /// True when no vehicle can still be in the air under a sequence of ours.
     pub fn all_settled(&self) -> bool {
-        self.lock().iter().all(|v| {
-            matches!(
-                v.phase,
-                Phase::Landed | Phase::Failed | Phase::Connecting | Phase::WaitingReady
-            )
-        })
+        self.lock().iter().all(|v| !v.phase.airborne_possible())
+    }
+
+    /// Vehicles that were lost or failed at some point, or never flew.
+    pub fn troubled(&self) -> Vec<usize> {
+        self.lock()
+            .iter()
+            .enumerate()
+            .filter(|(_, v)| v.troubled || !v.flown)
+            .map(|(j, _)| j)
+            .collect()
+    }
+
+    /// How many vehicles reached Flying at least once.
+    pub fn ever_flown(&self) -> usize {
+        self.lock().iter().filter(|v| v.flown).count()
+    }
+
+    /// Every vehicle's phase and whether a landing was asked for, under one lock.
+    pub fn statuses_into(&self, out: &mut Vec<(Phase, bool)>) {
+        out.clear();
+        out.extend(self.lock().iter().map(|v| (v.phase, v.land_requested)));
     }
 }

@@ -3,16 +3,29 @@
 //! estimator has aligned), stream setpoints for a while, switch to offboard, arm, and hand it to
 //! the control tick; later, hold or land it and disarm it on the ground. Every command is
 //! acknowledged or retried, every refusal reported (the vehicle's STATUSTEXT says why).
+//!
+//! The control task moves a vehicle's phase for an operator's command (hold, resume, land,
+//! start) and hands this task an [`Order`]; the sequence answers it with the results of the
+//! commands it sent for it, so the API can report each COMMAND_ACK.
 
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use mavlink::dialects::common::MavCmd;
+use tokio::sync::{mpsc, oneshot};
 
 use super::events::{EventKind, Events};
 use super::fleet::{Fleet, Phase};
+use super::handle::{CommandOutcome, CommandResult, VehicleAction};
 use super::link::{CommandError, Link};
 use super::telemetry::{px4_mode_name, Store};
+
+/// An operator's command, to be answered once its MAVLink commands were acknowledged.
+#[derive(Debug)]
+pub struct Order {
+    pub action: VehicleAction,
+    pub reply: oneshot::Sender<CommandOutcome>,
+}
 
 const ATTITUDE_QUATERNION_ID: f32 = 31.0;
 const LOCAL_POSITION_NED_ID: f32 = 32.0;
@@ -37,19 +50,39 @@ pub struct FlightParams {
     pub ready_timeout_s: f64,
     pub stale_after_s: f64,
     pub land_timeout_s: f64,
+    /// Fly as soon as ready; otherwise wait in `Idle` for a start order.
+    pub autostart: bool,
 }
 
 /// What a flight task needs.
-#[derive(Clone)]
 pub struct FlightCtx {
     pub link: Arc<Link>,
     pub store: Arc<Store>,
     pub fleet: Arc<Fleet>,
     pub events: Arc<Events>,
     pub params: FlightParams,
+    /// The commands sent for the order being served, with their results.
+    log: Mutex<Vec<CommandResult>>,
 }
 
 impl FlightCtx {
+    pub fn new(
+        link: Arc<Link>,
+        store: Arc<Store>,
+        fleet: Arc<Fleet>,
+        events: Arc<Events>,
+        params: FlightParams,
+    ) -> Self {
+        Self {
+            link,
+            store,
+            fleet,
+            events,
+            params,
+            log: Mutex::new(Vec::new()),
+        }
+    }
+
     fn j(&self) -> usize {
         self.link.index
     }
@@ -72,6 +105,26 @@ impl FlightCtx {
                 Duration::from_secs_f64(self.params.command_timeout_s),
             )
             .await;
+        let result = match &r {
+            Ok(()) => "MAV_RESULT_ACCEPTED".to_string(),
+            Err(CommandError::Refused { result, .. }) => result.clone(),
+            Err(CommandError::Timeout { attempts, .. }) => {
+                format!("no COMMAND_ACK after {attempts} attempts")
+            }
+            Err(CommandError::NoPeer { .. }) => "no peer yet".to_string(),
+        };
+        let entry = CommandResult {
+            command: format!("{cmd:?}"),
+            result: result.clone(),
+        };
+        self.log
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .push(entry);
+        self.emit(EventKind::CommandResult {
+            command: format!("{cmd:?}"),
+            result,
+        });
         if let Err(e) = &r {
             self.emit(EventKind::CommandFailed {
                 command: format!("{cmd:?}"),
@@ -79,6 +132,32 @@ impl FlightCtx {
             });
         }
         r
+    }
+
+    /// Answers `order` (if one is pending) with the commands sent since it was taken.
+    fn answer(&self, order: &mut Option<Order>, ok: bool, reason: Option<String>) {
+        if let Some(o) = order.take() {
+            let results = std::mem::take(&mut *self.log.lock().unwrap_or_else(|p| p.into_inner()));
+            let _ = o.reply.send(CommandOutcome {
+                vehicle: self.name().to_string(),
+                action: o.action,
+                ok,
+                phase: self.fleet.phase(self.j()),
+                results,
+                reason,
+            });
+        }
+    }
+
+    /// Takes the newest order waiting; an older one still pending is answered as superseded.
+    fn take_order(&self, orders: &mut mpsc::Receiver<Order>, pending: &mut Option<Order>) {
+        while let Ok(o) = orders.try_recv() {
+            if pending.is_some() {
+                self.answer(pending, false, Some("superseded by a newer command".into()));
+            }
+            self.log.lock().unwrap_or_else(|p| p.into_inner()).clear();
+            *pending = Some(o);
+        }
     }
 
     async fn set_mode(&self, main: u8, sub: u8) -> Result<(), String> {
@@ -188,17 +267,24 @@ impl FlightCtx {
             .await;
     }
 
-    async fn land(&self) {
+    async fn land(&self, order: &mut Option<Order>) {
         self.emit(EventKind::Landing);
-        if self.set_mode(PX4_MAIN_AUTO, PX4_SUB_LAND).await.is_err() {
+        let mut ok = self.set_mode(PX4_MAIN_AUTO, PX4_SUB_LAND).await.is_ok();
+        if !ok {
             // NAV_LAND is the generic way when the mode switch is refused.
-            let _ = self
+            ok = self
                 .command(
                     MavCmd::MAV_CMD_NAV_LAND,
                     [0.0, 0.0, 0.0, f32::NAN, f32::NAN, f32::NAN, f32::NAN],
                 )
-                .await;
+                .await
+                .is_ok();
         }
+        self.answer(
+            order,
+            ok,
+            (!ok).then(|| "the vehicle accepted neither Land mode nor NAV_LAND".into()),
+        );
         let landed = self
             .wait_for(Duration::from_secs_f64(self.params.land_timeout_s), |t| {
                 t.landed_state == Some(MAV_LANDED_STATE_ON_GROUND)
@@ -239,12 +325,20 @@ impl FlightCtx {
 }
 
 /// Runs a vehicle's sequence until the service stops.
-pub async fn run(ctx: FlightCtx) {
+pub async fn run(ctx: FlightCtx, mut orders: mpsc::Receiver<Order>) {
     let j = ctx.j();
     let mut arming_failures = 0;
     let mut last_wait_note = Instant::now();
+    let mut order: Option<Order> = None;
     loop {
+        ctx.take_order(&mut orders, &mut order);
         let phase = ctx.fleet.phase(j);
+        if ctx.fleet.land_requested(j) && phase == Phase::Idle {
+            // Never armed: nothing to land.
+            ctx.fleet.transition(j, Phase::Idle, Phase::Landed);
+            ctx.answer(&mut order, true, Some("was not flying".into()));
+            continue;
+        }
         if ctx.fleet.land_requested(j) && phase.airborne_possible() && phase != Phase::Landing {
             ctx.fleet.set(j, Phase::Landing);
             continue;
@@ -268,6 +362,7 @@ pub async fn run(ctx: FlightCtx) {
                 tokio::time::sleep(POLL).await;
             }
             Phase::WaitingReady => wait_ready(&ctx).await,
+            Phase::Idle => tokio::time::sleep(POLL).await,
             Phase::Warmup => {
                 tokio::time::sleep(Duration::from_secs_f64(ctx.params.warmup_s)).await;
                 ctx.fleet.transition(j, Phase::Warmup, Phase::Arming);
@@ -276,6 +371,7 @@ pub async fn run(ctx: FlightCtx) {
                 Ok(()) => {
                     arming_failures = 0;
                     ctx.fleet.transition(j, Phase::Arming, Phase::Ready);
+                    ctx.answer(&mut order, true, None);
                 }
                 Err(reason) => {
                     arming_failures += 1;
@@ -285,6 +381,7 @@ pub async fn run(ctx: FlightCtx) {
                             reason: format!("giving up after {arming_failures} attempts: {reason}"),
                         });
                         ctx.fleet.transition(j, Phase::Arming, Phase::Failed);
+                        ctx.answer(&mut order, false, Some(reason));
                     } else {
                         ctx.fleet.transition(j, Phase::Arming, Phase::Warmup);
                     }
@@ -299,18 +396,29 @@ pub async fn run(ctx: FlightCtx) {
                 }
             }
             Phase::Holding => {
-                if ctx
+                let offboard = ctx
                     .store
                     .get(j)
                     .heartbeat
-                    .is_some_and(|h| h.value.px4_main_mode() == PX4_MAIN_OFFBOARD)
-                {
-                    let _ = ctx.set_mode(PX4_MAIN_AUTO, PX4_SUB_LOITER).await;
+                    .is_some_and(|h| h.value.px4_main_mode() == PX4_MAIN_OFFBOARD);
+                if offboard {
+                    let r = ctx.set_mode(PX4_MAIN_AUTO, PX4_SUB_LOITER).await;
+                    let failed = r.as_ref().err().cloned();
+                    ctx.answer(&mut order, r.is_ok(), failed);
+                } else {
+                    ctx.answer(&mut order, true, None);
                 }
                 tokio::time::sleep(POLL * 4).await;
             }
-            Phase::Landing => ctx.land().await,
+            Phase::Landing => ctx.land(&mut order).await,
             Phase::Ready | Phase::Flying | Phase::Landed | Phase::Failed => {
+                if matches!(phase, Phase::Landed | Phase::Failed) && order.is_some() {
+                    ctx.answer(
+                        &mut order,
+                        false,
+                        Some(format!("{} is {}", ctx.name(), phase.name())),
+                    );
+                }
                 tokio::time::sleep(POLL).await
             }
         }
@@ -330,7 +438,12 @@ async fn wait_ready(ctx: &FlightCtx) {
         }
         if ctx.telemetry_fresh() {
             ctx.emit(EventKind::Ready);
-            ctx.fleet.transition(j, Phase::WaitingReady, Phase::Warmup);
+            let next = if ctx.params.autostart {
+                Phase::Warmup
+            } else {
+                Phase::Idle
+            };
+            ctx.fleet.transition(j, Phase::WaitingReady, next);
             return;
         }
         if !asked_again

@@ -107,7 +107,7 @@ fn decode_v2(bytes: &[u8]) -> Result<Frame, FrameError> {
     raw.as_mut_slice()[..bytes.len()].copy_from_slice(bytes);
     let msgid = raw.message_id();
     if !raw.has_valid_crc::<MavMessage>() {
-        return Err(FrameError::BadCrc(msgid));
+        return Err(crc_failure(msgid));
     }
     let msg = parse_payload(MavlinkVersion::V2, msgid, raw.payload())?;
     Ok(Frame {
@@ -126,7 +126,7 @@ fn decode_v1(bytes: &[u8]) -> Result<Frame, FrameError> {
     raw.as_mut_slice()[..bytes.len()].copy_from_slice(bytes);
     let msgid = raw.message_id() as u32;
     if !raw.has_valid_crc::<MavMessage>() {
-        return Err(FrameError::BadCrc(msgid));
+        return Err(crc_failure(msgid));
     }
     let msg = parse_payload(MavlinkVersion::V1, msgid, raw.payload())?;
     Ok(Frame {
@@ -138,6 +138,16 @@ fn decode_v1(bytes: &[u8]) -> Result<Frame, FrameError> {
         msg,
         version: MavlinkVersion::V1,
     })
+}
+
+/// A frame whose CRC does not check: for an id this dialect does not know, the CRC cannot check
+/// (its CRC_EXTRA is unknown), so that is what it is reported as.
+fn crc_failure(msgid: u32) -> FrameError {
+    if MavMessage::default_message_from_id(msgid).is_none() {
+        FrameError::UnknownMessage(msgid)
+    } else {
+        FrameError::BadCrc(msgid)
+    }
 }
 
 fn parse_payload(
@@ -237,6 +247,29 @@ mod tests {
         assert!(bad
             .iter()
             .any(|e| matches!(e, FrameError::Truncated { .. })));
+    }
+
+    #[test]
+    fn an_unknown_message_id_is_reported_as_unknown_not_as_a_bad_crc() {
+        let mut b = MAVLinkV2MessageRaw::new();
+        let mut frame = encode(&mut b, header(1), &heartbeat()).to_vec();
+        // Message id 0x00BEEF (bytes 7..10, little endian) exists in no dialect.
+        frame[7] = 0xEF;
+        frame[8] = 0xBE;
+        frame[9] = 0x00;
+        let (ok, bad) = collect(&frame);
+        assert!(ok.is_empty());
+        // The parser resynchronises after the frame it could not check: the rest is garbage.
+        assert_eq!(bad[0], FrameError::UnknownMessage(0xBEEF));
+        assert!(
+            !bad.iter().any(|e| matches!(e, FrameError::BadCrc(_))),
+            "{bad:?}"
+        );
+        // A known id with a broken CRC is still a bad CRC.
+        let mut broken = encode(&mut b, header(1), &heartbeat()).to_vec();
+        let n = broken.len();
+        broken[n - 2] ^= 0xFF;
+        assert_eq!(collect(&broken).1[0], FrameError::BadCrc(0));
     }
 
     #[test]

@@ -21,7 +21,7 @@ use tokio::sync::mpsc;
 
 use super::config::{LinkAddress, VehicleConfig};
 use super::events::{EventKind, Events};
-use super::frame::{encode, parse_datagram};
+use super::frame::{encode, parse_datagram, FrameError};
 use super::record::Recorder;
 use super::telemetry::{HeartbeatInfo, Store};
 
@@ -42,8 +42,15 @@ pub enum CommandError {
 
 struct Pending {
     command: u32,
-    tx: mpsc::UnboundedSender<MavResult>,
+    tx: mpsc::Sender<MavResult>,
 }
+
+/// Acks buffered per waiter: a vehicle answers one attempt with at most an IN_PROGRESS or two
+/// and a final result; anything beyond is a misbehaving peer and is dropped.
+const ACK_QUEUE: usize = 4;
+/// However many IN_PROGRESS acks a vehicle sends, a command waits at most this many timeouts
+/// for its final result.
+const IN_PROGRESS_TIMEOUTS: u32 = 10;
 
 /// Per-link traffic counters.
 #[derive(Debug, Default)]
@@ -60,6 +67,11 @@ pub struct Link {
     pub system_id: u8,
     pub component_id: u8,
     socket: UdpSocket,
+    /// The same socket (a duplicated descriptor) for sending: tokio's `try_send_to` refuses to
+    /// try until the runtime has seen the socket writable, which loses the first datagram of a
+    /// new link; a plain non-blocking `send_to` just sends (UDP is writable unless its buffer is
+    /// full, which is then counted as a failure).
+    sender: std::net::UdpSocket,
     peer: Mutex<Option<SocketAddr>>,
     seq: AtomicU8,
     gcs_system_id: u8,
@@ -87,18 +99,26 @@ impl Link {
         gcs_component_id: u8,
         recorder: Option<Arc<Recorder>>,
     ) -> std::io::Result<Arc<Link>> {
-        let (socket, peer) = match v.address {
-            LinkAddress::UdpIn(a) => (UdpSocket::bind(a).await, None),
+        let (bind_to, peer) = match v.address {
+            LinkAddress::UdpIn(a) => (a, None),
             LinkAddress::UdpOut(a) => {
-                let local: SocketAddr = if a.is_ipv4() { "0.0.0.0:0" } else { "[::]:0" }
-                    .parse()
-                    .expect("literal");
-                (UdpSocket::bind(local).await, Some(a))
+                // Talking to a peer on loopback needs no other interface.
+                let ip: std::net::IpAddr = match (a.is_ipv4(), a.ip().is_loopback()) {
+                    (true, true) => std::net::Ipv4Addr::LOCALHOST.into(),
+                    (true, false) => std::net::Ipv4Addr::UNSPECIFIED.into(),
+                    (false, true) => std::net::Ipv6Addr::LOCALHOST.into(),
+                    (false, false) => std::net::Ipv6Addr::UNSPECIFIED.into(),
+                };
+                (SocketAddr::new(ip, 0), Some(a))
             }
         };
-        let socket = socket.map_err(|e| {
+        let named = |e: std::io::Error| {
             std::io::Error::new(e.kind(), format!("{} ({}): {e}", v.name, v.address))
-        })?;
+        };
+        let std_socket = std::net::UdpSocket::bind(bind_to).map_err(named)?;
+        std_socket.set_nonblocking(true).map_err(named)?;
+        let sender = std_socket.try_clone().map_err(named)?;
+        let socket = UdpSocket::from_std(std_socket).map_err(named)?;
         Ok(Arc::new(Link {
             index,
             name: v.name.clone(),
@@ -106,6 +126,7 @@ impl Link {
             system_id: v.system_id,
             component_id: v.component_id,
             socket,
+            sender,
             peer: Mutex::new(peer),
             seq: AtomicU8::new(0),
             gcs_system_id,
@@ -140,7 +161,7 @@ impl Link {
         if let Some(r) = &self.recorder {
             r.frame(bytes);
         }
-        match self.socket.try_send_to(bytes, peer) {
+        match self.sender.send_to(bytes, peer) {
             Ok(_) => {
                 self.counters.frames_sent.fetch_add(1, Ordering::Relaxed);
                 true
@@ -183,9 +204,11 @@ impl Link {
             });
             self.send(&msg);
             let mut result = tokio::time::timeout(timeout, rx.recv()).await;
-            // IN_PROGRESS promises a final ack for the same command: wait for it, do not resend.
+            // IN_PROGRESS promises a final ack for the same command: wait for it without
+            // resending, but not forever.
+            let give_up = tokio::time::Instant::now() + timeout * IN_PROGRESS_TIMEOUTS;
             while let Ok(Some(MavResult::MAV_RESULT_IN_PROGRESS)) = result {
-                result = tokio::time::timeout(timeout, rx.recv()).await;
+                result = tokio::time::timeout_at(give_up, rx.recv()).await;
             }
             drop(rx);
             match result {
@@ -210,8 +233,8 @@ impl Link {
     }
 
     /// Registers interest in the COMMAND_ACKs for `command` until the receiver is dropped.
-    fn expect_ack(&self, command: MavCmd) -> mpsc::UnboundedReceiver<MavResult> {
-        let (tx, rx) = mpsc::unbounded_channel();
+    fn expect_ack(&self, command: MavCmd) -> mpsc::Receiver<MavResult> {
+        let (tx, rx) = mpsc::channel(ACK_QUEUE);
         let mut pending = self.pending.lock().unwrap_or_else(|p| p.into_inner());
         pending.retain(|p| !p.tx.is_closed());
         pending.push(Pending {
@@ -226,7 +249,7 @@ impl Link {
         // Waiters whose attempt timed out are gone: the ack belongs to the one still listening.
         pending.retain(|p| !p.tx.is_closed());
         if let Some(p) = pending.iter().find(|p| p.command == command) {
-            let _ = p.tx.send(result);
+            let _ = p.tx.try_send(result);
         }
     }
 
@@ -247,11 +270,10 @@ impl Link {
         }
     }
 
-    /// Receives, validates and files every frame. Only position (x, y, z), attitude, heartbeat,
-    /// landed state, acks and status texts are read; everything else is ignored.
+    /// Receives, validates and files every datagram (see [`Ingest`]).
     pub async fn receive_loop(self: Arc<Self>, store: Arc<Store>, events: Arc<Events>) {
         let mut buf = vec![0u8; 65_536];
-        let mut connected = false;
+        let mut ingest = Ingest::new(self.index, &self.name, self.system_id, self.component_id);
         loop {
             let (n, from) = match self.socket.recv_from(&mut buf).await {
                 Ok(x) => x,
@@ -262,79 +284,130 @@ impl Link {
                     continue;
                 }
             };
-            let now = Instant::now();
-            let j = self.index;
-            parse_datagram(&buf[..n], |r| {
-                let (frame, bytes) = match r {
-                    Ok(x) => x,
-                    Err(e) => {
-                        tracing::trace!("{}: dropped bytes from {from}: {e}", self.name);
-                        store.count_drop(j, |d| d.undecodable += 1);
-                        return;
-                    }
-                };
-                if frame.header.system_id != self.system_id as u32 {
-                    store.count_drop(j, |d| d.wrong_system += 1);
-                    return;
-                }
+            let valid = ingest.datagram(
+                &buf[..n],
+                Instant::now(),
+                &store,
+                &events,
+                self.recorder.as_deref(),
+                |command, result| self.resolve_ack(command, result),
+            );
+            if valid {
                 if let LinkAddress::UdpIn(_) = self.address {
                     *self.peer.lock().unwrap_or_else(|p| p.into_inner()) = Some(from);
                 }
-                if let Some(r) = &self.recorder {
-                    r.frame(bytes);
-                }
-                store.count_frame(j);
-                let from_autopilot = frame.header.component_id == self.component_id;
-                match &frame.msg {
-                    MavMessage::HEARTBEAT(h) if from_autopilot => {
-                        store.put_heartbeat(
-                            j,
-                            HeartbeatInfo {
-                                base_mode: h.base_mode.bits(),
-                                custom_mode: h.custom_mode,
-                                system_status: h.system_status as u8,
-                            },
-                            now,
-                        );
-                        if !connected {
-                            connected = true;
-                            events.emit(Some(&self.name), EventKind::Connected);
-                        }
-                    }
-                    MavMessage::LOCAL_POSITION_NED(d) if from_autopilot => {
-                        store.put_position(j, d.time_boot_ms, [d.x, d.y, d.z], now);
-                    }
-                    MavMessage::ATTITUDE_QUATERNION(d) if from_autopilot => {
-                        store.put_attitude(
-                            j,
-                            d.time_boot_ms,
-                            [d.q1, d.q2, d.q3, d.q4],
-                            [d.rollspeed, d.pitchspeed, d.yawspeed],
-                            now,
-                        );
-                    }
-                    MavMessage::EXTENDED_SYS_STATE(d) if from_autopilot => {
-                        store.put_landed_state(j, d.landed_state as u8);
-                    }
-                    MavMessage::COMMAND_ACK(d) if from_autopilot => {
-                        self.resolve_ack(d.command as u32, d.result)
-                    }
-                    MavMessage::STATUSTEXT(d) => {
-                        let text = String::from_utf8_lossy(&d.text[..])
-                            .trim_end_matches('\0')
-                            .to_string();
-                        events.emit(
-                            Some(&self.name),
-                            EventKind::StatusText {
-                                severity: d.severity as u8,
-                                text,
-                            },
-                        );
-                    }
-                    _ => {}
-                }
-            });
+            }
         }
+    }
+}
+
+/// The receive path of one vehicle without its socket: every frame of a datagram is checked
+/// (decodes, comes from the configured system id) and filed in the store, or dropped and
+/// counted. Only position (x, y, z), attitude, heartbeat, landed state, acks and status texts
+/// are read; everything else is ignored. The in-process lockstep tests drive it directly.
+pub struct Ingest {
+    index: usize,
+    name: String,
+    system_id: u8,
+    component_id: u8,
+    connected: bool,
+}
+
+impl Ingest {
+    pub fn new(index: usize, name: &str, system_id: u8, component_id: u8) -> Self {
+        Self {
+            index,
+            name: name.to_string(),
+            system_id,
+            component_id,
+            connected: false,
+        }
+    }
+
+    /// Files one datagram received at `now`; `on_ack` gets each COMMAND_ACK. Returns whether
+    /// it held a valid frame from the configured system (only such a frame may move an
+    /// `udpin` link's reply address).
+    pub fn datagram(
+        &mut self,
+        bytes: &[u8],
+        now: Instant,
+        store: &Store,
+        events: &Events,
+        recorder: Option<&Recorder>,
+        mut on_ack: impl FnMut(u32, MavResult),
+    ) -> bool {
+        let j = self.index;
+        let mut valid = false;
+        parse_datagram(bytes, |r| {
+            let (frame, bytes) = match r {
+                Ok(x) => x,
+                Err(e) => {
+                    tracing::trace!("{}: dropped bytes: {e}", self.name);
+                    store.count_drop(j, |d| match e {
+                        FrameError::UnknownMessage(_) => d.unknown_message += 1,
+                        _ => d.undecodable += 1,
+                    });
+                    return;
+                }
+            };
+            if frame.header.system_id != self.system_id as u32 {
+                store.count_drop(j, |d| d.wrong_system += 1);
+                return;
+            }
+            valid = true;
+            if let Some(r) = recorder {
+                r.frame(bytes);
+            }
+            store.count_frame(j);
+            let from_autopilot = frame.header.component_id == self.component_id;
+            match &frame.msg {
+                MavMessage::HEARTBEAT(h) if from_autopilot => {
+                    store.put_heartbeat(
+                        j,
+                        HeartbeatInfo {
+                            base_mode: h.base_mode.bits(),
+                            custom_mode: h.custom_mode,
+                            system_status: h.system_status as u8,
+                        },
+                        now,
+                    );
+                    if !self.connected {
+                        self.connected = true;
+                        events.emit(Some(&self.name), EventKind::Connected);
+                    }
+                }
+                MavMessage::LOCAL_POSITION_NED(d) if from_autopilot => {
+                    store.put_position(j, d.time_boot_ms, [d.x, d.y, d.z], now);
+                }
+                MavMessage::ATTITUDE_QUATERNION(d) if from_autopilot => {
+                    store.put_attitude(
+                        j,
+                        d.time_boot_ms,
+                        [d.q1, d.q2, d.q3, d.q4],
+                        [d.rollspeed, d.pitchspeed, d.yawspeed],
+                        now,
+                    );
+                }
+                MavMessage::EXTENDED_SYS_STATE(d) if from_autopilot => {
+                    store.put_landed_state(j, d.landed_state as u8);
+                }
+                MavMessage::COMMAND_ACK(d) if from_autopilot => on_ack(d.command as u32, d.result),
+                MavMessage::STATUSTEXT(d) => {
+                    let text = String::from_utf8_lossy(&d.text[..])
+                        .trim_end_matches('\0')
+                        .to_string();
+                    events.emit(
+                        Some(&self.name),
+                        EventKind::StatusText {
+                            severity: d.severity as u8,
+                            text,
+                        },
+                    );
+                }
+                _ => {}
+            }
+        });
+        valid
     }
 }
 
@@ -452,6 +525,56 @@ mod tests {
             "{r:?}"
         );
         assert_eq!(fake.await.unwrap(), 1);
+    }
+
+    #[tokio::test]
+    async fn an_endless_in_progress_stream_ends_in_a_timeout() {
+        // A vehicle that answers IN_PROGRESS every 20 ms forever and never a final result.
+        let sock = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+        let addr = sock.local_addr().unwrap();
+        tokio::spawn(async move {
+            let mut buf = [0u8; 600];
+            let from = loop {
+                let (n, from) = sock.recv_from(&mut buf).await.unwrap();
+                let mut cmd = false;
+                parse_datagram(&buf[..n], |r| {
+                    cmd |= matches!(r, Ok((f, _)) if matches!(f.msg, MavMessage::COMMAND_LONG(_)));
+                });
+                if cmd {
+                    break from;
+                }
+            };
+            loop {
+                let mut raw = MAVLinkV2MessageRaw::new();
+                let ack = MavMessage::COMMAND_ACK(COMMAND_ACK_DATA {
+                    command: MavCmd::MAV_CMD_DO_SET_MODE,
+                    result: MavResult::MAV_RESULT_IN_PROGRESS,
+                });
+                let header = MavHeader {
+                    system_id: 7,
+                    component_id: 1,
+                    sequence: 0,
+                };
+                let _ = sock.send_to(encode(&mut raw, header, &ack), from).await;
+                tokio::time::sleep(Duration::from_millis(20)).await;
+            }
+        });
+        let link = link_to(addr).await;
+        let started = Instant::now();
+        let r = link
+            .command(
+                MavCmd::MAV_CMD_DO_SET_MODE,
+                [1.0, 6.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+                1,
+                Duration::from_millis(50),
+            )
+            .await;
+        let took = started.elapsed();
+        assert!(matches!(r, Err(CommandError::Timeout { .. })), "{r:?}");
+        assert!(
+            took >= Duration::from_millis(450) && took < Duration::from_secs(3),
+            "gave up after {took:?}"
+        );
     }
 
     #[tokio::test]

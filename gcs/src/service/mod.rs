@@ -3,13 +3,17 @@
 //! Layout (one concern per file):
 //! - [`config`]: the TOML configuration, validated before anything is sent.
 //! - [`frame`]: MAVLink frames in datagrams: split, check, encode.
-//! - [`link`]: one UDP link per vehicle: GCS heartbeat, receive loop, commands with acks.
+//! - [`link`]: one UDP link per vehicle: GCS heartbeat, receive path, commands with acks.
 //! - [`telemetry`]: the validated latest position/attitude per vehicle and drop counters.
 //! - [`fleet`]: each vehicle's phase in its flight sequence.
 //! - [`flight`]: the per-vehicle sequence (ready, offboard, arm, hold, land, disarm).
-//! - [`control`]: the control tick: snapshot, rate-mode law, SET_ATTITUDE_TARGET.
-//! - [`stats`]: per-tick compute time, jitter and telemetry age.
+//! - [`policy`]: who is in the law (engagement, stale, split, lone hold), pure.
+//! - [`control`]: the control tick: snapshot, rate-mode law, setpoints; requests between ticks.
+//! - [`handle`]: [`ServiceHandle`], the one seam the CLI, the API and the tests use.
+//! - [`snapshot`]: the published state (API, WebSocket, status lines).
+//! - [`stats`]: per-tick compute time, jitter, telemetry age and latency histograms.
 //! - [`events`]: flight events, logged, kept and broadcast.
+//! - [`supervisor`]: the tasks, with panics noticed and reported.
 //! - [`record`]: `--record`: the `.tlog` and the law's CSV.
 
 pub mod config;
@@ -18,29 +22,38 @@ pub mod events;
 pub mod fleet;
 pub mod flight;
 pub mod frame;
+pub mod handle;
 pub mod link;
+pub mod policy;
 pub mod record;
+pub mod snapshot;
 pub mod stats;
+pub mod supervisor;
 pub mod telemetry;
 
 use std::path::PathBuf;
-use std::sync::{Arc, Mutex};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use tokio::sync::{mpsc, oneshot};
-use tokio::task::JoinSet;
+use tokio::sync::mpsc;
+use tokio_util::sync::CancellationToken;
 
 pub use config::{Config, ConfigError, LinkAddress, VehicleConfig};
-use control::{ControlRequest, ControlView, Controller};
-use events::Events;
+use control::{ControlTask, Controller};
+use events::{EventKind, Events};
 use fleet::{Fleet, Phase};
 use flight::{FlightCtx, FlightParams};
+pub use handle::{ServiceError, ServiceHandle};
+use handle::{ServiceInfo, VehicleAction};
 use link::Link;
 use record::Recorder;
-use stats::{StatsSummary, TickStats};
+use snapshot::Publisher;
+use stats::{SharedStats, StatsSummary};
+use supervisor::Supervisor;
 use telemetry::Store;
 
-use crate::law::{GainReport, ReferenceError, ReferenceKind};
+use crate::law::GainReport;
 
 /// Options that are not part of the flight configuration.
 #[derive(Debug, Clone)]
@@ -69,9 +82,9 @@ pub struct Shared {
     pub store: Arc<Store>,
     pub fleet: Arc<Fleet>,
     pub events: Arc<Events>,
-    pub recorder: Option<Arc<Recorder>>,
-    pub stats: Arc<Mutex<TickStats>>,
-    pub view: Arc<Mutex<ControlView>>,
+    pub stats: Arc<SharedStats>,
+    /// Tasks that panicked or ended on their own.
+    pub task_failures: Arc<AtomicU64>,
 }
 
 /// A running service.
@@ -79,24 +92,21 @@ pub struct Service {
     pub config: Config,
     pub links: Vec<Arc<Link>>,
     pub shared: Shared,
-    requests: mpsc::Sender<ControlRequest>,
-    tasks: JoinSet<()>,
+    handle: ServiceHandle,
+    supervisor: tokio::task::JoinHandle<()>,
     recorder: Option<(Arc<Recorder>, std::thread::JoinHandle<std::io::Result<()>>)>,
+    started: Instant,
 }
 
-/// The gain checker's report for a configuration (printed at start).
+/// The gain checker's report for a configuration (printed at start): any reference the service
+/// accepts keeps `sup ‖v̇_d‖` within its limit, so the check assumes that limit.
 pub fn gain_report(cfg: &Config) -> GainReport {
     let vehicles: Vec<(String, f64, f64)> = cfg
         .vehicles
         .iter()
         .map(|v| (v.name.clone(), v.mass_kg, v.thrust_max_n))
         .collect();
-    // Any reference the service will accept keeps sup‖v̇_d‖ within the limit: check against it.
-    GainReport::new(
-        &cfg.gains,
-        cfg.accel_limit_mps2().max(cfg.reference.sup_accel_mps2()),
-        &vehicles,
-    )
+    control::gain_report_for(&cfg.gains, cfg, &vehicles)
 }
 
 impl Service {
@@ -127,22 +137,45 @@ impl Service {
                 .await?,
             );
         }
-        let store = Arc::new(Store::new(n));
-        let fleet = Arc::new(Fleet::new(n, start));
-        let events = Arc::new(Events::new(start));
-        let stats = Arc::new(Mutex::new(TickStats::default()));
-        let view = Arc::new(Mutex::new(ControlView::default()));
         let shared = Shared {
-            store,
-            fleet,
-            events,
-            recorder: rec.clone(),
-            stats,
-            view,
+            store: Arc::new(Store::new(n)),
+            fleet: Arc::new(Fleet::new(n, start)),
+            events: Arc::new(Events::new(start)),
+            stats: Arc::new(SharedStats::default()),
+            task_failures: Arc::new(AtomicU64::new(0)),
         };
-        let controller = Controller::new(config.clone(), links.clone(), shared.clone(), start)?;
+        let mut order_txs = Vec::with_capacity(n);
+        let mut order_rxs = Vec::with_capacity(n);
+        for _ in 0..n {
+            let (tx, rx) = mpsc::channel(4);
+            order_txs.push(tx);
+            order_rxs.push(rx);
+        }
+        let controller = Controller::new(
+            config.clone(),
+            shared.fleet.clone(),
+            shared.events.clone(),
+            order_txs,
+        )?;
+        let (publisher, snapshot_rx) = Publisher::new(control::initial_snapshot(&config));
+        let cancel = CancellationToken::new();
         let (tx, rx) = mpsc::channel(64);
-        let mut tasks = JoinSet::new();
+        let handle = ServiceHandle {
+            requests: tx,
+            snapshot: snapshot_rx,
+            events: shared.events.clone(),
+            cancel: cancel.clone(),
+            info: Arc::new(ServiceInfo {
+                names: config.vehicles.iter().map(|v| v.name.clone()).collect(),
+                rate_hz: config.rate_hz,
+                ws_rate_hz: config.ws_rate_hz,
+                command_wait: Duration::from_secs_f64(
+                    config.setpoint_warmup_s
+                        + 3.0 * (config.command_timeout_s * config.command_retries as f64 + 3.0)
+                        + 5.0,
+                ),
+            }),
+        };
         let params = FlightParams {
             telemetry_rate_hz: config.telemetry_rate_hz,
             warmup_s: config.setpoint_warmup_s,
@@ -151,143 +184,107 @@ impl Service {
             ready_timeout_s: config.ready_timeout_s,
             stale_after_s: config.stale_after_s,
             land_timeout_s: opts.land_timeout_s,
+            autostart: config.autostart,
         };
-        for link in &links {
-            tasks.spawn(
+        let mut sup = Supervisor::default();
+        for (link, orders) in links.iter().zip(order_rxs) {
+            let j = link.index;
+            sup.spawn(
+                "receive",
+                Some(j),
                 link.clone()
                     .receive_loop(shared.store.clone(), shared.events.clone()),
             );
-            tasks.spawn(link.clone().heartbeat_loop());
-            tasks.spawn(flight::run(FlightCtx {
-                link: link.clone(),
-                store: shared.store.clone(),
-                fleet: shared.fleet.clone(),
-                events: shared.events.clone(),
-                params: params.clone(),
-            }));
-        }
-        tasks.spawn(controller.run(rx));
-        if opts.status_lines {
-            tasks.spawn(status_lines(
-                config.clone(),
+            sup.spawn("heartbeat", Some(j), link.clone().heartbeat_loop());
+            let ctx = FlightCtx::new(
+                link.clone(),
                 shared.store.clone(),
                 shared.fleet.clone(),
-                shared.view.clone(),
-                shared.stats.clone(),
-                Duration::from_secs_f64(config.status_every_s),
-            ));
+                shared.events.clone(),
+                params.clone(),
+            );
+            sup.spawn("flight", Some(j), flight::run(ctx, orders));
         }
+        let task = ControlTask {
+            controller,
+            links: links.clone(),
+            store: shared.store.clone(),
+            stats: shared.stats.clone(),
+            publisher,
+            recorder: rec.clone(),
+            start,
+        };
+        sup.spawn("control", None, task.run(rx, cancel.clone()));
+        if opts.status_lines {
+            sup.spawn(
+                "status",
+                None,
+                status_lines(
+                    handle.clone(),
+                    shared.stats.clone(),
+                    Duration::from_secs_f64(config.status_every_s),
+                ),
+            );
+        }
+        let on_failure = {
+            let shared = shared.clone();
+            let names: Vec<String> = config.vehicles.iter().map(|v| v.name.clone()).collect();
+            let cancel = cancel.clone();
+            move |info: &supervisor::TaskInfo, reason: String| {
+                shared.task_failures.fetch_add(1, Ordering::Relaxed);
+                let who = info.vehicle.map(|j| names[j].as_str());
+                shared.events.emit(
+                    who,
+                    EventKind::TaskFailed {
+                        task: info.what.into(),
+                        reason,
+                    },
+                );
+                match info.vehicle {
+                    // Its flight sequence (or link) is gone: the vehicle is on its own; the
+                    // control tick takes it out of the law at its next tick.
+                    Some(j) => shared.fleet.set(j, Phase::Failed),
+                    // Without the control tick nobody sends setpoints: PX4's offboard-loss
+                    // failsafe takes over. Stop so that the operator knows at once.
+                    None if info.what == "control" => cancel.cancel(),
+                    None => {}
+                }
+            }
+        };
+        let supervisor = tokio::spawn(sup.run(cancel, on_failure));
         Ok(Service {
             config,
             links,
             shared,
-            requests: tx,
-            tasks,
+            handle,
+            supervisor,
             recorder,
+            started: start,
         })
     }
 
-    pub fn stats(&self) -> StatsSummary {
-        self.shared
-            .stats
-            .lock()
-            .unwrap_or_else(|p| p.into_inner())
-            .summary()
+    /// The seam for everything outside the service.
+    pub fn handle(&self) -> ServiceHandle {
+        self.handle.clone()
     }
 
-    pub fn view(&self) -> ControlView {
-        self.shared
-            .view
-            .lock()
-            .unwrap_or_else(|p| p.into_inner())
-            .clone()
+    pub fn stats(&self) -> StatsSummary {
+        self.shared.stats.summary().0
     }
 
     pub fn phases(&self) -> Vec<Phase> {
         self.shared.fleet.phases()
     }
 
-    /// Blends the reference to `kind` (C³, keeping (26)); returns the duration used.
-    pub async fn set_reference(
-        &self,
-        kind: ReferenceKind,
-        duration_s: Option<f64>,
-    ) -> anyhow::Result<Result<f64, ReferenceError>> {
-        let (reply, rx) = oneshot::channel();
-        self.requests
-            .send(ControlRequest::SetReference {
-                kind,
-                duration_s,
-                reply,
-            })
-            .await
-            .map_err(|_| anyhow::anyhow!("the control loop has stopped"))?;
-        Ok(rx.await?)
-    }
-
-    /// Replaces the offsets `δ_j` (common NED, m), in vehicle order.
-    pub async fn set_offsets(
-        &self,
-        offsets_m: Vec<nalgebra::Vector3<f64>>,
-    ) -> anyhow::Result<Result<(), String>> {
-        let (reply, rx) = oneshot::channel();
-        self.requests
-            .send(ControlRequest::SetOffsets { offsets_m, reply })
-            .await
-            .map_err(|_| anyhow::anyhow!("the control loop has stopped"))?;
-        Ok(rx.await?)
-    }
-
-    /// Index of the vehicle called `name`.
-    pub fn vehicle(&self, name: &str) -> anyhow::Result<usize> {
-        self.config
-            .vehicles
-            .iter()
-            .position(|v| v.name == name)
-            .ok_or_else(|| anyhow::anyhow!("unknown vehicle '{name}'"))
-    }
-
-    /// Takes a flying vehicle out of the law and has it hold position on its own (PX4 Hold).
-    pub fn hold(&self, j: usize) -> anyhow::Result<()> {
-        anyhow::ensure!(
-            self.shared
-                .fleet
-                .transition(j, Phase::Flying, Phase::Holding),
-            "{} is {:?}, not flying in the formation",
-            self.config.vehicles[j].name,
-            self.shared.fleet.phase(j)
-        );
-        self.shared.events.emit(
-            Some(&self.config.vehicles[j].name),
-            events::EventKind::Holding {
-                reason: "asked to hold".into(),
-            },
-        );
-        Ok(())
-    }
-
-    /// Brings a holding vehicle back into the formation (setpoints, offboard, engagement).
-    pub fn resume(&self, j: usize) -> anyhow::Result<()> {
-        anyhow::ensure!(
-            self.shared
-                .fleet
-                .transition(j, Phase::Holding, Phase::Warmup),
-            "{} is {:?}, not holding",
-            self.config.vehicles[j].name,
-            self.shared.fleet.phase(j)
-        );
-        Ok(())
-    }
-
-    /// Lands one vehicle (and disarms it once down); the others keep flying.
-    pub fn land(&self, j: usize) {
-        self.shared.fleet.request_land(j);
-    }
-
     /// Asks every vehicle that may be airborne to land and waits until all are down (or failed)
     /// or `timeout` passes. Returns whether all settled.
     pub async fn land_all(&self, timeout: Duration) -> bool {
-        self.shared.fleet.request_land_all();
+        // Through the handle, so that each landing is applied at a tick boundary like any
+        // other command; vehicles that cannot land (not flying) are simply listed as such.
+        let h = self.handle.clone();
+        tokio::spawn(async move {
+            let _ = h.fleet_command(VehicleAction::Land).await;
+        });
         let until = Instant::now() + timeout;
         while Instant::now() < until {
             if self.shared.fleet.all_settled() {
@@ -300,69 +297,55 @@ impl Service {
 
     /// Stops every task and flushes the recording.
     pub async fn stop(mut self) {
-        self.tasks.abort_all();
-        while self.tasks.join_next().await.is_some() {}
-        // The writer thread ends when the last handle to the recorder goes: the links' and the
-        // shared state's copies first, then ours.
+        self.handle.shutdown();
+        let _ = (&mut self.supervisor).await;
+        // The writer thread ends when the last handle to the recorder goes: the links' copies
+        // first, then ours.
         drop(self.links);
-        self.shared.recorder = None;
         if let Some((r, h)) = self.recorder.take() {
             r.flush();
             drop(r);
-            match h.join() {
-                Ok(Ok(())) => {}
-                Ok(Err(e)) => tracing::error!("recording: {e}"),
-                Err(_) => tracing::error!("recording thread panicked"),
+            match tokio::task::spawn_blocking(move || h.join()).await {
+                Ok(Ok(Ok(()))) => {}
+                Ok(Ok(Err(e))) => tracing::error!("recording: {e}"),
+                _ => tracing::error!("recording thread panicked"),
             }
         }
+    }
+
+    pub fn uptime_s(&self) -> f64 {
+        self.started.elapsed().as_secs_f64()
     }
 }
 
 /// One line per vehicle every `every`: phase, PX4 mode, armed, altitude, telemetry age, drops.
-async fn status_lines(
-    cfg: Config,
-    store: Arc<Store>,
-    fleet: Arc<Fleet>,
-    view: Arc<Mutex<ControlView>>,
-    stats: Arc<Mutex<TickStats>>,
-    every: Duration,
-) {
+async fn status_lines(handle: ServiceHandle, stats: Arc<SharedStats>, every: Duration) {
     let mut tick = tokio::time::interval(every);
     tick.tick().await;
     loop {
         tick.tick().await;
-        let v = view.lock().unwrap_or_else(|p| p.into_inner()).clone();
-        let s = stats.lock().unwrap_or_else(|p| p.into_inner()).summary();
-        let shown = cfg.vehicles.len().min(12);
-        for (j, vc) in cfg.vehicles.iter().enumerate().take(shown) {
-            let t = store.get(j);
-            let (mode, armed) = t
-                .heartbeat
-                .map_or(("-", false), |h| (h.value.mode_name(), h.value.armed()));
-            let alt = t.position_local_m.map_or("-".to_string(), |p| {
-                format!("{:.1} m", -(p.value.z + vc.origin_ned_m.z))
-            });
-            let age = v
-                .vehicles
-                .get(j)
-                .map_or(f64::INFINITY, |x| x.telemetry_age_s);
+        let v = handle.snapshot();
+        let s = stats.recent();
+        let shown = v.vehicles.len().min(12);
+        for x in v.vehicles.iter().take(shown) {
             tracing::info!(
-                "{:<8} {:<12} {:<9} {:<8} alt {:>8}  age {:>6.3} s  dropped {}",
-                vc.name,
-                format!("{:?}", fleet.phase(j)),
-                mode,
-                if armed { "armed" } else { "disarmed" },
-                alt,
-                age,
-                t.drops.total()
+                "{:<8} {:<13} {:<9} {:<8} alt {:>8}  age {:>6}  dropped {}",
+                x.name,
+                x.phase.name(),
+                x.mode.unwrap_or("-"),
+                if x.armed { "armed" } else { "disarmed" },
+                x.p_m.map_or("-".to_string(), |p| format!("{:.1} m", -p[2])),
+                x.telemetry_age_s
+                    .map_or("-".to_string(), |a| format!("{a:.3} s")),
+                x.dropped.total()
             );
         }
-        if cfg.vehicles.len() > shown {
-            tracing::info!("… and {} more vehicles", cfg.vehicles.len() - shown);
+        if v.vehicles.len() > shown {
+            tracing::info!("… and {} more vehicles", v.vehicles.len() - shown);
         }
         if let Some(t) = v.t_law_s {
             tracing::info!(
-                "formation t = {t:.1} s, v_d = ({:.2}, {:.2}, {:.2}) m/s, formation error {} , tick compute p99 {:.3} ms, jitter p99 {:.3} ms",
+                "formation t = {t:.1} s, v_d = ({:.2}, {:.2}, {:.2}) m/s, formation error {}, tick compute p99 {:.3} ms, jitter p99 {:.3} ms",
                 v.v_d_mps[0],
                 v.v_d_mps[1],
                 v.v_d_mps[2],
@@ -385,6 +368,17 @@ pub fn process_cpu_s() -> f64 {
     tv(ru.ru_utime) + tv(ru.ru_stime)
 }
 
+/// Peak resident memory of this process so far, bytes.
+pub fn peak_rss_bytes() -> u64 {
+    // SAFETY: getrusage only writes the struct it is given.
+    let mut ru: libc::rusage = unsafe { std::mem::zeroed() };
+    if unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut ru) } != 0 {
+        return 0;
+    }
+    // Linux reports ru_maxrss in KiB.
+    ru.ru_maxrss as u64 * 1024
+}
+
 /// What `gcs run` reports when it stops (and writes with `--stats-json`).
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct RunSummary {
@@ -392,11 +386,21 @@ pub struct RunSummary {
     pub rate_hz: f64,
     pub wall_s: f64,
     pub cpu_s: f64,
+    pub peak_rss_bytes: u64,
     pub stats: StatsSummary,
     pub dropped: telemetry::DropCounts,
     pub frames_received: u64,
     pub frames_sent: u64,
     pub recorder_dropped: u64,
+    /// Vehicles that flew in the law at some point.
+    pub vehicles_flown: usize,
+    /// Ticks since the formation engaged, and how many of them had every vehicle that had
+    /// flown in the law (the benchmarks require all of them).
+    pub ticks_engaged: u64,
+    pub ticks_all_in_law: u64,
+    /// Fewest vehicles in the law over the ticks after every vehicle had flown.
+    pub min_in_law_after_all_flew: Option<usize>,
+    pub task_failures: u64,
 }
 
 impl std::fmt::Display for RunSummary {
@@ -405,13 +409,15 @@ impl std::fmt::Display for RunSummary {
         let ms = |x: f64| x * 1e3;
         writeln!(
             f,
-            "{} vehicles, {} ticks at {} Hz over {:.1} s; CPU {:.2} s ({:.1} % of one core)",
+            "{} vehicles ({} flew), {} ticks at {} Hz over {:.1} s; CPU {:.2} s ({:.1} % of one core); peak RSS {:.1} MiB",
             self.vehicles,
+            self.vehicles_flown,
             s.ticks,
             self.rate_hz,
             self.wall_s,
             self.cpu_s,
-            100.0 * self.cpu_s / self.wall_s.max(1e-9)
+            100.0 * self.cpu_s / self.wall_s.max(1e-9),
+            self.peak_rss_bytes as f64 / (1024.0 * 1024.0)
         )?;
         writeln!(
             f,
@@ -431,10 +437,11 @@ impl std::fmt::Display for RunSummary {
         )?;
         write!(
             f,
-            "frames received {}, sent {}; dropped input: {} undecodable, {} wrong system, {} non-finite, {} non-unit, {} out of order",
+            "frames received {}, sent {}; dropped input: {} undecodable, {} unknown message, {} wrong system, {} non-finite, {} non-unit, {} out of order",
             self.frames_received,
             self.frames_sent,
             self.dropped.undecodable,
+            self.dropped.unknown_message,
             self.dropped.wrong_system,
             self.dropped.non_finite,
             self.dropped.non_unit,
@@ -451,31 +458,29 @@ impl Service {
         for j in 0..self.links.len() {
             let t = self.shared.store.get(j);
             frames_received += t.frames_received;
-            let d = t.drops;
-            dropped.undecodable += d.undecodable;
-            dropped.wrong_system += d.wrong_system;
-            dropped.non_finite += d.non_finite;
-            dropped.non_unit += d.non_unit;
-            dropped.out_of_order += d.out_of_order;
+            dropped.add(&t.drops);
         }
+        let (stats, ticks) = self.shared.stats.summary();
         RunSummary {
             vehicles: self.links.len(),
             rate_hz: self.config.rate_hz,
             wall_s,
             cpu_s: process_cpu_s(),
-            stats: self.stats(),
+            peak_rss_bytes: peak_rss_bytes(),
+            stats,
             dropped,
             frames_received,
             frames_sent: self
                 .links
                 .iter()
-                .map(|l| {
-                    l.counters
-                        .frames_sent
-                        .load(std::sync::atomic::Ordering::Relaxed)
-                })
+                .map(|l| l.counters.frames_sent.load(Ordering::Relaxed))
                 .sum(),
             recorder_dropped: self.recorder.as_ref().map_or(0, |(r, _)| r.dropped()),
+            vehicles_flown: self.shared.fleet.ever_flown(),
+            ticks_engaged: ticks.ticks_engaged,
+            ticks_all_in_law: ticks.ticks_all_in_law,
+            min_in_law_after_all_flew: ticks.min_in_law_after_all_flew,
+            task_failures: self.shared.task_failures.load(Ordering::Relaxed),
         }
     }
 }

@@ -17,10 +17,12 @@ use crate::law::Quat;
 pub const QUATERNION_NORM_TOLERANCE: f64 = 1e-3;
 
 /// Counts of input dropped before it could reach the law, per vehicle.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, utoipa::ToSchema)]
 pub struct DropCounts {
-    /// Bytes or frames that do not decode (garbage, truncated, bad CRC, unknown id, bad payload).
+    /// Bytes or frames that do not decode (garbage, truncated, bad CRC, bad payload).
     pub undecodable: u64,
+    /// Frames of a message id the common dialect does not know.
+    pub unknown_message: u64,
     /// Frames from a system id other than the configured one.
     pub wrong_system: u64,
     /// Position or attitude with a NaN or infinite value.
@@ -33,7 +35,22 @@ pub struct DropCounts {
 
 impl DropCounts {
     pub fn total(&self) -> u64 {
-        self.undecodable + self.wrong_system + self.non_finite + self.non_unit + self.out_of_order
+        self.undecodable
+            + self.unknown_message
+            + self.wrong_system
+            + self.non_finite
+            + self.non_unit
+            + self.out_of_order
+    }
+
+    /// Adds another vehicle's counts.
+    pub fn add(&mut self, o: &DropCounts) {
+        self.undecodable += o.undecodable;
+        self.unknown_message += o.unknown_message;
+        self.wrong_system += o.wrong_system;
+        self.non_finite += o.non_finite;
+        self.non_unit += o.non_unit;
+        self.out_of_order += o.out_of_order;
     }
 }
 
@@ -124,6 +141,8 @@ pub struct VehicleSnapshot {
     pub heartbeat: Option<HeartbeatInfo>,
     pub heartbeat_age_s: f64,
     pub landed_state: Option<u8>,
+    pub frames_received: u64,
+    pub drops: DropCounts,
 }
 
 /// The telemetry of all vehicles under one lock.
@@ -270,6 +289,8 @@ impl Store {
                 heartbeat: v.heartbeat.map(|h| h.value),
                 heartbeat_age_s: v.heartbeat.map_or(f64::INFINITY, |h| age(h.at)),
                 landed_state: v.landed_state,
+                frames_received: v.frames_received,
+                drops: v.drops,
             }
         }));
     }

@@ -1,19 +1,25 @@
-//! In-process flights for the integration tests: the service and `vehicle-sim` over UDP loopback
-//! on OS-chosen ports, so that tests run in parallel without colliding.
+//! In-process flights for the integration tests.
+//!
+//! - [`start`]: the service and `vehicle-sim` over UDP loopback on OS-chosen ports, paced by
+//!   the wall clock (tests run in parallel without colliding).
+//! - [`lockstep`]: the service's control tick and receive path driven in lockstep with
+//!   `vehicle_sim::Lockstep`, no sockets and no clock: deterministic, and faster than real time.
 
 #![allow(dead_code)]
+
+pub mod lockstep;
 
 use std::net::SocketAddr;
 use std::time::{Duration, Instant};
 
 use gcs::service::fleet::Phase;
-use gcs::service::{Config, Service, ServiceOptions};
+use gcs::service::{Config, Service, ServiceHandle, ServiceOptions};
 use nalgebra::Vector3;
 use vehicle_sim::{PortScheme, SimConfig, SimHandle, Simulator, VehicleTruth};
 
 pub const DEMO: &str = include_str!("../../../config/demo.toml");
 
-/// The demo configuration with every link on an OS-chosen port.
+/// The demo configuration with every link on an OS-chosen port and no API.
 pub fn demo_config_ephemeral() -> Config {
     let mut text = DEMO.to_string();
     for i in 0..4 {
@@ -22,11 +28,14 @@ pub fn demo_config_ephemeral() -> Config {
             "udpin:127.0.0.1:0",
         );
     }
-    Config::parse(&text).expect("demo config")
+    let mut cfg = Config::parse(&text).expect("demo config");
+    cfg.api = None;
+    cfg
 }
 
 pub struct Flight {
     pub service: Service,
+    pub handle: ServiceHandle,
     pub sim: SimHandle,
     /// Wall time at which every vehicle was in the law.
     pub engaged_at: Instant,
@@ -69,6 +78,7 @@ pub async fn start(config: Config, sim_cfg: impl FnOnce(&mut SimConfig)) -> Flig
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
     Flight {
+        handle: service.handle(),
         service,
         sim,
         engaged_at: Instant::now(),
@@ -80,6 +90,8 @@ pub async fn start(config: Config, sim_cfg: impl FnOnce(&mut SimConfig)) -> Flig
 pub struct Sample {
     pub t_law_s: f64,
     pub v_d: Vector3<f64>,
+    /// The offsets `δ_j(t)` the law flew at that instant.
+    pub offsets: Vec<Vector3<f64>>,
     pub truth: Vec<VehicleTruth>,
 }
 
@@ -88,12 +100,17 @@ impl Flight {
     pub async fn record_until(&self, t_law_s: f64, every: Duration) -> Vec<Sample> {
         let mut out = Vec::new();
         loop {
-            let v = self.service.view();
+            let v = self.handle.snapshot();
             let truth = self.sim.truth();
             let t = v.t_law_s.unwrap_or(0.0);
             out.push(Sample {
                 t_law_s: t,
                 v_d: Vector3::from(v.v_d_mps),
+                offsets: v
+                    .vehicles
+                    .iter()
+                    .map(|x| Vector3::from(x.offset_m))
+                    .collect(),
                 truth,
             });
             if t >= t_law_s {
@@ -104,12 +121,13 @@ impl Flight {
     }
 }
 
-/// `max ‖p_j − p_k − δ_jk‖` over the given vehicles (all pairs), from truth.
-pub fn formation_error(cfg: &Config, s: &Sample, among: &[usize]) -> f64 {
+/// `max ‖p_j − p_k − (δ_j − δ_k)‖` over the given vehicles (all pairs), from truth, against the
+/// offsets flown at that instant.
+pub fn formation_error(s: &Sample, among: &[usize]) -> f64 {
     let mut worst: f64 = 0.0;
     for &j in among {
         for &k in among {
-            let d = s.truth[j].p_ned_m - s.truth[k].p_ned_m - cfg.graph.delta_jk(j, k);
+            let d = s.truth[j].p_ned_m - s.truth[k].p_ned_m - (s.offsets[j] - s.offsets[k]);
             worst = worst.max(d.norm());
         }
     }

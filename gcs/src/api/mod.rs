@@ -1,0 +1,256 @@
+//! The HTTP/WebSocket API and the dashboard (docs/api.md), served by `gcs run` and `gcs demo`.
+//!
+//! Layout:
+//! - [`routes`]: the JSON endpoints, each a thin call on the [`ServiceHandle`].
+//! - [`ws`]: the WebSocket (snapshots at `service.ws_rate_hz`, events as they happen).
+//! - [`error`]: error bodies and the JSON extractor that produces them.
+//! - [`assets`]: the dashboard's files, embedded from `web/`.
+//!
+//! Security defaults: loopback only unless a token is given ([`check_exposure`]); with a token,
+//! every mutating request and the WebSocket need `Authorization: Bearer` (compared in constant
+//! time); no CORS unless `service.api_cors_origin` is set; bodies limited to [`BODY_LIMIT`].
+
+pub mod assets;
+pub mod error;
+pub mod routes;
+pub mod ws;
+
+use std::net::SocketAddr;
+use std::sync::Arc;
+
+use axum::extract::{DefaultBodyLimit, Request, State};
+use axum::http::{header, HeaderValue, Method, StatusCode};
+use axum::middleware::{self, Next};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{get, post};
+use axum::{Json, Router};
+use utoipa::OpenApi;
+
+use crate::service::ServiceHandle;
+use error::ApiError;
+
+/// Largest request body accepted, bytes.
+pub const BODY_LIMIT: usize = 64 * 1024;
+
+/// Where and how to serve.
+#[derive(Debug, Clone)]
+pub struct ApiOptions {
+    pub addr: SocketAddr,
+    pub token: Option<String>,
+    pub cors_origin: Option<String>,
+}
+
+/// Refuses to expose the API beyond loopback without a token, before anything starts.
+pub fn check_exposure(addr: Option<SocketAddr>, has_token: bool) -> anyhow::Result<()> {
+    match addr {
+        Some(a) if !a.ip().is_loopback() && !has_token => anyhow::bail!(
+            "refusing to serve the API on {a}, which is not a loopback address, without a token: \
+             give --api-token TOKEN (or service.api_token_file), or listen on 127.0.0.1"
+        ),
+        _ => Ok(()),
+    }
+}
+
+#[derive(OpenApi)]
+#[openapi(
+    info(
+        title = "gcs: velocity-free formation ground control",
+        description = "Change the formation and the reference velocity of a flying formation and watch it (docs/api.md)."
+    ),
+    paths(
+        routes::health,
+        routes::state,
+        routes::vehicles,
+        routes::vehicle,
+        routes::formation,
+        routes::set_formation,
+        routes::reference,
+        routes::set_reference,
+        routes::gains,
+        routes::set_gains,
+        routes::vehicle_command,
+        routes::fleet_command,
+        routes::events,
+        openapi_json,
+        ws::upgrade,
+    )
+)]
+pub struct ApiDoc;
+
+#[utoipa::path(get, path = "/api/openapi.json", responses((status = 200, description = "this document")))]
+async fn openapi_json() -> Json<utoipa::openapi::OpenApi> {
+    Json(ApiDoc::openapi())
+}
+
+/// The token, if one is required.
+#[derive(Clone)]
+struct Auth(Option<Arc<[u8]>>);
+
+/// Equal without an early exit, so the time taken says nothing about how much of the token was
+/// right (the length of the token is not a secret worth hiding).
+fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
+    if a.len() != b.len() {
+        return false;
+    }
+    let mut diff = 0u8;
+    for (x, y) in a.iter().zip(b) {
+        diff |= x ^ y;
+    }
+    std::hint::black_box(diff) == 0
+}
+
+async fn require_token(State(auth): State<Auth>, req: Request, next: Next) -> Response {
+    let Some(token) = &auth.0 else {
+        return next.run(req).await;
+    };
+    let mutating = !matches!(*req.method(), Method::GET | Method::HEAD | Method::OPTIONS);
+    let ws = req.uri().path() == "/api/ws";
+    if !(mutating || ws) {
+        return next.run(req).await;
+    }
+    let bearer = req
+        .headers()
+        .get(header::AUTHORIZATION)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.strip_prefix("Bearer "))
+        .map(str::as_bytes);
+    // Browsers cannot set headers on a WebSocket: the token may come as ?token=.
+    let query = ws
+        .then(|| {
+            req.uri().query().and_then(|q| {
+                q.split('&')
+                    .find_map(|kv| kv.strip_prefix("token="))
+                    .map(str::as_bytes)
+            })
+        })
+        .flatten();
+    let given = bearer.or(query);
+    if given.is_some_and(|g| constant_time_eq(g, token)) {
+        next.run(req).await
+    } else {
+        ApiError::new(
+            StatusCode::UNAUTHORIZED,
+            "authorization",
+            "this request needs Authorization: Bearer TOKEN",
+        )
+        .into_response()
+    }
+}
+
+async fn api_not_found() -> ApiError {
+    ApiError::new(StatusCode::NOT_FOUND, "path", "no such API route")
+}
+
+/// The whole application: API routes, the WebSocket, the dashboard.
+pub fn router(handle: ServiceHandle, opts: &ApiOptions) -> Router {
+    let api = Router::new()
+        .route("/api/health", get(routes::health))
+        .route("/api/state", get(routes::state))
+        .route("/api/vehicles", get(routes::vehicles))
+        .route("/api/vehicles/{name}", get(routes::vehicle))
+        .route(
+            "/api/vehicles/{name}/{action}",
+            post(routes::vehicle_command),
+        )
+        .route("/api/fleet/{action}", post(routes::fleet_command))
+        .route(
+            "/api/formation",
+            get(routes::formation).put(routes::set_formation),
+        )
+        .route(
+            "/api/reference",
+            get(routes::reference).put(routes::set_reference),
+        )
+        .route("/api/gains", get(routes::gains).put(routes::set_gains))
+        .route("/api/events", get(routes::events))
+        .route("/api/openapi.json", get(openapi_json))
+        .route("/api/ws", get(ws::upgrade))
+        .route("/api/{*rest}", axum::routing::any(api_not_found))
+        .fallback(get(assets::serve))
+        .with_state(handle)
+        .layer(DefaultBodyLimit::max(BODY_LIMIT))
+        .layer(middleware::from_fn_with_state(
+            Auth(opts.token.as_ref().map(|t| Arc::from(t.as_bytes()))),
+            require_token,
+        ));
+    match &opts.cors_origin {
+        Some(origin) => match HeaderValue::from_str(origin) {
+            Ok(v) => api.layer(
+                tower_http::cors::CorsLayer::new()
+                    .allow_origin(v)
+                    .allow_methods([Method::GET, Method::PUT, Method::POST])
+                    .allow_headers([header::CONTENT_TYPE, header::AUTHORIZATION]),
+            ),
+            Err(_) => api,
+        },
+        None => api,
+    }
+}
+
+/// Binds and serves until the service shuts down; returns the bound address (which differs
+/// from `opts.addr` when it asked for port 0).
+pub async fn serve(handle: ServiceHandle, opts: ApiOptions) -> anyhow::Result<SocketAddr> {
+    check_exposure(Some(opts.addr), opts.token.is_some())?;
+    if let Some(t) = &opts.token {
+        anyhow::ensure!(!t.is_empty(), "the API token is empty");
+    }
+    let listener = tokio::net::TcpListener::bind(opts.addr)
+        .await
+        .map_err(|e| anyhow::anyhow!("the API cannot listen on {}: {e}", opts.addr))?;
+    let bound = listener.local_addr()?;
+    let app = router(handle.clone(), &opts);
+    tokio::spawn(async move {
+        let stop = handle.clone();
+        if let Err(e) = axum::serve(listener, app)
+            .with_graceful_shutdown(async move { stop.shut_down().await })
+            .await
+        {
+            tracing::error!("API server: {e}");
+        }
+    });
+    Ok(bound)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn tokens_compare_in_full_and_exposure_needs_one() {
+        assert!(constant_time_eq(b"secret", b"secret"));
+        assert!(!constant_time_eq(b"secret", b"secreT"));
+        assert!(!constant_time_eq(b"secret", b"secret2"));
+        assert!(check_exposure(Some("127.0.0.1:8080".parse().unwrap()), false).is_ok());
+        assert!(check_exposure(Some("[::1]:8080".parse().unwrap()), false).is_ok());
+        let e = check_exposure(Some("0.0.0.0:8080".parse().unwrap()), false).unwrap_err();
+        assert!(e.to_string().contains("--api-token"), "{e}");
+        assert!(check_exposure(Some("0.0.0.0:8080".parse().unwrap()), true).is_ok());
+    }
+
+    #[test]
+    fn the_openapi_document_names_every_route() {
+        let doc = serde_json::to_value(ApiDoc::openapi()).unwrap();
+        let paths = doc["paths"].as_object().unwrap();
+        for p in [
+            "/api/health",
+            "/api/state",
+            "/api/vehicles",
+            "/api/vehicles/{name}",
+            "/api/vehicles/{name}/{action}",
+            "/api/fleet/{action}",
+            "/api/formation",
+            "/api/reference",
+            "/api/gains",
+            "/api/events",
+            "/api/openapi.json",
+            "/api/ws",
+        ] {
+            assert!(
+                paths.contains_key(p),
+                "{p} missing from the OpenAPI document"
+            );
+        }
+        assert!(paths["/api/formation"]["put"].is_object());
+        assert!(doc["components"]["schemas"]["Snapshot"].is_object());
+    }
+}

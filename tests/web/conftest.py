@@ -1,0 +1,148 @@
+"""Fixtures of the browser suite (on top of tests/conftest.py): a `gcs demo` serving the API and
+the dashboard on a free port of 127.0.0.1, and a page in Debian's chromium driven by Playwright.
+
+Chromium comes from Debian (`apt-get install chromium`), never from `playwright install`: browser
+downloads are not possible here, so Playwright is pointed at /usr/bin/chromium. Without it the
+suite is skipped, with the reason.
+
+DASHBOARD_URL=http://127.0.0.1:PORT/ points the suite at an already running service (or a mock
+of the API) instead of starting `gcs demo`, for developing the dashboard itself.
+"""
+
+import os
+import signal
+import socket
+import subprocess
+import time
+import urllib.error
+import urllib.request
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+CHROMIUM = Path("/usr/bin/chromium")
+# Headless and quiet: no sandbox (root in a container), software GL (no GPU here; WebGL still
+# works through SwiftShader), and none of the background traffic a desktop browser starts.
+LAUNCH_ARGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+]
+VIEWPORT = {"width": 1440, "height": 900}
+
+
+def pytest_collection_modifyitems(config, items):
+    if CHROMIUM.exists():
+        return
+    skip = pytest.mark.skip(reason=f"{CHROMIUM} is missing: install Debian's chromium (apt-get install chromium) to run the browser tests")
+    here = Path(__file__).parent
+    for item in items:
+        if here in Path(item.fspath).parents:
+            item.add_marker(skip)
+
+
+def _get_json(url: str, timeout_s: float = 2.0):
+    import json
+
+    with urllib.request.urlopen(url, timeout=timeout_s) as r:
+        return json.loads(r.read().decode())
+
+
+@pytest.fixture
+def free_ports(port_scheme):
+    """`free_ports(count, low, high)`: the first of `count` consecutive ports free for TCP and
+    UDP on 127.0.0.1, from the root conftest's allocator, so that no port is handed out twice in
+    a session. `port_scheme` is that conftest's `sim_ports`; its module globals hold
+    `free_port_range` (importing `conftest` by name is ambiguous: every suite has one)."""
+    return port_scheme.__globals__["free_port_range"]
+
+
+def _udp_free(port: int) -> bool:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        s.bind(("127.0.0.1", port))
+        return True
+    except OSError:
+        return False
+    finally:
+        s.close()
+
+
+def demo_port_offset(free_ports) -> int:
+    """K for `gcs demo --port-offset K` with every MAVLink port of the demo free, so that it runs
+    beside PX4 SITL or another demo: PX4's scheme moved by K, i.e. 14540+K+i (vehicles),
+    14550+K (monitoring), 14580+K+i and 18570+K+i for the four vehicles; K at most 40000."""
+    for _ in range(50):
+        k = free_ports(11, low=14540, high=54540) - 14540  # 14540+K .. 14550+K
+        if all(_udp_free(base + k + i) for base in (14580, 18570) for i in range(4)):
+            return k
+    raise RuntimeError("no free port offset for gcs demo")
+
+
+def _interrupt(proc: subprocess.Popen) -> None:
+    """Ctrl-C twice: the first lands the vehicles, the second exits at once. The demo's paper
+    scenario has no ground, so a landing would never finish; the vehicles are simulated."""
+    for _ in range(2):
+        if proc.poll() is not None:
+            return
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout=1.5)
+        except subprocess.TimeoutExpired:
+            pass
+
+
+@pytest.fixture
+def dashboard_url(request, processes, free_ports):
+    """The dashboard's URL: `gcs demo --api 127.0.0.1:PORT` started for this test (stopped after
+    it), or DASHBOARD_URL when set."""
+    if os.environ.get("DASHBOARD_URL"):
+        yield os.environ["DASHBOARD_URL"].rstrip("/") + "/"
+        return
+    gcs = request.getfixturevalue("gcs_bin")  # GCS_BIN or target/release/gcs; fails if missing
+    help_text = subprocess.run([gcs, "demo", "--help"], capture_output=True, text=True, timeout=10).stdout
+    for option in ("--api", "--port-offset"):
+        if option not in help_text:
+            pytest.fail(f"{gcs} demo has no {option} option: the binary predates the HTTP API (rebuild it)")
+    addr = f"127.0.0.1:{free_ports(1)}"
+    proc = processes.start(
+        [gcs, "demo", "--port-offset", demo_port_offset(free_ports), "--api", addr], name="gcs-demo", stop_timeout_s=5.0
+    )
+    base = f"http://{addr}/"
+    deadline = time.monotonic() + 30.0
+    while True:
+        if proc.poll() is not None:
+            pytest.fail(f"gcs demo exited with {proc.returncode} before its API answered:\n{processes.output(proc)[-3000:]}")
+        try:
+            if _get_json(base + "api/health").get("status") == "ok":
+                break
+        except (urllib.error.URLError, OSError, ValueError):
+            pass
+        if time.monotonic() > deadline:
+            pytest.fail(f"no answer from {base}api/health within 30 s:\n{processes.output(proc)[-3000:]}")
+        time.sleep(0.2)
+    try:
+        yield base
+    finally:
+        _interrupt(proc)
+
+
+@pytest.fixture
+def dashboard_page(dashboard_url):
+    """A chromium page on the dashboard; page errors are collected in `page.errors`."""
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=LAUNCH_ARGS)
+        try:
+            page = browser.new_page(viewport=VIEWPORT)
+            page.errors = []
+            page.on("pageerror", lambda e: page.errors.append(str(e)))
+            page.goto(dashboard_url)
+            yield page
+        finally:
+            browser.close()

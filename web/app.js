@@ -1,0 +1,197 @@
+// The dashboard's wiring: one GcsClient (api.js) feeds every view; this file connects them,
+// keeps the header (connection, clock, formation error) up to date, handles the token form and
+// the tabs, and publishes the state for tests on window.gcsDashboard:
+//
+//   ready          true once the first snapshot has been drawn
+//   connection     'connecting' | 'open' | 'retrying' (the WebSocket)
+//   hello          the WebSocket's hello (version, vehicles, ws_rate_hz)
+//   snapshot       the latest snapshot, as the service sent it (docs/api.md §3)
+//   snapshots      how many snapshots were received
+//   series         [t, value] pairs over the plots' window: formationError, velocityError[name],
+//                  thrustNorm[name], rateSp[name] ([t, [p, q, r]]), t
+//   events         the events shown, oldest first
+//   lastFormationAnswer  the last accepted PUT /api/formation answer ({answer, request})
+//   scene          { ok, frames, vehicles: [names drawn] }
+
+import { GcsClient } from './api.js';
+import { SceneView } from './scene.js';
+import { Plots, SeriesStore } from './plots.js';
+import { FleetPanel } from './fleet.js';
+import { FormationControls, ReferenceControls, GainControls } from './controls.js';
+import { EventLog } from './eventlog.js';
+import { assignColours } from './palette.js';
+import { fmt, sig, vec, isNum } from './ui.js';
+
+const $ = (id) => document.getElementById(id);
+
+const client = new GcsClient();
+const store = new SeriesStore();
+const scene = new SceneView($('scene'));
+const plots = new Plots({ ferr: $('plot-ferr'), verr: $('plot-verr'), thrust: $('plot-thrust'), rates: $('plot-rates'), ratesSelect: $('rates-vehicle') }, store);
+const fleet = new FleetPanel(client, { body: $('fleet-body'), result: $('command-result'), fleetButtons: document.querySelectorAll('[data-fleet-action]') });
+const eventLog = new EventLog($('event-log'), $('event-count'));
+
+const dash = {
+  ready: false,
+  connection: client.state,
+  hello: null,
+  snapshot: null,
+  snapshots: 0,
+  series: store.view(),
+  get events() { return eventLog.events.slice(); },
+  lastFormationAnswer: null,
+  get scene() { return { ok: scene.ok, frames: scene.frames, vehicles: [...scene.vehicles.keys()] }; },
+};
+window.gcsDashboard = dash;
+
+const formation = new FormationControls(client, {
+  form: $('tab-formation'), presets: $('presets'), spacing: $('preset-spacing'), transition: $('formation-transition'),
+  force: $('formation-force'), source: $('formation-source'), body: $('offset-body'), revert: $('formation-revert'),
+  progress: $('formation-progress'), result: $('formation-result'),
+}, (answer, request) => { dash.lastFormationAnswer = { answer, request }; });
+const reference = new ReferenceControls(client, {
+  form: $('tab-reference'), kind: $('reference-kind'), transition: $('reference-transition'), fields: $('reference-fields'),
+  progress: $('reference-progress'), info: $('reference-info'), result: $('reference-result'),
+});
+const gains = new GainControls(client, { form: $('tab-gains'), fields: $('gain-fields'), report: $('gain-report'), reload: $('gains-reload'), result: $('gains-result') });
+
+// ---- vehicles and snapshots ----------------------------------------------------------------
+
+let vehicleNames = [];
+function setVehicles(names) {
+  if (names.join() === vehicleNames.join()) return;
+  vehicleNames = [...names];
+  assignColours(names);
+  store.setVehicles(names);
+  plots.setVehicles(names);
+}
+
+function onSnapshot(snap) {
+  if (!snap || !Array.isArray(snap.vehicles)) return;
+  setVehicles(snap.vehicles.map((v) => v.name));
+  dash.snapshot = snap;
+  dash.snapshots++;
+  if (store.push(snap)) plots.redrawSoon();
+  scene.update(snap);
+  fleet.update(snap);
+  formation.update(snap);
+  reference.update(snap);
+  header(snap);
+  if (!dash.ready) {
+    // "Drawn": after the frame that shows it (the scene renders in the next animation frame).
+    requestAnimationFrame(() => requestAnimationFrame(() => { dash.ready = true; document.body.dataset.ready = 'true'; }));
+  }
+}
+
+function refDescription(r) {
+  if (!r || !r.kind) return '—';
+  if (r.kind === 'constant' && Array.isArray(r.velocity_mps)) return `constant ${vec(r.velocity_mps, 1)}`;
+  return r.kind;
+}
+
+function header(s) {
+  $('hdr-t').textContent = isNum(s.t_s) ? `${fmt(s.t_s, 1)} s` : '—';
+  $('hdr-tlaw').textContent = isNum(s.t_law_s) ? `${fmt(s.t_law_s, 1)} s` : '—';
+  $('hdr-rate').textContent = isNum(s.rate_hz) ? `${fmt(s.rate_hz, 0)} Hz` : '—';
+  const fe = $('hdr-ferr');
+  fe.textContent = isNum(s.formation_error_m) ? `${sig(s.formation_error_m, 3)} m` : '—';
+  fe.dataset.level = !isNum(s.formation_error_m) ? '' : s.formation_error_m < 0.05 ? 'good' : s.formation_error_m < 0.5 ? 'warn' : 'bad';
+  $('hdr-vd').textContent = vec(s.v_d_mps, 2);
+  const tr = s.reference_transition;
+  $('hdr-ref').textContent = refDescription(s.reference) + (tr && isNum(tr.progress) ? ` (blending ${Math.round(tr.progress * 100)} %)` : '');
+  const st = s.stats || {};
+  $('hdr-stats').textContent = isNum(st.compute_p99_ms) ? `${sig(st.compute_p99_ms, 2)} ms, jitter ${sig(st.jitter_p99_ms, 2)} ms` : '—';
+}
+
+// ---- the client's events ---------------------------------------------------------------------
+
+let openedBefore = false;
+const STATE_TEXT = { connecting: 'connecting…', open: 'live', retrying: 'reconnecting' };
+
+client.addEventListener('state', ({ detail }) => {
+  dash.connection = detail.state;
+  const el = $('connection');
+  el.dataset.state = detail.state;
+  el.textContent = detail.state === 'retrying' && detail.retryInS !== null
+    ? `disconnected — retry in ${detail.retryInS.toFixed(1)} s${client.polling ? ' (polling state)' : ''}` : STATE_TEXT[detail.state] || detail.state;
+  if (detail.state === 'open') {
+    if (openedBefore) loadForms(); // a reconnect: the service may have changed, or restarted, meanwhile
+    openedBefore = true;
+  }
+});
+
+client.addEventListener('hello', ({ detail }) => {
+  dash.hello = detail;
+  if (detail && Array.isArray(detail.vehicles)) setVehicles(detail.vehicles);
+});
+
+client.addEventListener('snapshot', ({ detail }) => onSnapshot(detail));
+
+// Live events also tell when a form's GET is out of date (someone else changed it, or a blend
+// ended). Old ones from a backfill do not: the forms are reloaded on (re)connecting anyway.
+const RELOAD_ON = {
+  formation_changed: () => formation.load(),
+  reference_changed: () => reference.load(),
+  gains_changed: () => gains.load(),
+  transition_done: (e) => (e.what === 'reference' ? reference : formation).load(),
+};
+client.addEventListener('event', ({ detail }) => {
+  eventLog.add(detail);
+  const live = client.state === 'open' && detail.t_s >= (dash.snapshot?.t_s ?? 0) - 2;
+  if (live && RELOAD_ON[detail.kind]) RELOAD_ON[detail.kind](detail);
+});
+
+client.addEventListener('auth-required', () => showTokenForm(client.token ? 'The token was refused. Paste the right one:' : null));
+
+function loadForms() {
+  formation.load();
+  reference.load();
+  gains.load();
+}
+
+// ---- token ---------------------------------------------------------------------------------
+
+function showTokenForm(message) {
+  const f = $('token-form');
+  if (message) f.querySelector('label').textContent = message;
+  f.hidden = false;
+  $('token-input').focus();
+}
+
+$('token-button').addEventListener('click', () => { $('token-form').hidden ? showTokenForm() : ($('token-form').hidden = true); });
+$('token-form').addEventListener('submit', (ev) => {
+  ev.preventDefault();
+  client.token = $('token-input').value.trim();
+  $('token-input').value = '';
+  $('token-form').hidden = true;
+  $('token-button').classList.toggle('set', !!client.token);
+});
+$('token-clear').addEventListener('click', () => { client.token = ''; $('token-button').classList.remove('set'); });
+$('token-close').addEventListener('click', () => { $('token-form').hidden = true; });
+$('token-button').classList.toggle('set', !!client.token);
+
+// ---- view toggles and tabs --------------------------------------------------------------------
+
+$('view-top').addEventListener('change', (e) => scene.setTopDown(e.target.checked));
+$('view-follow').addEventListener('change', (e) => { scene.follow = e.target.checked; });
+$('view-trails').addEventListener('change', (e) => scene.setTrails(e.target.checked));
+$('view-desired').addEventListener('change', (e) => scene.setDesired(e.target.checked));
+$('view-reset').addEventListener('click', () => scene.resetView());
+
+for (const tab of document.querySelectorAll('[data-tab]')) {
+  tab.addEventListener('click', () => {
+    for (const t of document.querySelectorAll('[data-tab]')) {
+      t.classList.toggle('active', t === tab);
+      t.setAttribute('aria-selected', String(t === tab));
+      $(`tab-${t.dataset.tab}`).hidden = t !== tab;
+    }
+  });
+}
+
+// ---- start -----------------------------------------------------------------------------------
+
+// One snapshot and the forms over HTTP first, so the page shows the fleet before the socket is
+// up (and, GETs needing no token, also when the socket is refused for want of one).
+client.get('api/state').then(onSnapshot).catch(() => { /* the socket's state says why */ });
+loadForms();
+client.connect();

@@ -1,0 +1,96 @@
+// The fleet panel: one row per vehicle (link badge, phase, PX4 mode, altitude, velocity error,
+// thrust, per-vehicle hold/resume/land) and the fleet-wide start/hold/resume/land buttons,
+// with each command's per-vehicle results (COMMAND_ACK) or its refusal shown below the table.
+
+import { colourOf } from './palette.js';
+import { h, fmt, isNum, showResult, busy } from './ui.js';
+
+const LINK_TEXT = { ok: 'ok', stale: 'stale', lost: 'lost', waiting: 'waiting' };
+
+export class FleetPanel {
+  constructor(client, { body, result, fleetButtons }) {
+    this.client = client;
+    this.body = body;
+    this.result = result;
+    this.rows = new Map();
+    for (const b of fleetButtons) {
+      b.addEventListener('click', () => this.command(`api/fleet/${b.dataset.fleetAction}`, b.dataset.fleetAction, b));
+    }
+  }
+
+  _row(name) {
+    let r = this.rows.get(name);
+    if (r) return r;
+    const cell = () => h('td');
+    r = {
+      badge: h('span', { class: 'badge', dataset: { testid: `link-badge-${name}`, state: 'waiting' } }, 'waiting'),
+      phase: h('span', { dataset: { testid: `phase-${name}` } }, '—'),
+      mode: h('span', { class: 'mode', dataset: { testid: `mode-${name}` } }, ''),
+      alt: cell(), verr: cell(), thrust: cell(),
+    };
+    const btn = (action, cls) => h('button', {
+      type: 'button', class: `small ${cls || ''}`, dataset: { testid: `vehicle-${action}-${name}` },
+      onclick: (ev) => this.command(`api/vehicles/${encodeURIComponent(name)}/${action}`, `${name} ${action}`, ev.currentTarget),
+    }, action);
+    r.tr = h('tr', { dataset: { testid: `vehicle-row-${name}`, vehicle: name } },
+      h('td', {}, h('span', { class: 'swatch', style: `background:${colourOf(name)}` }), name),
+      h('td', {}, r.badge), h('td', { class: 'phase-cell' }, r.phase, r.mode), r.alt, r.verr, r.thrust,
+      h('td', { class: 'actions' }, btn('hold'), btn('resume'), btn('land', 'danger')));
+    this.body.append(r.tr);
+    this.rows.set(name, r);
+    return r;
+  }
+
+  update(snap) {
+    for (const v of snap.vehicles || []) {
+      const r = this._row(v.name);
+      const link = LINK_TEXT[v.link] ? v.link : 'waiting';
+      if (r.badge.dataset.state !== link) {
+        r.badge.dataset.state = link;
+        r.badge.textContent = LINK_TEXT[link];
+      }
+      r.badge.title = isNum(v.telemetry_age_s) ? `telemetry ${fmt(v.telemetry_age_s, 3)} s old, ${v.frames_received ?? 0} frames` : 'no telemetry yet';
+      r.phase.textContent = v.phase || '—';
+      r.phase.className = `phase phase-${v.phase}`;
+      r.mode.textContent = v.mode ? `${v.mode}${v.armed ? '' : ' · disarmed'}` : '';
+      r.alt.textContent = Array.isArray(v.p_m) && isNum(v.p_m[2]) ? fmt(-v.p_m[2], 1) : '—';
+      r.verr.textContent = isNum(v.v_err_mps) ? fmt(v.v_err_mps, 3) : '—';
+      r.thrust.textContent = isNum(v.thrust_norm) ? fmt(v.thrust_norm, 2) : '—';
+      r.thrust.classList.toggle('clamped', !!v.clamped);
+      r.thrust.title = `${isNum(v.thrust_n) ? fmt(v.thrust_n, 1) + ' N' : ''}${v.thrust_clamps ? `, clamped ${v.thrust_clamps}×` : ''}`;
+      r.tr.classList.toggle('out-of-law', !v.in_law);
+    }
+  }
+
+  async command(path, what, button) {
+    await busy(button, async () => {
+      try {
+        const ans = await this.client.post(path);
+        showResult(this.result, null, describe(what, ans));
+        this.result.classList.toggle('partial', !allOk(ans));
+      } catch (e) {
+        showResult(this.result, e);
+        // A 502 may still carry the per-vehicle results: show them after the reason.
+        if (e.body && (e.body.vehicles || e.body.results)) this.result.append(h('div', {}, describe(what, e.body)));
+      }
+    });
+  }
+}
+
+function allOk(ans) {
+  if (!ans) return true;
+  if (Array.isArray(ans.vehicles)) return ans.vehicles.every((v) => v.ok !== false);
+  return ans.ok !== false;
+}
+
+function acks(results) {
+  return (results || []).map((r) => `${(r.command || '').replace(/^MAV_CMD_/, '')} ${(r.result || '').replace(/^MAV_RESULT_/, '')}`).join(', ');
+}
+
+/** One line per vehicle: ✓/✗, the phase it is in now, the acks or the reason. */
+function describe(what, ans) {
+  if (!ans) return `${what}: done`;
+  const one = (v) => `${v.ok === false ? '✗' : '✓'} ${v.vehicle}${v.phase ? ` → ${v.phase}` : ''}${v.reason ? `: ${v.reason}` : ''}${v.results && v.results.length ? ` (${acks(v.results)})` : ''}`;
+  if (Array.isArray(ans.vehicles)) return `${ans.action || what}: ${ans.vehicles.length ? ans.vehicles.map(one).join('; ') : 'no vehicle it applies to'}`;
+  return `${ans.action || what}: ${one(ans)}`;
+}
