@@ -68,10 +68,10 @@ def test_a_good_udpout_config_does_send(gcs_bin, processes, listener, tmp_path):
 
 BAD_CONFIGS = [
     # (what, [(old, new) in demo.toml], strings stderr must contain)
-    ("negative mass", [("mass_kg = 3.0", "mass_kg = -3.0")], ["vehicle[0] (uav1).mass_kg", "> 0"]),
+    ("negative mass", [("mass_kg = 3.0", "mass_kg = -3.0")], ["vehicle[0] (uav1).mass_kg", "in (0, 10000]"]),
     ("edge to an unknown vehicle", [('b = "uav2"', 'b = "uav9"')], ["edge", "unknown vehicle", "uav9"]),
     ("vehicle with the GCS's id", [("system_id = 1", "system_id = 255")], ["system_id", "GCS's own"]),
-    ("zero control rate", [("rate_hz = 50", "rate_hz = 0")], ["service.rate_hz", "> 0"]),
+    ("zero control rate", [("rate_hz = 50", "rate_hz = 0")], ["service.rate_hz", "in [1, 1000]"]),
     ("unknown key", [("rate_hz = 50", "rate_hz = 50\nrate_khz = 1")], ["rate_khz"]),
     ("too little thrust", [("thrust_max_n = 64.0", "thrust_max_n = 20.0")], ["thrust_max_n", "cannot lift"]),
     ("unsupported link", [("udpout:", "tcpout:")], ["address", "not built"]),
@@ -99,7 +99,7 @@ def test_a_missing_config_file_and_a_bad_duration_are_refused(gcs_bin, listener,
     for bad in ("--duration-s=-1", "--duration-s=0", "--duration-s=nan"):
         out = run(gcs_bin, "run", "--config", cfg, bad)
         assert out.returncode != 0, f"{bad} accepted"
-        assert "--duration-s" in out.stderr and "positive" in out.stderr, (bad, out.stderr)
+        assert "--duration-s" in out.stderr and "(0, 10000000]" in out.stderr, (bad, out.stderr)
     assert listener.received() == [], "sent datagrams despite a bad --duration-s"
 
 

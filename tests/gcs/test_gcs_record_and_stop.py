@@ -24,7 +24,8 @@ def test_duration_with_record_writes_a_readable_tlog_and_law_csv(flight, tmp_pat
     # then the land timeout; 20 s more than that is generous for a loaded machine.
     code = f.wait_gcs_exit(timeout_s=duration_s + LAND_TIMEOUT_S + 20.0)
     t_end = time.time()
-    assert code == 0, f"gcs exit code {code}{f.diag()}"
+    # The paper scenario has no ground: no landing can be confirmed, and the exit status says so.
+    assert code == 4, f"gcs exit code {code}{f.diag()}"
     log = f.gcs_log()
     assert "duration reached" in log, f"did not stop on --duration-s{f.diag()}"
 
@@ -112,8 +113,10 @@ def test_ctrl_c_lands_every_vehicle_before_exiting(flight, tmp_path):
     assert first_land >= t_sig, "LAND seen before the signal"
     # It then waits up to the land timeout for landings that never come (no ground here).
     code = f.wait_gcs_exit(timeout_s=land_timeout_s + 15.0)
-    assert code == 0, f"gcs exit code {code} after Ctrl-C{f.diag()}"
+    # No ground in the paper scenario: exit 4, landing not confirmed (README, exit status).
+    assert code == 4, f"gcs exit code {code} after Ctrl-C{f.diag()}"
     log = f.gcs_log()
+    assert "exit 4: landing not confirmed" in log, f"no reason for the exit status{f.diag()}"
     assert "Ctrl-C" in log, f"the gcs did not report the Ctrl-C{f.diag()}"
     assert "panic" not in log.lower(), f"panic in the gcs log{f.diag()}"
 

@@ -198,6 +198,10 @@ pub async fn serve(handle: ServiceHandle, opts: ApiOptions) -> anyhow::Result<So
         .await
         .map_err(|e| anyhow::anyhow!("the API cannot listen on {}: {e}", opts.addr))?;
     let bound = listener.local_addr()?;
+    handle
+        .info()
+        .auth_required
+        .store(opts.token.is_some(), std::sync::atomic::Ordering::Relaxed);
     let app = router(handle.clone(), &opts);
     tokio::spawn(async move {
         let stop = handle.clone();

@@ -190,13 +190,16 @@ pub struct EventsQuery {
     pub since: u64,
     /// At most this many (default and maximum 2000).
     pub limit: Option<usize>,
+    /// Only the newest N (instead of the oldest after `since`).
+    pub tail: Option<usize>,
 }
 
 /// Events with their ids.
 #[derive(Debug, Serialize, utoipa::ToSchema)]
 pub struct EventsPage {
     pub events: Vec<Event>,
-    /// The newest event's id: pass it as `since` next time.
+    /// The id of the last event in this page (the newest event's id when the page is empty):
+    /// pass it as `since` to get what follows.
     pub last_id: u64,
 }
 
@@ -215,7 +218,10 @@ pub async fn events(
         .limit
         .unwrap_or(crate::service::events::HISTORY)
         .min(crate::service::events::HISTORY);
-    let events = h.events_since(q.since, limit);
+    let events = match q.tail {
+        Some(n) => h.events().tail(n.min(limit)),
+        None => h.events_since(q.since, limit),
+    };
     let last_id = events.last().map_or(h.events().last_id(), |e| e.id);
     Ok(Json(EventsPage { events, last_id }))
 }

@@ -56,7 +56,7 @@ async fn send(socket: &mut WebSocket, msg: Option<Message>) -> bool {
 }
 
 async fn client(mut socket: WebSocket, h: ServiceHandle) {
-    let info = h.info().clone();
+    let info = h.info();
     let hello = Hello {
         version: env!("CARGO_PKG_VERSION"),
         vehicles: &info.names,
@@ -65,9 +65,10 @@ async fn client(mut socket: WebSocket, h: ServiceHandle) {
     if !send(&mut socket, text("hello", hello)).await {
         return;
     }
+    let ws_rate_hz = info.ws_rate_hz;
     let mut events = h.subscribe_events();
     let snapshots = h.subscribe_snapshots();
-    let mut every = tokio::time::interval(Duration::from_secs_f64(1.0 / info.ws_rate_hz));
+    let mut every = tokio::time::interval(Duration::from_secs_f64(1.0 / ws_rate_hz));
     every.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
     loop {
         tokio::select! {

@@ -494,13 +494,14 @@ impl Controller {
             &s.psi,
             &s.xi_hat,
             &s.u,
+            // v_dj = v_d + δ̇_j, δ_j(t) and the disturbance compensation sat(d̂_j).
             &r.v,
             &self.law.offsets()[j],
             &e.d_comp,
         ] {
             put(v.as_slice());
         }
-        put(&[1.0 / self.cfg.rate_hz]);
+        put(&[self.status[j].age_s, 1.0 / self.cfg.rate_hz]);
         Some(row)
     }
 
@@ -658,7 +659,7 @@ impl Controller {
         self.emit(
             None,
             EventKind::ReferenceChanged {
-                reference: format!("{:?}", req.reference),
+                reference: req.reference.clone(),
                 duration_s: d,
             },
         );
@@ -734,13 +735,7 @@ impl Controller {
             None,
             EventKind::FormationChanged {
                 duration_s: transition_s,
-                offsets_m: self
-                    .plan
-                    .offsets
-                    .target()
-                    .iter()
-                    .map(|d| (*d).into())
-                    .collect(),
+                offsets_m: offsets_m.clone(),
             },
         );
         Ok(FormationAnswer {

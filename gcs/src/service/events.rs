@@ -54,12 +54,12 @@ pub enum EventKind {
         text: String,
     },
     ReferenceChanged {
-        reference: String,
+        reference: crate::law::ReferenceKind,
         duration_s: f64,
     },
     FormationChanged {
         duration_s: f64,
-        offsets_m: Vec<[f64; 3]>,
+        offsets_m: std::collections::BTreeMap<String, [f64; 3]>,
     },
     GainsChanged,
     /// A blend of the reference or the offsets ended.
@@ -163,6 +163,13 @@ impl Events {
     /// The most recent events, oldest first.
     pub fn history(&self) -> Vec<Event> {
         self.since(0, HISTORY)
+    }
+
+    /// The newest `n` events, oldest first.
+    pub fn tail(&self, n: usize) -> Vec<Event> {
+        let h = self.history.lock().unwrap_or_else(|p| p.into_inner());
+        let skip = h.1.len().saturating_sub(n);
+        h.1.iter().skip(skip).cloned().collect()
     }
 
     /// Up to `limit` events with an id above `since`, oldest first.

@@ -233,6 +233,8 @@ pub struct FleetOutcome {
 #[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
 pub struct Health {
     pub status: String,
+    /// Mutating requests and the WebSocket need `Authorization: Bearer`.
+    pub auth_required: bool,
     pub version: String,
     pub uptime_s: f64,
     pub vehicles: usize,
@@ -290,13 +292,15 @@ pub(crate) enum Request {
 }
 
 /// What the handle knows without asking the control task.
-#[derive(Debug, Clone)]
+#[derive(Debug)]
 pub struct ServiceInfo {
     pub names: Vec<String>,
     pub rate_hz: f64,
     pub ws_rate_hz: f64,
     /// Longest a vehicle command may take before it is reported as unanswered.
     pub command_wait: Duration,
+    /// Set by the API when it serves with a token.
+    pub auth_required: std::sync::atomic::AtomicBool,
 }
 
 /// The handle.
@@ -593,6 +597,10 @@ impl ServiceHandle {
                 "ok"
             }
             .into(),
+            auth_required: self
+                .info
+                .auth_required
+                .load(std::sync::atomic::Ordering::Relaxed),
             version: env!("CARGO_PKG_VERSION").into(),
             uptime_s: self.events.elapsed_s(),
             vehicles: s.vehicles.len(),

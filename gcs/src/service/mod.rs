@@ -174,6 +174,7 @@ impl Service {
                         + 3.0 * (config.command_timeout_s * config.command_retries as f64 + 3.0)
                         + 5.0,
                 ),
+                auth_required: Default::default(),
             }),
         };
         let params = FlightParams {

@@ -33,7 +33,8 @@ omega_x_radps,omega_y_radps,omega_z_radps,F_x_mps2,F_y_mps2,F_z_mps2,thrust_n,th
 rate_sp_x_radps,rate_sp_y_radps,rate_sp_z_radps,omega_d_x_radps,omega_d_y_radps,omega_d_z_radps,\
 beta_x,beta_y,beta_z,Omega_x_radps,Omega_y_radps,Omega_z_radps,theta_x,theta_y,theta_z,\
 theta_dot_x,theta_dot_y,theta_dot_z,psi_x,psi_y,psi_z,xi_hat_x,xi_hat_y,xi_hat_z,u_x,u_y,u_z,\
-vd_x_mps,vd_y_mps,vd_z_mps,telemetry_age_s,dt_s";
+vd_x_mps,vd_y_mps,vd_z_mps,delta_x_m,delta_y_m,delta_z_m,d_comp_x_mps2,d_comp_y_mps2,d_comp_z_mps2,\
+telemetry_age_s,dt_s";
 
 impl Recorder {
     /// Creates `dir` and starts the writer.
