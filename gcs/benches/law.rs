@@ -1,6 +1,12 @@
 //! One rate-mode law step (RK4 of the controller state plus the setpoint evaluation, what the
 //! service does every tick) for N vehicles on ring and random connected graphs.
 //! Target: under 2 µs per vehicle per step. Run: `cargo bench -p gcs --bench law`.
+//!
+//! Before a configuration is timed it is validated: every vehicle must be active in the law, and
+//! over a warm-up of [`WARMUP_STEPS`] steps (from the same state the timing then continues) every
+//! step must succeed and every vehicle's controller state, body-rate setpoint and thrust must stay
+//! finite. After the timing the states are checked again. A failed check panics, so `cargo bench`
+//! exits non-zero instead of timing a law that errors out or runs on NaNs.
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 use gcs::law::{
@@ -58,6 +64,40 @@ fn graph(n: usize, random: bool, rng: &mut Lcg) -> FormationGraph {
     FormationGraph::new(names, offsets, edges).unwrap()
 }
 
+/// Warm-up steps before timing: 5 s of law time at the service's 50 Hz.
+const WARMUP_STEPS: usize = 250;
+const DT_S: f64 = 0.02;
+
+/// Panics unless every vehicle is active, its controller state is finite and its last
+/// evaluation has a finite body-rate setpoint and a finite, non-negative thrust.
+fn check_vehicles(id: &str, when: &str, law: &FormationLaw, states: &[CtrlState]) {
+    assert_eq!(
+        law.len(),
+        states.len(),
+        "{id}: {when}: law and states disagree on N"
+    );
+    for (j, (s, e)) in states.iter().zip(law.evals()).enumerate() {
+        assert!(
+            law.active()[j],
+            "{id}: {when}: vehicle {j} is not active in the law"
+        );
+        assert!(
+            s.is_finite(),
+            "{id}: {when}: vehicle {j}: controller state is not finite: {s:?}"
+        );
+        assert!(
+            e.rate_sp.iter().all(|x| x.is_finite()),
+            "{id}: {when}: vehicle {j}: body-rate setpoint is not finite: {:?}",
+            e.rate_sp
+        );
+        assert!(
+            e.thrust_n.is_finite() && e.thrust_n >= 0.0,
+            "{id}: {when}: vehicle {j}: thrust {} N is not finite and non-negative",
+            e.thrust_n
+        );
+    }
+}
+
 fn bench_rate_step(c: &mut Criterion) {
     let mut group = c.benchmark_group("rate_step");
     for &n in &[4usize, 100, 1000] {
@@ -89,21 +129,41 @@ fn bench_rate_step(c: &mut Criterion) {
                 meas.iter().map(|m| CtrlState::engage(&m.p_m)).collect();
             let reference = ReferenceKind::PaperSinusoid;
             let mut t = 0.0;
-            group.throughput(Throughput::Elements(n as u64));
             let name = if random { "random" } else { "ring" };
+            let id = format!("rate_step/{name}/{n}");
+            assert!(
+                law.active().iter().all(|&a| a),
+                "{id}: not every vehicle is active at the start"
+            );
+            for k in 0..WARMUP_STEPS {
+                if let Err(e) = law.step_rate(
+                    t,
+                    DT_S,
+                    &Common(|s| reference.sample(s)),
+                    &meas,
+                    &mut states,
+                ) {
+                    panic!("{id}: warm-up step {k} (t = {t:.2} s) failed: {e}");
+                }
+                t += DT_S;
+                check_vehicles(&id, &format!("after warm-up step {k}"), &law, &states);
+            }
+            group.throughput(Throughput::Elements(n as u64));
             group.bench_with_input(BenchmarkId::new(name, n), &n, |b, _| {
                 b.iter(|| {
-                    law.step_rate(
+                    if let Err(e) = law.step_rate(
                         t,
-                        0.02,
+                        DT_S,
                         &Common(|s| reference.sample(s)),
                         &meas,
                         &mut states,
-                    )
-                    .unwrap();
-                    t += 0.02;
+                    ) {
+                        panic!("{id}: step at t = {t:.2} s failed: {e}");
+                    }
+                    t += DT_S;
                 })
             });
+            check_vehicles(&id, &format!("after timing (t = {t:.0} s)"), &law, &states);
         }
     }
     group.finish();

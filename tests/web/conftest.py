@@ -36,7 +36,7 @@ VIEWPORT = {"width": 1440, "height": 900}
 
 
 def pytest_collection_modifyitems(config, items):
-    if CHROMIUM.exists():
+    if CHROMIUM.exists() or os.environ.get("GCS_REQUIRE_BROWSER") == "1":
         return
     skip = pytest.mark.skip(reason=f"{CHROMIUM} is missing: install Debian's chromium (apt-get install chromium) to run the browser tests")
     here = Path(__file__).parent

@@ -1,6 +1,14 @@
 //! The vehicle's state machine, after PX4's `commander`: arming, flight modes, the offboard proof
 //! of life, the offboard-loss failsafe (hold, then land) and the disarm after landing.
 //!
+//! Takeoff follows PX4 v1.15: MAV_CMD_NAV_TAKEOFF is a mode change to AUTO.TAKEOFF and nothing
+//! else (`Commander.cpp`, `VEHICLE_CMD_NAV_TAKEOFF` → `_user_mode_intention.change(AUTO_TAKEOFF)`),
+//! accepted while disarmed too (`UserModeIntention::change`: "Always allow mode change while
+//! disarmed"); the climb starts once armed, and when the navigator reports the takeoff item
+//! reached the commander switches to AUTO.LOITER (`Commander::checkForMissionUpdate`, COM_TAKEOFF_ACT
+//! = 0). "Takeoff detected" / "Landing detected" are sent on the land detector's transitions while
+//! armed (`Commander::landDetectorUpdate`).
+//!
 //! Offboard follows PX4 v1.15's commander (`HealthAndArmingChecks/checks/offboardCheck.cpp`): the
 //! offboard signal is present while `now < t_last_setpoint + COM_OF_LOSS_T`, so a single valid
 //! setpoint makes OFFBOARD available for COM_OF_LOSS_T; there is no minimum stream length.
@@ -99,6 +107,8 @@ pub mod px4_auto_sub {
 pub enum FlightMode {
     /// AUTO.LOITER: level hover at the position held on entry.
     Hold,
+    /// AUTO.TAKEOFF: climb over the takeoff position to the takeoff altitude, then Hold.
+    Takeoff,
     /// AUTO.LAND: descend at MPC_LAND_SPEED over the position held on entry.
     Land,
     /// OFFBOARD: fly the SET_ATTITUDE_TARGET setpoints.
@@ -110,6 +120,7 @@ impl FlightMode {
     pub fn px4_modes(self) -> (u8, u8) {
         match self {
             FlightMode::Hold => (px4_main::AUTO, px4_auto_sub::LOITER),
+            FlightMode::Takeoff => (px4_main::AUTO, px4_auto_sub::TAKEOFF),
             FlightMode::Land => (px4_main::AUTO, px4_auto_sub::LAND),
             FlightMode::Offboard => (px4_main::OFFBOARD, 0),
         }
@@ -124,6 +135,7 @@ impl FlightMode {
     pub fn name(self) -> &'static str {
         match self {
             FlightMode::Hold => "Hold",
+            FlightMode::Takeoff => "Takeoff",
             FlightMode::Land => "Land",
             FlightMode::Offboard => "Offboard",
         }
@@ -138,7 +150,6 @@ fn px4_mode_name(main: u8, sub: u8) -> &'static str {
         (px4_main::POSCTL, _) => "Position",
         (px4_main::ACRO, _) => "Acro",
         (px4_main::STABILIZED, _) => "Stabilized",
-        (px4_main::AUTO, px4_auto_sub::TAKEOFF) => "Takeoff",
         (px4_main::AUTO, px4_auto_sub::RTL) => "Return",
         (px4_main::AUTO, 0) | (px4_main::AUTO, px4_auto_sub::MISSION) => "Mission",
         (px4_main::AUTO, 7) => "Follow Me",
@@ -183,6 +194,8 @@ pub struct Commander {
     failsafe_since_s: Option<f64>,
     took_off: bool,
     landed_since_s: Option<f64>,
+    /// The land detector's verdict at the last update (PX4's `was_landed`).
+    was_landed: bool,
 }
 
 impl Commander {
@@ -196,6 +209,7 @@ impl Commander {
             failsafe_since_s: None,
             took_off: armed,
             landed_since_s: None,
+            was_landed: !armed,
         }
     }
 
@@ -291,7 +305,8 @@ impl Commander {
             (px4_main::OFFBOARD, _) => FlightMode::Offboard,
             (px4_main::AUTO, px4_auto_sub::LOITER) => FlightMode::Hold,
             (px4_main::AUTO, px4_auto_sub::LAND) => FlightMode::Land,
-            (px4_main::AUTO, s) if !matches!(s, 0 | 2 | 4 | 5 | 7 | 8) => {
+            (px4_main::AUTO, px4_auto_sub::TAKEOFF) => FlightMode::Takeoff,
+            (px4_main::AUTO, s) if !matches!(s, 0 | 4 | 5 | 7 | 8) => {
                 return Verdict::rejected("Unsupported auto mode");
             }
             _ => {
@@ -304,7 +319,8 @@ impl Commander {
         self.request_mode(mode, t_s)
     }
 
-    /// A switch to one of the flown modes (also NAV_LAND).
+    /// A switch to one of the flown modes (also NAV_LAND and NAV_TAKEOFF, which PX4's commander
+    /// handles as nothing but a mode change). Allowed armed or disarmed, as in PX4 v1.15.
     pub fn request_mode(&mut self, mode: FlightMode, t_s: f64) -> Verdict {
         if !self.ready || (mode == FlightMode::Offboard && !self.offboard_available(t_s)) {
             return Verdict::rejected(format!(
@@ -317,9 +333,23 @@ impl Commander {
         Verdict::accepted()
     }
 
-    /// Time-driven transitions: offboard loss, failsafe hold → land, disarm after landing.
-    /// `landed` is the land detector's verdict at `t_s`.
-    pub fn update(&mut self, t_s: f64, landed: bool, notices: &mut Vec<Notice>) {
+    /// The navigator reports the takeoff item reached: PX4's commander switches AUTO.TAKEOFF to
+    /// AUTO.LOITER when armed and not landed (`checkForMissionUpdate`, COM_TAKEOFF_ACT = 0).
+    /// Returns whether it switched.
+    pub fn on_takeoff_complete(&mut self, landed: bool) -> bool {
+        if self.armed && !landed && self.mode == FlightMode::Takeoff {
+            self.mode = FlightMode::Hold;
+            self.failsafe_since_s = None;
+            return true;
+        }
+        false
+    }
+
+    /// Time-driven transitions: offboard loss, failsafe hold → land, takeoff and landing
+    /// detection, disarm after landing or without takeoff. `landed` is the land detector's
+    /// verdict at `t_s`; `taking_off` says a takeoff climb has been commanded (the takeoff ramp
+    /// is running), which holds the auto-disarm off while the motors spin up.
+    pub fn update(&mut self, t_s: f64, landed: bool, taking_off: bool, notices: &mut Vec<Notice>) {
         if self.mode == FlightMode::Offboard && !self.offboard_available(t_s) {
             self.mode = FlightMode::Hold;
             if self.armed {
@@ -338,12 +368,24 @@ impl Commander {
             }
         }
 
+        let was_landed = std::mem::replace(&mut self.was_landed, landed);
         if !self.armed {
             self.landed_since_s = None;
             return;
         }
+        if was_landed && !landed {
+            notices.push(Notice::info("Takeoff detected"));
+        } else if !was_landed && landed {
+            notices.push(Notice::info("Landing detected"));
+        }
         if !landed {
             self.took_off = true;
+            self.landed_since_s = None;
+            return;
+        }
+        if taking_off {
+            // Deliberately stricter than PX4 v1.15, whose COM_DISARM_PRFLT timer runs from
+            // arming until "Takeoff detected": a takeoff that has started never auto-disarms.
             self.landed_since_s = None;
             return;
         }
@@ -393,6 +435,87 @@ mod tests {
         assert_eq!(FlightMode::Offboard.custom_mode(), 0x0006_0000);
         assert_eq!(FlightMode::Hold.custom_mode(), 0x0304_0000);
         assert_eq!(FlightMode::Land.custom_mode(), 0x0604_0000);
+        assert_eq!(FlightMode::Takeoff.custom_mode(), 0x0204_0000);
+    }
+
+    #[test]
+    fn takeoff_is_a_mode_change_accepted_disarmed_as_in_px4_v1_15() {
+        // Before the estimator is ready no mode change is (this simulator's readiness rule).
+        let mut c = Commander::new(CommanderParams::default(), FlightMode::Hold, false);
+        let v = c.request_mode(FlightMode::Takeoff, 0.0);
+        assert_eq!(v.result, CmdResult::TemporarilyRejected);
+        assert_eq!(
+            v.notice.unwrap().text,
+            "Switching to Takeoff is currently not available"
+        );
+        c.set_ready();
+        // Disarmed: accepted (UserModeIntention: "Always allow mode change while disarmed");
+        // the vehicle waits in Takeoff until armed.
+        assert_eq!(
+            c.request_mode(FlightMode::Takeoff, 0.0).result,
+            CmdResult::Accepted
+        );
+        assert!(!c.armed() && c.mode() == FlightMode::Takeoff);
+        assert!(c.can_arm(0.0), "Takeoff does not prevent arming");
+        assert_eq!(c.request_arm(0.1).result, CmdResult::Accepted);
+        // DO_SET_MODE AUTO.TAKEOFF is the same mode.
+        let mut d = ready_commander();
+        assert_eq!(d.request_px4_mode(4, 2, 0.0).result, CmdResult::Accepted);
+        assert_eq!(d.mode(), FlightMode::Takeoff);
+    }
+
+    #[test]
+    fn a_finished_takeoff_switches_to_hold_only_armed_and_in_the_air() {
+        let mut c = ready_commander();
+        c.request_mode(FlightMode::Takeoff, 0.0);
+        assert!(!c.on_takeoff_complete(false), "disarmed");
+        c.request_arm(0.0);
+        assert!(!c.on_takeoff_complete(true), "landed");
+        assert_eq!(c.mode(), FlightMode::Takeoff);
+        assert!(c.on_takeoff_complete(false));
+        assert_eq!(c.mode(), FlightMode::Hold);
+        assert!(!c.on_takeoff_complete(false), "only from Takeoff");
+    }
+
+    #[test]
+    fn takeoff_and_landing_detection_are_reported_while_armed() {
+        let mut c = ready_commander();
+        let mut n = Vec::new();
+        c.update(0.0, true, false, &mut n);
+        c.update(0.1, false, false, &mut n);
+        assert!(n.is_empty(), "disarmed: no texts");
+        c.update(0.2, true, false, &mut n);
+        c.request_arm(0.3);
+        c.update(0.4, true, false, &mut n);
+        c.update(0.5, false, false, &mut n);
+        c.update(0.6, false, false, &mut n);
+        c.update(5.0, true, false, &mut n);
+        let texts: Vec<&str> = n.iter().map(|n| n.text.as_ref()).collect();
+        assert_eq!(texts, ["Takeoff detected", "Landing detected"]);
+        assert!(n.iter().all(|n| n.severity == Severity::Info));
+    }
+
+    #[test]
+    fn a_started_takeoff_holds_com_disarm_prflt_off() {
+        let mut c = ready_commander();
+        c.request_arm(0.0);
+        c.request_mode(FlightMode::Takeoff, 9.5);
+        let mut n = Vec::new();
+        c.update(0.0, true, false, &mut n);
+        c.update(9.5, true, false, &mut n);
+        // The takeoff ramp runs (taking_off) but the throttle is still below the land
+        // detector's minimum: still landed, and not disarmed.
+        c.update(10.0, true, true, &mut n);
+        c.update(10.5, true, true, &mut n);
+        assert!(c.armed(), "{n:?}");
+        c.update(10.6, false, true, &mut n);
+        assert!(c.armed());
+        // The ramp stopping on the ground (the vehicle never left): COM_DISARM_LAND after that.
+        c.update(11.0, true, false, &mut n);
+        c.update(12.9, true, false, &mut n);
+        assert!(c.armed());
+        c.update(13.0, true, false, &mut n);
+        assert!(!c.armed());
     }
 
     #[test]
@@ -459,9 +582,9 @@ mod tests {
         c.force_arm_offboard(0.1).unwrap();
         assert!(c.armed() && c.mode() == FlightMode::Offboard);
         let mut notices = Vec::new();
-        c.update(0.5, false, &mut notices);
+        c.update(0.5, false, false, &mut notices);
         assert_eq!(c.mode(), FlightMode::Offboard);
-        c.update(1.0, false, &mut notices);
+        c.update(1.0, false, false, &mut notices);
         assert_eq!(c.mode(), FlightMode::Hold, "loss after COM_OF_LOSS_T");
     }
 
@@ -483,20 +606,30 @@ mod tests {
         c.request_px4_mode(6, 0, 1.2);
         c.request_arm(1.2);
         let mut notices = Vec::new();
-        c.update(1.5, false, &mut notices);
+        c.update(1.5, false, false, &mut notices);
         assert_eq!(c.mode(), FlightMode::Offboard);
-        c.update(2.3, false, &mut notices);
+        c.update(2.3, false, false, &mut notices);
         assert_eq!(c.mode(), FlightMode::Hold);
         assert!(c.in_failsafe());
-        c.update(2.3 + 4.9, false, &mut notices);
+        c.update(2.3 + 4.9, false, false, &mut notices);
         assert_eq!(c.mode(), FlightMode::Hold);
-        c.update(2.3 + 5.0, false, &mut notices);
+        c.update(2.3 + 5.0, false, false, &mut notices);
         assert_eq!(c.mode(), FlightMode::Land);
-        c.update(10.0, true, &mut notices);
+        c.update(10.0, true, false, &mut notices);
         assert!(c.armed());
-        c.update(12.0, true, &mut notices);
+        c.update(12.0, true, false, &mut notices);
         assert!(!c.armed());
-        assert_eq!(notices.len(), 3, "{notices:?}");
+        let texts: Vec<&str> = notices.iter().map(|n| n.text.as_ref()).collect();
+        assert_eq!(
+            texts,
+            [
+                "Takeoff detected",
+                "Failsafe: offboard control lost, holding",
+                "Failsafe: landing",
+                "Landing detected",
+                "Disarmed after landing"
+            ]
+        );
     }
 
     #[test]
@@ -505,11 +638,11 @@ mod tests {
         stream(&mut c, 0.0, 1.2);
         c.request_px4_mode(6, 0, 1.2);
         c.request_arm(1.2);
-        c.update(3.0, false, &mut Vec::new());
+        c.update(3.0, false, false, &mut Vec::new());
         assert!(c.in_failsafe());
         assert_eq!(c.request_px4_mode(4, 3, 3.1).result, CmdResult::Accepted);
         assert!(!c.in_failsafe());
-        c.update(20.0, false, &mut Vec::new());
+        c.update(20.0, false, false, &mut Vec::new());
         assert_eq!(c.mode(), FlightMode::Hold);
     }
 
@@ -532,10 +665,10 @@ mod tests {
     fn armed_on_the_ground_without_takeoff_disarms_after_preflight_time() {
         let mut c = ready_commander();
         c.request_arm(0.0);
-        c.update(0.1, true, &mut Vec::new());
-        c.update(9.0, true, &mut Vec::new());
+        c.update(0.1, true, false, &mut Vec::new());
+        c.update(9.0, true, false, &mut Vec::new());
         assert!(c.armed());
-        c.update(10.2, true, &mut Vec::new());
+        c.update(10.2, true, false, &mut Vec::new());
         assert!(!c.armed());
     }
 }

@@ -14,6 +14,7 @@ use crate::params::{ParamId, Params};
 use crate::position_control::{PositionControl, PositionGains};
 use crate::rate_control::RateControl;
 use crate::scenario::VehicleSpec;
+use crate::takeoff::TakeoffParams;
 use crate::truth::VehicleTruth;
 use crate::vehicle::VehiclePhysics;
 use crate::wind::{Gust, WindConfig};
@@ -81,6 +82,7 @@ impl Instance {
         let airframe = spec.airframe.clone();
         let physics = VehiclePhysics::new(airframe.clone(), spec.spawn, spec.frozen_until_offboard);
         let c = CommanderParams::default();
+        let t = TakeoffParams::default();
         let mut params = Params::new(|id| match id {
             ParamId::ComOfLossT => c.of_loss_t_s,
             ParamId::ComDisarmLand => c.disarm_land_s,
@@ -105,6 +107,11 @@ impl Instance {
             ParamId::SimRateFf => spec.rate_gains.ff.x,
             ParamId::SimYawrateP => spec.rate_gains.p.z,
             ParamId::SimYawrateI => spec.rate_gains.i.z,
+            ParamId::MisTakeoffAlt => t.mis_takeoff_alt_m,
+            ParamId::MpcTkoSpeed => t.tko_speed_mps,
+            ParamId::MpcTkoRampT => t.tko_ramp_t_s,
+            ParamId::ComSpoolupTime => t.spoolup_time_s,
+            ParamId::NavMcAltRad => t.alt_acceptance_m,
         });
         for (name, value) in &cfg.params {
             // Validated with the configuration; a failure here cannot happen.
@@ -124,6 +131,8 @@ impl Instance {
             }
             h
         };
+        let mut autopilot = autopilot;
+        autopilot.home_ned_m = home_common;
         let mut inst = Self {
             index,
             system_id,
@@ -177,6 +186,13 @@ impl Instance {
         };
         ap.hover_thrust = p.get(ParamId::MpcThrHover);
         ap.land_speed_mps = p.get(ParamId::MpcLandSpeed);
+        ap.takeoff_params = TakeoffParams {
+            mis_takeoff_alt_m: p.get(ParamId::MisTakeoffAlt),
+            tko_speed_mps: p.get(ParamId::MpcTkoSpeed),
+            tko_ramp_t_s: p.get(ParamId::MpcTkoRampT),
+            spoolup_time_s: p.get(ParamId::ComSpoolupTime),
+            alt_acceptance_m: p.get(ParamId::NavMcAltRad),
+        };
         ap.attitude.p = Vector3::new(
             p.get(ParamId::McRollP),
             p.get(ParamId::McPitchP),

@@ -50,11 +50,16 @@
 //! - [`wind`]: mean wind plus Ornstein-Uhlenbeck gusts. Pure.
 //! - [`rate_control`]: PX4-like body-rate PID with feed-forward (`RateControl`). Pure.
 //! - [`attitude_control`]: PX4-like quaternion attitude controller (tilt first, then yaw). Pure.
-//! - [`position_control`]: hold/land position and velocity control, thrust-to-attitude math. Pure.
-//! - [`commander`]: arming, PX4 modes and their custom-mode encoding, PX4 v1.15's offboard signal
-//!   (a setpoint within COM_OF_LOSS_T), offboard-loss failsafe (hold, then land), disarm after
-//!   landing. Pure.
-//! - [`autopilot`]: picks the controller chain for the mode and produces the rotor command. Pure.
+//! - [`position_control`]: hold/takeoff/land position and velocity control, thrust-to-attitude
+//!   math, the per-step limits of the takeoff ramp. Pure.
+//! - [`takeoff`]: PX4 v1.15's takeoff below the commander: the navigator's takeoff item (altitude,
+//!   reached) and mc_pos_control's smooth takeoff (spool-up, ramp). Pure.
+//! - [`commander`]: arming, PX4 modes and their custom-mode encoding, NAV_TAKEOFF as a mode change
+//!   and Takeoff → Hold when the takeoff is done, PX4 v1.15's offboard signal (a setpoint within
+//!   COM_OF_LOSS_T), offboard-loss failsafe (hold, then land), takeoff/landing detection texts,
+//!   disarm after landing or without takeoff. Pure.
+//! - [`autopilot`]: picks the controller chain for the mode and produces the rotor command; plays
+//!   the navigator's takeoff and PX4's multicopter land detector. Pure.
 //! - [`params`]: the parameters exposed over the parameter protocol (PX4 names where they exist).
 //! - [`bounds`]: the accepted range of every number a run takes, shared by the command line,
 //!   [`SimConfig::validate`] and scenario files. Pure.
@@ -118,6 +123,7 @@ pub mod scenario;
 pub mod shutdown;
 pub mod sim;
 pub mod streams;
+pub mod takeoff;
 pub mod telemetry;
 pub mod truth;
 pub mod vehicle;

@@ -35,6 +35,11 @@ pub enum ParamId {
     SimRateFf,
     SimYawrateP,
     SimYawrateI,
+    MisTakeoffAlt,
+    MpcTkoSpeed,
+    MpcTkoRampT,
+    ComSpoolupTime,
+    NavMcAltRad,
 }
 
 /// Static description of one parameter.
@@ -217,6 +222,42 @@ pub const PARAMS: &[ParamDef] = &[
         "SIM_YAWRATE_I",
         bounds::RATE_I,
         "yaw rate I, rad/s^2 per rad",
+    ),
+    // PX4 v1.15 gives MIS_TAKEOFF_ALT no maximum; every range here is finite.
+    real(
+        ParamId::MisTakeoffAlt,
+        "MIS_TAKEOFF_ALT",
+        0.0,
+        10_000.0,
+        "default takeoff height above the current altitude (NAV_TAKEOFF with NaN altitude), m",
+    ),
+    real(
+        ParamId::MpcTkoSpeed,
+        "MPC_TKO_SPEED",
+        1.0,
+        5.0,
+        "takeoff climb speed, m/s (capped at MPC_Z_VEL_MAX_UP, 3 m/s, as in PX4)",
+    ),
+    real(
+        ParamId::MpcTkoRampT,
+        "MPC_TKO_RAMP_T",
+        0.0,
+        5.0,
+        "takeoff ramp time of the upward speed limit, s (0: no ramp)",
+    ),
+    real(
+        ParamId::ComSpoolupTime,
+        "COM_SPOOLUP_TIME",
+        0.0,
+        30.0,
+        "motors at idle this long after arming before a takeoff can start, s",
+    ),
+    real(
+        ParamId::NavMcAltRad,
+        "NAV_MC_ALT_RAD",
+        0.05,
+        200.0,
+        "altitude acceptance of the takeoff item: Takeoff switches to Hold this far below, m",
     ),
 ];
 

@@ -1,4 +1,4 @@
-//! Position and velocity control for the autopilot's own modes (hold, land), after PX4's
+//! Position and velocity control for the autopilot's own modes (hold, takeoff, land), after PX4's
 //! `PositionControl` and `ControlMath` (`mc_pos_control`).
 //!
 //! Cascade: position error → velocity setpoint (P, limited) → acceleration setpoint (PI on the
@@ -50,11 +50,36 @@ impl Default for PositionGains {
 pub enum PositionTarget {
     /// Hold this NED position.
     Hold { p_ned_m: Vector3<f64> },
-    /// Hold this horizontal position and descend at `descent_mps` (positive down).
+    /// Hold this horizontal position and descend at `descent_mps` (positive down; negative
+    /// climbs, as the takeoff does).
     Descend {
         xy_ned_m: [f64; 2],
         descent_mps: f64,
     },
+}
+
+/// Limits PX4's `MulticopterPositionControl` sets per step (`setVelocityLimits`,
+/// `setThrustLimits`, `setTiltLimit`); the takeoff ramp changes them.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Limits {
+    /// Upward speed limit, m/s; negative during the start of the takeoff ramp, which then
+    /// demands a descent of at least that speed (PX4's `constrain` with min > max).
+    pub vel_max_up_mps: f64,
+    /// Minimum normalised thrust (0 before the vehicle is flying).
+    pub thrust_min: f64,
+    /// Tilt limit, rad (MPC_TILTMAX_LND until flying).
+    pub tilt_max_rad: f64,
+}
+
+impl Limits {
+    /// The limits of a flying vehicle: the gains' own.
+    pub fn flying(gains: &PositionGains) -> Self {
+        Self {
+            vel_max_up_mps: gains.vel_max_up_mps,
+            thrust_min: gains.thrust_min,
+            tilt_max_rad: gains.tilt_max_rad,
+        }
+    }
 }
 
 /// Attitude and collective thrust for the inner loops.
@@ -94,7 +119,33 @@ impl PositionControl {
         gravity_mps2: f64,
         dt_s: f64,
     ) -> AttitudeThrust {
-        let g = self.gains;
+        let limits = Limits::flying(&self.gains);
+        self.update_limited(
+            target,
+            state,
+            yaw_sp_rad,
+            hover_thrust,
+            gravity_mps2,
+            dt_s,
+            &limits,
+        )
+    }
+
+    /// [`PositionControl::update`] under the step's `limits`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn update_limited(
+        &mut self,
+        target: &PositionTarget,
+        state: &RigidBodyState,
+        yaw_sp_rad: f64,
+        hover_thrust: f64,
+        gravity_mps2: f64,
+        dt_s: f64,
+        limits: &Limits,
+    ) -> AttitudeThrust {
+        let mut g = self.gains;
+        g.thrust_min = limits.thrust_min;
+        g.tilt_max_rad = limits.tilt_max_rad;
         let (p_ned_m, v_ned_mps) = (&state.p_m, &state.v_mps);
         let mut vel_sp = match *target {
             PositionTarget::Hold { p_ned_m: sp } => (sp - p_ned_m).component_mul(&g.pos_p),
@@ -115,8 +166,11 @@ impl PositionControl {
             vel_sp.y *= s;
         }
         if let PositionTarget::Hold { .. } = target {
-            vel_sp.z = vel_sp.z.clamp(-g.vel_max_up_mps, g.vel_max_down_mps);
+            vel_sp.z = vel_sp.z.min(g.vel_max_down_mps);
         }
+        // PX4's math::constrain(v, -up, down): the lower bound wins when up < 0 (the start of
+        // the takeoff ramp demands a descent).
+        vel_sp.z = vel_sp.z.max(-limits.vel_max_up_mps);
 
         let vel_err = vel_sp - v_ned_mps;
         let acc_sp = vel_err.component_mul(&g.vel_p) + self.vel_int;
@@ -232,6 +286,40 @@ mod tests {
         let north = pc.update(&target, &at(Vector3::new(3.0, 0.0, -5.0)), 0.0, 0.5, G, 0.0);
         let thrust_dir = north.q_sp * Vector3::new(0.0, 0.0, -1.0);
         assert!(thrust_dir.x < -0.1, "thrust toward south: {thrust_dir}");
+    }
+
+    #[test]
+    fn the_start_of_the_takeoff_ramp_demands_a_descent_which_is_zero_thrust() {
+        // PX4's ramp starts at an upward limit of -g / MPC_Z_VEL_P_ACC with a zero thrust floor:
+        // a target above is ignored and nothing pushes the vehicle into the ground.
+        let mut pc = PositionControl::new(PositionGains::default());
+        let ramp_start = Limits {
+            vel_max_up_mps: -crate::takeoff::PX4_ONE_G / 4.0,
+            thrust_min: 0.0,
+            tilt_max_rad: 12f64.to_radians(),
+        };
+        let target = PositionTarget::Hold {
+            p_ned_m: Vector3::new(0.0, 0.0, -2.5),
+        };
+        let ground = RigidBodyState::at_rest(Vector3::zeros());
+        let out = pc.update_limited(&target, &ground, 0.0, 0.5, G, 0.004, &ramp_start);
+        assert!(out.thrust.abs() < 1e-3, "{}", out.thrust);
+        // Half-way (limit 0): hover thrust; once the limit is positive, more.
+        let half = Limits {
+            vel_max_up_mps: 0.0,
+            ..ramp_start
+        };
+        pc.reset();
+        let out = pc.update_limited(&target, &ground, 0.0, 0.5, G, 0.0, &half);
+        assert!((out.thrust - 0.5).abs() < 1e-9);
+        // A flying vehicle keeps the gains' limits: update() is update_limited(flying).
+        let mut a = PositionControl::new(PositionGains::default());
+        let mut b = a.clone();
+        let g = a.gains;
+        assert_eq!(
+            a.update(&target, &ground, 0.0, 0.5, G, 0.004),
+            b.update_limited(&target, &ground, 0.0, 0.5, G, 0.004, &Limits::flying(&g))
+        );
     }
 
     #[test]

@@ -25,6 +25,7 @@ use crate::telemetry;
 /// MAV_CMD ids handled here.
 pub mod cmd {
     pub const NAV_LAND: u16 = 21;
+    pub const NAV_TAKEOFF: u16 = 22;
     pub const DO_SET_MODE: u16 = 176;
     pub const COMPONENT_ARM_DISARM: u16 = 400;
     pub const GET_HOME_POSITION: u16 = 410;
@@ -323,7 +324,8 @@ fn handle_command(
             let v = if action == 1.0 {
                 inst.autopilot.commander.request_arm(t)
             } else if action == 0.0 {
-                let in_air = !inst.physics.landed() || inst.physics.is_frozen();
+                // PX4 refuses by the land detector's verdict ("Disarming denied: not landed").
+                let in_air = !inst.autopilot.landed() || inst.physics.is_frozen();
                 inst.autopilot.commander.request_disarm(in_air, forced)
             } else {
                 Verdict {
@@ -369,6 +371,24 @@ fn handle_command(
             inst.autopilot.commander.request_mode(FlightMode::Land, t),
             FollowUp::None,
         ),
+        cmd::NAV_TAKEOFF => {
+            // PX4 v1.15: the navigator keeps param7 (altitude AMSL; COMMAND_INT's z, whatever
+            // the frame) for the next takeoff, and the commander does nothing but switch to
+            // AUTO.TAKEOFF, armed or not. param4 (yaw) is ignored by PX4's navigator;
+            // param5/6 (latitude/longitude) are not modelled: the climb is over the current
+            // position.
+            let z_ned_m = p[6]
+                .is_finite()
+                .then(|| crate::instance::HOME_ALT_M - f64::from(p[6]));
+            inst.autopilot
+                .request_takeoff(crate::takeoff::TakeoffRequest { z_ned_m });
+            (
+                inst.autopilot
+                    .commander
+                    .request_mode(FlightMode::Takeoff, t),
+                FollowUp::None,
+            )
+        }
         cmd::SET_MESSAGE_INTERVAL => {
             let id = if p[0].is_finite() && p[0] >= 0.0 {
                 p[0] as u32

@@ -514,6 +514,7 @@ impl Paced {
             let mode = match (tr.main_mode, tr.sub_mode) {
                 (6, _) => FlightMode::Offboard.name(),
                 (4, 6) => FlightMode::Land.name(),
+                (4, 2) => FlightMode::Takeoff.name(),
                 _ => FlightMode::Hold.name(),
             };
             let _ = writeln!(

@@ -146,11 +146,16 @@ pub fn sys_status(inst: &Instance, env: &Env) -> SYS_STATUS_DATA {
     }
 }
 
+/// PX4's EXTENDED_SYS_STATE stream: ON_GROUND while the land detector says landed; otherwise
+/// TAKEOFF / LANDING while the navigator's current setpoint is a takeoff / land one, IN_AIR else.
 pub fn extended_sys_state(inst: &Instance) -> EXTENDED_SYS_STATE_DATA {
-    let landed_state = if inst.physics.landed() && !inst.physics.is_frozen() {
+    let c = &inst.autopilot.commander;
+    let landed_state = if inst.autopilot.landed() && !inst.physics.is_frozen() {
         MavLandedState::MAV_LANDED_STATE_ON_GROUND
-    } else if inst.autopilot.commander.mode() == FlightMode::Land {
+    } else if c.mode() == FlightMode::Land {
         MavLandedState::MAV_LANDED_STATE_LANDING
+    } else if c.mode() == FlightMode::Takeoff && c.armed() {
+        MavLandedState::MAV_LANDED_STATE_TAKEOFF
     } else {
         MavLandedState::MAV_LANDED_STATE_IN_AIR
     };

@@ -141,6 +141,14 @@ async fn api_not_found() -> ApiError {
     ApiError::new(StatusCode::NOT_FOUND, "path", "no such API route")
 }
 
+async fn method_not_allowed(method: Method) -> ApiError {
+    ApiError::new(
+        StatusCode::METHOD_NOT_ALLOWED,
+        "method",
+        format!("{method} is not allowed on this route (see GET /api/openapi.json)"),
+    )
+}
+
 /// The whole application: API routes, the WebSocket, the dashboard.
 pub fn router(handle: ServiceHandle, opts: &ApiOptions) -> Router {
     let api = Router::new()
@@ -167,6 +175,7 @@ pub fn router(handle: ServiceHandle, opts: &ApiOptions) -> Router {
         .route("/api/ws", get(ws::upgrade))
         .route("/api/{*rest}", axum::routing::any(api_not_found))
         .fallback(get(assets::serve))
+        .method_not_allowed_fallback(method_not_allowed)
         .with_state(handle)
         .layer(DefaultBodyLimit::max(BODY_LIMIT))
         .layer(middleware::from_fn_with_state(

@@ -218,10 +218,13 @@ pub async fn events(
         .limit
         .unwrap_or(crate::service::events::HISTORY)
         .min(crate::service::events::HISTORY);
-    let events = match q.tail {
-        Some(n) => h.events().tail(n.min(limit)),
-        None => h.events_since(q.since, limit),
+    let (events, last_id) = match q.tail {
+        Some(n) => {
+            let events = h.events().tail(n.min(limit));
+            let last = events.last().map_or(h.events().last_id(), |e| e.id);
+            (events, last)
+        }
+        None => h.events().page(q.since, limit),
     };
-    let last_id = events.last().map_or(h.events().last_id(), |e| e.id);
     Ok(Json(EventsPage { events, last_id }))
 }

@@ -96,5 +96,6 @@ async fn client(mut socket: WebSocket, h: ServiceHandle) {
             },
         }
     }
-    let _ = socket.send(Message::Close(None)).await;
+    // A blocked client would block this last send too: bound it like every other one.
+    let _ = tokio::time::timeout(SEND_TIMEOUT, socket.send(Message::Close(None))).await;
 }

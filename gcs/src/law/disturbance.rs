@@ -12,6 +12,8 @@
 //! whose error dynamics have the triple pole `−ω` (`ω` the configured bandwidth). The law's
 //! intermediary control is then realised as `F − sat(d̂)` (`sat` limits the norm to `max_mps2`),
 //! so that the plant sees `F + (d − sat(d̂))` and, once `d̂ = d`, the paper's closed loop again.
+//! The estimate enters the thrust and the desired attitude, not the feedforward rate
+//! `ω_d = Ξ Ḟ` (docs/disturbance.md §3 says why).
 //! `v̂` is an internal state of the observer; it never comes from a velocity measurement and the
 //! law does not feed it back.
 
@@ -20,6 +22,11 @@ use serde::{Deserialize, Serialize};
 
 type V3 = Vector3<f64>;
 type M3 = Matrix3<f64>;
+
+/// Largest observer bandwidth accepted, rad/s. The closed loop at 50 Hz with a 50 ms rate loop,
+/// 50 ms motor lag and a tick of setpoint delay stays stable to 12 rad/s and is unstable at 20
+/// (gcs/tests/disturbance_linear.rs); beyond 15 the margin is gone.
+pub const MAX_BANDWIDTH_RADPS: f64 = 15.0;
 
 /// The `[disturbance]` settings.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -34,7 +41,7 @@ pub struct ObserverConfig {
 /// Why observer settings cannot be used.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum ObserverError {
-    #[error("bandwidth_radps = {0} must be finite and in (0, 50] rad/s")]
+    #[error("bandwidth_radps = {0} must be finite and in (0, {MAX_BANDWIDTH_RADPS}] rad/s")]
     Bandwidth(f64),
     #[error("max_mps2 = {0} must be finite and in [0, g)")]
     Max(f64),
@@ -46,7 +53,7 @@ impl ObserverConfig {
     pub fn validate(&self, g_mps2: f64) -> Result<(), ObserverError> {
         if !(self.bandwidth_radps.is_finite()
             && self.bandwidth_radps > 0.0
-            && self.bandwidth_radps <= 50.0)
+            && self.bandwidth_radps <= MAX_BANDWIDTH_RADPS)
         {
             return Err(ObserverError::Bandwidth(self.bandwidth_radps));
         }
@@ -84,17 +91,16 @@ impl ObserverState {
     }
 }
 
-/// `sat(d) = d min(1, max/‖d‖)` and its Jacobian `∂sat/∂d`, so that the law's `Ḟ` takes the
-/// estimate's own derivative `d/dt sat(d̂) = J d̂̇` (no differencing).
+/// `sat(d) = d min(1, max/‖d‖)`: the estimate the law compensates, limited in norm so that
+/// `‖F − sat(d̂)‖` keeps the bound the gain check reports.
 #[inline]
-pub fn saturate(d: &V3, max_mps2: f64) -> (V3, M3) {
+pub fn saturate(d: &V3, max_mps2: f64) -> V3 {
     let n = d.norm();
     if n <= max_mps2 {
-        return (*d, M3::identity());
+        *d
+    } else {
+        d * (max_mps2 / n)
     }
-    let u = d / n;
-    let s = max_mps2 / n;
-    (u * max_mps2, (M3::identity() - u * u.transpose()) * s)
 }
 
 /// The commanded acceleration `a_c = g e3 − (T/m) R(q)ᵀ e3` (eq. (1) with the thrust the service
@@ -151,16 +157,13 @@ mod tests {
     }
 
     #[test]
-    fn saturation_limits_the_norm_and_its_jacobian_matches_differences() {
+    fn saturation_limits_the_norm_and_keeps_the_direction() {
         let d = V3::new(3.0, -1.0, 2.0);
-        let (s, j) = saturate(&d, 2.0);
+        let s = saturate(&d, 2.0);
         assert!((s.norm() - 2.0).abs() < 1e-12);
-        let dd = V3::new(0.1, 0.3, -0.2);
-        let h = 1e-6;
-        let numeric = (saturate(&(d + dd * h), 2.0).0 - saturate(&(d - dd * h), 2.0).0) / (2.0 * h);
-        assert!((j * dd - numeric).norm() < 1e-8);
+        assert!((s.normalize() - d.normalize()).norm() < 1e-12);
         let small = V3::new(0.1, 0.2, 0.3);
-        assert_eq!(saturate(&small, 2.0).0, small);
+        assert_eq!(saturate(&small, 2.0), small);
     }
 
     #[test]

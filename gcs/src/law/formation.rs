@@ -324,6 +324,9 @@ pub struct FormationLaw {
     next: Vec<CtrlState>,
     refs: Vec<RefSample>,
     offsets: Vec<V3>,
+    /// The thrust each vehicle flies until the next setpoint: the last committed evaluation's,
+    /// clamped as it is sent (NaN before one). The disturbance estimate's model input.
+    flown_thrust_n: Vec<f64>,
 }
 
 /// The per-vehicle inputs of one evaluation besides measurements and states.
@@ -331,6 +334,7 @@ struct Inputs<'a> {
     mode: OutputMode,
     refs: &'a [RefSample],
     offsets: &'a [V3],
+    flown_thrust_n: &'a [f64],
 }
 
 impl FormationLaw {
@@ -373,6 +377,7 @@ impl FormationLaw {
             stage: blank(),
             next: blank(),
             refs: vec![RefSample::default(); n],
+            flown_thrust_n: vec![f64::NAN; n],
         })
     }
 
@@ -432,6 +437,9 @@ impl FormationLaw {
     /// remaining component keeps its own formation.
     pub fn set_active(&mut self, vehicle: usize, active: bool) {
         self.active[vehicle] = active;
+        if active {
+            self.flown_thrust_n[vehicle] = f64::NAN;
+        }
     }
 
     pub fn active(&self) -> &[bool] {
@@ -497,7 +505,20 @@ impl FormationLaw {
     ) -> Result<(), LawError> {
         self.check_lengths(meas, states)?;
         self.sample_plan(plan, t_s);
-        self.evaluate_at(mode, meas, states)
+        self.evaluate_at(mode, meas, states)?;
+        self.note_flown_thrust();
+        Ok(())
+    }
+
+    /// The setpoints of the last evaluation are what the vehicles fly next.
+    fn note_flown_thrust(&mut self) {
+        for j in 0..self.len() {
+            if self.active[j] {
+                self.flown_thrust_n[j] = self.evals[j]
+                    .thrust_n
+                    .clamp(0.0, self.models[j].thrust_max_n);
+            }
+        }
     }
 
     fn sample_plan<P: Plan + ?Sized>(&mut self, plan: &P, t_s: f64) {
@@ -525,6 +546,7 @@ impl FormationLaw {
                 mode,
                 refs: &self.refs,
                 offsets: &self.offsets,
+                flown_thrust_n: &self.flown_thrust_n,
             },
             meas,
             states,
@@ -597,6 +619,7 @@ impl FormationLaw {
         let r = self.evaluate_at(OutputMode::Rate, meas, &next);
         if r.is_ok() {
             states.copy_from_slice(&next);
+            self.note_flown_thrust();
         }
         self.next = next;
         r
@@ -656,13 +679,14 @@ fn evaluate_into(
             &s.theta_dot,
             &theta_ddot,
         );
-        // The realised control: F − sat(d̂), and its derivative from the observer's equations.
+        // The realised control: F − sat(d̂). Its rate feeds forward Ḟ only: d̂̇ = ω³ (p − p̂)
+        // is the observer's innovation, and at the instant the setpoint is computed the held
+        // measurement is a tick and a latency older than p̂, so feeding it forward as a body
+        // rate biases the attitude (docs/disturbance.md §3).
         let (d_comp, f_cmd, f_cmd_dot) = match observer {
             Some(o) => {
-                let (d_comp, jac) = disturbance::saturate(&s.obs.d_hat, o.max_mps2);
-                let (_, _, l3) = o.gains();
-                let d_hat_dot = (m.p_m - s.obs.p_hat) * l3;
-                (d_comp, f - d_comp, f_dot - jac * d_hat_dot)
+                let d_comp = disturbance::saturate(&s.obs.d_hat, o.max_mps2);
+                (d_comp, f - d_comp, f_dot)
             }
             None => (V3::zeros(), f, f_dot),
         };
@@ -691,10 +715,16 @@ fn evaluate_into(
         let psi2 = attitude::psi2(g.k_theta2, &xi_mat, &sat.h_theta_dot);
         let obs_dot = match observer {
             Some(o) => {
-                // The thrust the vehicle is actually sent: the normalised setpoint is clamped.
-                let thrust_sent_n = ex.thrust_n.clamp(0.0, model.thrust_max_n);
-                let a_c =
-                    disturbance::commanded_accel(g.g_mps2, thrust_sent_n, model.mass_kg, &r_q);
+                // The thrust the vehicle flies over this step is the one sent after the last
+                // (clamped as sent), not this stage's: matching them removes a tick of model
+                // error from d̂ (docs/disturbance.md §3).
+                let flown = inputs.flown_thrust_n[j];
+                let thrust_n = if flown.is_finite() {
+                    flown
+                } else {
+                    ex.thrust_n.clamp(0.0, model.thrust_max_n)
+                };
+                let a_c = disturbance::commanded_accel(g.g_mps2, thrust_n, model.mass_kg, &r_q);
                 disturbance::state_dot(o, &s.obs, &m.p_m, &a_c)
             }
             None => ObserverState::default(),

@@ -101,6 +101,7 @@ struct RawService {
     api_token_file: Option<String>,
     api_cors_origin: Option<String>,
     autostart: bool,
+    takeoff: bool,
     ws_rate_hz: f64,
     min_separation_m: f64,
 }
@@ -126,6 +127,7 @@ impl Default for RawService {
             api_token_file: None,
             api_cors_origin: None,
             autostart: true,
+            takeoff: true,
             ws_rate_hz: 20.0,
             min_separation_m: 1.0,
         }
@@ -215,6 +217,8 @@ pub struct Config {
     pub api_cors_origin: Option<String>,
     /// Start flying as soon as the vehicles are ready (else wait for `fleet/start`).
     pub autostart: bool,
+    /// Take a vehicle on the ground off with PX4's Takeoff mode before the offboard switch.
+    pub takeoff: bool,
     pub ws_rate_hz: f64,
     /// Closest two vehicles' planned offsets may come, m (0 = no check).
     pub min_separation_m: f64,
@@ -342,8 +346,11 @@ impl Config {
             let key = e
                 .span()
                 .map(|s| {
-                    let line = text[..s.start].lines().count().max(1);
-                    format!("line {line}")
+                    let line = text[..s.start].matches('\n').count() + 1;
+                    match key_at(text, line) {
+                        Some(k) => format!("line {line} ({k})"),
+                        None => format!("line {line}"),
+                    }
                 })
                 .unwrap_or_else(|| "config".into());
             bad(key, msg)
@@ -550,6 +557,7 @@ impl Config {
             api_token_file,
             api_cors_origin: s.api_cors_origin,
             autostart: s.autostart,
+            takeoff: s.takeoff,
             ws_rate_hz,
             min_separation_m,
             observer,
@@ -616,6 +624,28 @@ impl Config {
     pub fn edges(&self) -> &[Edge] {
         self.graph.edges()
     }
+}
+
+/// The `section.key` set on line `line` (1-based) of a TOML text, for errors the TOML parser
+/// reports by position only.
+fn key_at(text: &str, line: usize) -> Option<String> {
+    let mut section = String::new();
+    for (i, l) in text.lines().enumerate() {
+        let l = l.trim();
+        if l.starts_with('[') {
+            section = l.trim_matches(&['[', ']'][..]).trim().to_string();
+        }
+        if i + 1 == line {
+            let (k, _) = l.split_once('=')?;
+            let k = k.trim();
+            return Some(if section.is_empty() {
+                k.to_string()
+            } else {
+                format!("{section}.{k}")
+            });
+        }
+    }
+    None
 }
 
 /// `(g − √3 (kθ1 + kθ2) − max_mps2) (1 − margin)`: with `‖F − sat(d̂)‖ ≤ ‖F‖ + max_mps2`, this

@@ -93,6 +93,8 @@ pub struct Controller {
     graph_version: u64,
     /// Ever reached Flying, per vehicle (for the benchmarks' self-check).
     flew: Vec<bool>,
+    /// Ticks run so far (the snapshot's `seq`).
+    ticks: u64,
 }
 
 impl Controller {
@@ -143,6 +145,7 @@ impl Controller {
             was_blending: (false, false),
             graph_version: 0,
             flew: vec![false; n],
+            ticks: 0,
             cfg,
         })
     }
@@ -192,6 +195,7 @@ impl Controller {
 
     /// One control tick at `now`, `dt_s` after the previous one, on telemetry `snap`.
     pub fn tick(&mut self, now: Instant, dt_s: f64, snap: &[VehicleSnapshot]) {
+        self.ticks += 1;
         let n = self.cfg.vehicles.len();
         for j in 0..n {
             if let (Some(p), Some(a)) = (snap[j].position_local_m, snap[j].attitude) {
@@ -516,7 +520,7 @@ impl Controller {
         let t = self.t_law_s;
         let in_law = self.policy.in_law();
         let offsets = self.law.offsets();
-        out.seq += 1;
+        out.seq = self.ticks;
         out.t_s = t_s;
         out.t_law_s = self.t_law_s();
         out.v_d_mps = self.plan.reference.sample(t).v.into();

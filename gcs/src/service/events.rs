@@ -174,12 +174,21 @@ impl Events {
 
     /// Up to `limit` events with an id above `since`, oldest first.
     pub fn since(&self, since: u64, limit: usize) -> Vec<Event> {
+        self.page(since, limit).0
+    }
+
+    /// [`Self::since`] and the id to ask from next time, read under one lock so that no event
+    /// can fall between them: the page's last id, or the newest id when the page is empty.
+    pub fn page(&self, since: u64, limit: usize) -> (Vec<Event>, u64) {
         let h = self.history.lock().unwrap_or_else(|p| p.into_inner());
-        h.1.iter()
-            .filter(|e| e.id > since)
-            .take(limit)
-            .cloned()
-            .collect()
+        let events: Vec<Event> =
+            h.1.iter()
+                .filter(|e| e.id > since)
+                .take(limit)
+                .cloned()
+                .collect();
+        let next = events.last().map_or(h.0.max(since), |e| e.id);
+        (events, next)
     }
 
     /// The id of the newest event (0 before any).

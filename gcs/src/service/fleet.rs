@@ -19,6 +19,8 @@ pub enum Phase {
     WaitingReady,
     /// Ready, waiting for `fleet/start` (`service.autostart = false`).
     Idle,
+    /// On the ground: armed and climbing in PX4's Takeoff mode before the offboard switch.
+    TakingOff,
     /// Hover setpoints streaming before the offboard switch.
     Warmup,
     /// Switching to offboard and arming (setpoints still streaming).
@@ -57,6 +59,7 @@ impl Phase {
             Phase::Connecting => "connecting",
             Phase::WaitingReady => "waiting_ready",
             Phase::Idle => "idle",
+            Phase::TakingOff => "taking_off",
             Phase::Warmup => "warmup",
             Phase::Arming => "arming",
             Phase::Ready => "ready",

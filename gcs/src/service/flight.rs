@@ -35,6 +35,12 @@ const PX4_MAIN_OFFBOARD: u8 = 6;
 const PX4_SUB_LOITER: u8 = 3;
 const PX4_SUB_LAND: u8 = 6;
 const MAV_LANDED_STATE_ON_GROUND: u8 = 1;
+const MAV_LANDED_STATE_IN_AIR: u8 = 2;
+/// Longest a takeoff to PX4's MIS_TAKEOFF_ALT may take, arming included.
+const TAKEOFF_TIMEOUT: Duration = Duration::from_secs(40);
+/// The climb counts as over when the altitude moved less than this over [`SETTLE`].
+const SETTLED_M: f64 = 0.03;
+const SETTLE: Duration = Duration::from_millis(500);
 /// How long a mode or arming change may take to show in the heartbeat.
 const CONFIRM_TIMEOUT: Duration = Duration::from_secs(3);
 const POLL: Duration = Duration::from_millis(50);
@@ -52,6 +58,8 @@ pub struct FlightParams {
     pub land_timeout_s: f64,
     /// Fly as soon as ready; otherwise wait in `Idle` for a start order.
     pub autostart: bool,
+    /// Take a vehicle that is on the ground off with PX4's Takeoff mode before OFFBOARD.
+    pub takeoff: bool,
 }
 
 /// What a flight task needs.
@@ -315,6 +323,72 @@ impl FlightCtx {
         self.fleet.set(self.j(), Phase::Landed);
     }
 
+    fn on_ground(&self) -> bool {
+        self.store.get(self.j()).landed_state == Some(MAV_LANDED_STATE_ON_GROUND)
+    }
+
+    /// PX4's own takeoff, as a ground station does it: arm, MAV_CMD_NAV_TAKEOFF with every
+    /// parameter NaN (PX4 climbs to MIS_TAKEOFF_ALT above where it is, 2.5 m by default, and
+    /// holds there), then wait for Hold in the air and for the climb to settle. Engaging the
+    /// formation law on the ground instead leaves a vehicle stuck there: the ground holds its
+    /// attitude while the law's rate setpoints saturate (seen on PX4 SIH).
+    async fn take_off(&self) -> Result<(), String> {
+        let until = Instant::now() + TAKEOFF_TIMEOUT;
+        if !self.armed() {
+            self.arm(true).await?;
+        }
+        self.command(MavCmd::MAV_CMD_NAV_TAKEOFF, [f32::NAN; 7])
+            .await
+            .map_err(|e| e.to_string())?;
+        let left = || until.saturating_duration_since(Instant::now());
+        let airborne_hold = self
+            .wait_for(left(), |t| {
+                t.landed_state == Some(MAV_LANDED_STATE_IN_AIR)
+                    && t.heartbeat.is_some_and(|h| {
+                        h.value.px4_main_mode() == PX4_MAIN_AUTO
+                            && h.value.px4_sub_mode() == PX4_SUB_LOITER
+                    })
+            })
+            .await;
+        if !airborne_hold {
+            let mode = self
+                .store
+                .get(self.j())
+                .heartbeat
+                .map_or("-", |h| h.value.mode_name());
+            return Err(format!(
+                "takeoff did not end in Hold in the air within {} s (mode {mode})",
+                TAKEOFF_TIMEOUT.as_secs()
+            ));
+        }
+        // PX4 enters Hold a little below the target and climbs on: wait until it stops.
+        let mut last = self.altitude_m();
+        loop {
+            tokio::time::sleep(SETTLE).await;
+            let now = self.altitude_m();
+            if let (Some(a), Some(b)) = (last, now) {
+                if (a - b).abs() < SETTLED_M {
+                    self.emit(EventKind::Info {
+                        text: format!("took off: holding {b:.1} m above its local origin"),
+                    });
+                    return Ok(());
+                }
+            }
+            if left().is_zero() {
+                return Err("the climb after takeoff did not settle".into());
+            }
+            last = now;
+        }
+    }
+
+    /// Height above the local origin (−z of LOCAL_POSITION_NED), m.
+    fn altitude_m(&self) -> Option<f64> {
+        self.store
+            .get(self.j())
+            .position_local_m
+            .map(|p| -p.value.z)
+    }
+
     async fn offboard_and_arm(&self) -> Result<(), String> {
         self.set_mode(PX4_MAIN_OFFBOARD, 0).await?;
         if !self.armed() {
@@ -363,6 +437,32 @@ pub async fn run(ctx: FlightCtx, mut orders: mpsc::Receiver<Order>) {
             }
             Phase::WaitingReady => wait_ready(&ctx).await,
             Phase::Idle => tokio::time::sleep(POLL).await,
+            Phase::Warmup if ctx.params.takeoff && ctx.on_ground() => {
+                ctx.fleet.transition(j, Phase::Warmup, Phase::TakingOff);
+            }
+            Phase::TakingOff => match ctx.take_off().await {
+                Ok(()) => {
+                    arming_failures = 0;
+                    ctx.fleet.transition(j, Phase::TakingOff, Phase::Warmup);
+                }
+                Err(reason) => {
+                    arming_failures += 1;
+                    ctx.emit(EventKind::CommandFailed {
+                        command: "takeoff".into(),
+                        reason: reason.clone(),
+                    });
+                    if arming_failures >= ARMING_ATTEMPTS {
+                        ctx.fleet.transition(j, Phase::TakingOff, Phase::Failed);
+                        ctx.answer(&mut order, false, Some(reason));
+                    } else {
+                        // Try again from the start: disarm if it never left the ground.
+                        if ctx.on_ground() && ctx.armed() {
+                            let _ = ctx.arm(false).await;
+                        }
+                        ctx.fleet.transition(j, Phase::TakingOff, Phase::Warmup);
+                    }
+                }
+            },
             Phase::Warmup => {
                 tokio::time::sleep(Duration::from_secs_f64(ctx.params.warmup_s)).await;
                 ctx.fleet.transition(j, Phase::Warmup, Phase::Arming);

@@ -186,6 +186,7 @@ impl Service {
             stale_after_s: config.stale_after_s,
             land_timeout_s: opts.land_timeout_s,
             autostart: config.autostart,
+            takeoff: config.takeoff,
         };
         let mut sup = Supervisor::default();
         for (link, orders) in links.iter().zip(order_rxs) {

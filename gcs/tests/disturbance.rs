@@ -1,0 +1,441 @@
+//! Unmodelled accelerations (drag, wind, a wrong mass or T_max), flown in lockstep with the
+//! simulator (simulated clock, deterministic), docs/disturbance.md:
+//!
+//! - with the disturbance estimate off, the paper's law settles where its own equations say it
+//!   must: velocity error `(λ/k_d) mean(d)` and formation offsets `L⁺ (d − mean d) + atanh(d/kθ1)`
+//!   — a test of the law's fidelity, not only of convergence;
+//! - with it on, the same flights plus wind and a 10 % wrong `T_max` settle on `v_d` and the
+//!   formation, thrust within `T^b + m·max_mps2`, condition (8) never broken, and identically
+//!   with NaN velocity fields.
+
+mod support;
+
+use gcs::law::{ObserverConfig, ReferenceKind};
+use gcs::service::events::EventKind;
+use gcs::service::Config;
+use nalgebra::{DMatrix, DVector, Vector3};
+use support::demo_config_ephemeral;
+use support::lockstep::LockstepFlight;
+use vehicle_sim::faults::VelocityFields;
+use vehicle_sim::{SimConfig, WindConfig};
+
+type V3 = Vector3<f64>;
+
+const V_D: [f64; 3] = [0.6, 0.0, -0.3];
+
+/// A vehicle as the simulator flies it (the configuration keeps the nominal 3 kg).
+#[derive(Clone, Copy)]
+struct Body {
+    mass_kg: f64,
+    drag_n_per_mps: f64,
+}
+
+const EQUAL: [Body; 4] = [Body {
+    mass_kg: 3.0,
+    drag_n_per_mps: 3.0,
+}; 4];
+
+/// ±7 % in mass and ±20 % in drag around the nominal vehicle.
+const MIXED: [Body; 4] = [
+    Body {
+        mass_kg: 2.9,
+        drag_n_per_mps: 2.4,
+    },
+    Body {
+        mass_kg: 3.0,
+        drag_n_per_mps: 2.8,
+    },
+    Body {
+        mass_kg: 3.1,
+        drag_n_per_mps: 3.2,
+    },
+    Body {
+        mass_kg: 3.2,
+        drag_n_per_mps: 3.6,
+    },
+];
+
+fn config(observer: Option<ObserverConfig>, soft_gains: bool, thrust_max_n: f64) -> Config {
+    let mut cfg = demo_config_ephemeral();
+    cfg.reference = ReferenceKind::Constant { velocity_mps: V_D };
+    if soft_gains {
+        // Room under g for the compensation: √3 (kθ1 + kθ2) = 3.46 m/s² instead of 6.93.
+        cfg.gains.k_theta1 = 1.0;
+        cfg.gains.k_theta2 = 1.0;
+    }
+    cfg.observer = observer;
+    for v in &mut cfg.vehicles {
+        v.thrust_max_n = thrust_max_n;
+    }
+    cfg.check_derived().expect("a valid configuration");
+    cfg
+}
+
+fn sim(bodies: &[Body; 4], wind: WindConfig, fields: VelocityFields) -> SimConfig {
+    let mut s = SimConfig::paper(4).unwrap();
+    s.ready_delay_s = 0.2;
+    s.velocity_fields = fields;
+    s.wind = wind;
+    for (v, b) in s.vehicles.iter_mut().zip(bodies) {
+        v.airframe.params.mass_kg = b.mass_kg;
+        v.airframe.drag_n_per_mps = b.drag_n_per_mps;
+    }
+    s
+}
+
+/// Means over the last `window_s` of a flight of `t_s` law seconds: velocity (of the formation)
+/// and pairwise relative positions `p_j − p_k − δ_jk`, and the worst thrust seen.
+struct Settled {
+    v_mps: V3,
+    /// `[j][k]`
+    rel_m: Vec<Vec<V3>>,
+    max_velocity_error_mps: f64,
+    max_formation_error_m: f64,
+    peak_thrust_n: Vec<f64>,
+    trajectory: Vec<Vec<V3>>,
+    law_errors: usize,
+    all_in_law_throughout: bool,
+}
+
+fn fly(cfg: Config, sim_cfg: SimConfig, t_s: f64, window_s: f64) -> Settled {
+    let offsets = cfg.graph.offsets().to_vec();
+    let mut f = LockstepFlight::new(cfg, sim_cfg);
+    f.engage(5.0);
+    let mut n = 0usize;
+    let mut v = V3::zeros();
+    let mut rel = vec![vec![V3::zeros(); 4]; 4];
+    let mut max_ve: f64 = 0.0;
+    let mut max_fe: f64 = 0.0;
+    let mut peak = vec![0.0f64; 4];
+    let mut trajectory = Vec::new();
+    let mut all_in = true;
+    f.run_until(t_s, |f| {
+        let t = f.t_law_s().unwrap();
+        for (j, e) in f.controller.law().evals().iter().enumerate() {
+            peak[j] = peak[j].max(e.thrust_n);
+        }
+        all_in &= f.controller.in_law().iter().all(|&x| x);
+        trajectory.push(f.truth().iter().map(|x| x.p_ned_m).collect());
+        if t < t_s - window_s {
+            return;
+        }
+        let tr = f.truth();
+        n += 1;
+        let mean_v = tr.iter().map(|x| x.v_ned_mps).sum::<V3>() / 4.0;
+        v += mean_v;
+        for j in 0..4 {
+            max_ve = max_ve.max((tr[j].v_ned_mps - V3::from(V_D)).norm());
+            for k in 0..4 {
+                let r = tr[j].p_ned_m - tr[k].p_ned_m - (offsets[j] - offsets[k]);
+                rel[j][k] += r;
+                max_fe = max_fe.max(r.norm());
+            }
+        }
+    });
+    let law_errors = f
+        .events
+        .history()
+        .iter()
+        .filter(|e| matches!(e.kind, EventKind::LawError { .. }))
+        .count();
+    for row in &mut rel {
+        for r in row.iter_mut() {
+            *r /= n as f64;
+        }
+    }
+    Settled {
+        v_mps: v / n as f64,
+        rel_m: rel,
+        max_velocity_error_mps: max_ve,
+        max_formation_error_m: max_fe,
+        peak_thrust_n: peak,
+        trajectory,
+        law_errors,
+        all_in_law_throughout: all_in,
+    }
+}
+
+/// One vehicle's steady state at formation velocity `v`: the intermediary control `F` and the
+/// attitude error `q̃` at which the plant does not accelerate (`g e3 − (T/m_j) R(q)ᵀ e3 −
+/// (c_j/m_j) v = 0`) and the rate setpoint is zero (`β = 0` with `ω_d = 0`). Without the
+/// second condition (`q̃ = 0`, the first-order reading) `F = −d_j(v)`; the coupling of `β` to
+/// `u − v_d` tilts the vehicle a little and shifts `F` by `(T/m) f(q, q_d)`.
+fn vehicle_steady_state(cfg: &Config, b: &Body, v: &V3) -> V3 {
+    use gcs::law::{attitude, extraction, Quat};
+    let g = cfg.gains;
+    let m = cfg.vehicles[0].mass_kg;
+    let vd = V3::from(V_D);
+    let residual = |x: &nalgebra::SVector<f64, 6>| -> nalgebra::SVector<f64, 6> {
+        let f = V3::new(x[0], x[1], x[2]);
+        let qt = V3::new(x[3], x[4], x[5]);
+        let ex = extraction::extract(&f, m, g.g_mps2).unwrap();
+        let q_tilde = Quat::new(qt, (1.0 - qt.norm_squared()).sqrt());
+        let q = ex.q_d.mul(&q_tilde);
+        let r = q.rot();
+        let z_body = V3::new(r[(2, 0)], r[(2, 1)], r[(2, 2)]);
+        let plant = V3::new(0.0, 0.0, g.g_mps2)
+            - z_body * (ex.thrust_n / b.mass_kg)
+            - v * (b.drag_n_per_mps / b.mass_kg);
+        let f_att = attitude::f_attitude(&r, &ex.q_d);
+        let xi_tilde = (f - f_att * (ex.thrust_n / m)) / (g.l_v * g.l_v);
+        let u = v + xi_tilde * g.l_p;
+        let att = attitude::attitude_error(&ex.q_d, &q, &V3::zeros(), &V3::zeros());
+        let beta = attitude::beta(g.k_beta, g.k_q, m, ex.thrust_n, &att, &r, &u, &vd);
+        nalgebra::SVector::<f64, 6>::from_iterator(plant.iter().chain(beta.iter()).copied())
+    };
+    // From the first-order solution (no attitude error, F = −d).
+    let d0 = V3::new(0.0, 0.0, (b.mass_kg / m - 1.0) * g.g_mps2) - v * (b.drag_n_per_mps / m);
+    let mut x = nalgebra::SVector::<f64, 6>::zeros();
+    x[0] = -d0.x;
+    x[1] = -d0.y;
+    x[2] = -d0.z;
+    for _ in 0..50 {
+        let r0 = residual(&x);
+        let mut jac = nalgebra::SMatrix::<f64, 6, 6>::zeros();
+        for i in 0..6 {
+            let mut dx = nalgebra::SVector::<f64, 6>::zeros();
+            dx[i] = 1e-7;
+            jac.set_column(i, &((residual(&(x + dx)) - residual(&(x - dx))) / 2e-7));
+        }
+        x -= jac.lu().solve(&r0).expect("a regular steady state");
+        if r0.norm() < 1e-13 {
+            break;
+        }
+    }
+    V3::new(x[0], x[1], x[2])
+}
+
+/// The paper's closed loop in steady state under constant accelerations (see the module doc):
+/// returns the formation velocity and the pairwise offsets `[j][k]`. With `first_order`, the
+/// attitude error is taken as zero (`F_j = −d_j`), as the usual derivation does.
+fn predict(cfg: &Config, bodies: &[Body; 4], first_order: bool) -> (V3, Vec<Vec<V3>>) {
+    let g = cfg.gains;
+    let m = cfg.vehicles[0].mass_kg;
+    // d_j(v) = (m_j/m − 1) g e3 − (c_j/m) v: the law's thrust scales with its nominal mass.
+    let d = |b: &Body, v: &V3| {
+        V3::new(0.0, 0.0, (b.mass_kg / m - 1.0) * g.g_mps2) - v * (b.drag_n_per_mps / m)
+    };
+    // v − v_d = (λ/k_d) mean(Θ_j), Θ_j = −F_j: a fixed point in v.
+    let mut v = V3::from(V_D);
+    let mut f = vec![V3::zeros(); 4];
+    for _ in 0..200 {
+        for (j, b) in bodies.iter().enumerate() {
+            f[j] = if first_order {
+                -d(b, &v)
+            } else {
+                vehicle_steady_state(cfg, b, &v)
+            };
+        }
+        let mean_theta = -f.iter().sum::<V3>() / 4.0;
+        let next = V3::from(V_D) + mean_theta * (g.lambda / g.k_d);
+        // Damped: the map contracts, but not fast for drag of 1 /s.
+        let step = (next - v) * 0.5;
+        v += step;
+        if step.norm() < 1e-13 {
+            break;
+        }
+    }
+    let big_theta: Vec<V3> = f.iter().map(|x| -x).collect();
+    let mean = big_theta.iter().sum::<V3>() / 4.0;
+    // The weighted Laplacian of the graph: L x = Θ − mean(Θ), x_j = ξ_j − δ_j.
+    let mut lap = DMatrix::<f64>::zeros(4, 4);
+    for e in cfg.graph.edges() {
+        lap[(e.a, e.b)] -= e.k;
+        lap[(e.b, e.a)] -= e.k;
+        lap[(e.a, e.a)] += e.k;
+        lap[(e.b, e.b)] += e.k;
+    }
+    let lp = lap.pseudo_inverse(1e-12).unwrap();
+    let mut x = vec![V3::zeros(); 4];
+    for axis in 0..3 {
+        let rhs = DVector::from_iterator(4, big_theta.iter().map(|t| t[axis] - mean[axis]));
+        let xa = &lp * rhs;
+        for j in 0..4 {
+            x[j][axis] = xa[j];
+        }
+    }
+    // θ̇ = 0: tanh θ_j = Θ_j / kθ1, and p_j − δ_j = x_j + θ_j.
+    let theta: Vec<V3> = big_theta
+        .iter()
+        .map(|t| t.map(|c| (c / g.k_theta1).atanh()))
+        .collect();
+    let rel = (0..4)
+        .map(|j| (0..4).map(|k| x[j] - x[k] + theta[j] - theta[k]).collect())
+        .collect();
+    (v, rel)
+}
+
+fn check_prediction(bodies: &[Body; 4], label: &str) {
+    let cfg = config(None, false, 64.0);
+    let (v_pred, rel_pred) = predict(&cfg, bodies, false);
+    let (v_first, rel_first) = predict(&cfg, bodies, true);
+    let s = fly(
+        cfg,
+        sim(bodies, WindConfig::default(), VelocityFields::Real),
+        90.0,
+        10.0,
+    );
+    let vd = V3::from(V_D);
+    let (e_meas, e_pred) = (s.v_mps - vd, v_pred - vd);
+    eprintln!(
+        "{label}: velocity error measured {:.4?} predicted {:.4?} (first order {:.4?}) m/s",
+        e_meas.as_slice(),
+        e_pred.as_slice(),
+        (v_first - vd).as_slice()
+    );
+    assert!(
+        (e_meas - e_pred).norm() <= 0.1 * e_pred.norm(),
+        "{label}: velocity error {e_meas:?} vs predicted {e_pred:?}"
+    );
+    let largest = rel_pred
+        .iter()
+        .flatten()
+        .map(|r| r.norm())
+        .fold(0.0, f64::max);
+    let mut worst: f64 = 0.0;
+    for j in 0..4 {
+        for k in j + 1..4 {
+            let (m, p) = (s.rel_m[j][k], rel_pred[j][k]);
+            eprintln!(
+                "{label}: uav{}-uav{}: measured {:.4?} predicted {:.4?} (first order {:.4?}) m",
+                j + 1,
+                k + 1,
+                m.as_slice(),
+                p.as_slice(),
+                rel_first[j][k].as_slice()
+            );
+            worst = worst.max((m - p).norm());
+        }
+    }
+    if largest > 0.01 {
+        assert!(
+            worst <= 0.2 * largest,
+            "{label}: pairwise offsets differ from the prediction by {worst} m (largest {largest} m)"
+        );
+    } else {
+        assert!(
+            worst < 0.01,
+            "{label}: equal vehicles should keep formation, off by {worst} m"
+        );
+    }
+}
+
+#[test]
+fn without_the_estimate_the_law_settles_where_its_equations_predict_for_equal_drag() {
+    // Closed form: v = v_d / (1 + λc/k_d) with c = 1 /s and λ = k_d: half of v_d.
+    let cfg = config(None, false, 64.0);
+    let (v, _) = predict(&cfg, &EQUAL, true);
+    assert!((v - V3::from(V_D) * 0.5).norm() < 1e-12);
+    check_prediction(&EQUAL, "equal drag");
+}
+
+#[test]
+fn without_the_estimate_the_law_settles_where_its_equations_predict_for_mixed_vehicles() {
+    check_prediction(&MIXED, "mixed drags and masses");
+}
+
+/// The compensation must cover the largest disturbance with the gusts on top: uav4 (3.2 kg,
+/// 3.6 N/(m/s)) in 3 m/s of wind with a 9 % weak thrust needs ‖d‖ ≈ 3.1 m/s², gusts of 0.3 m/s
+/// std add ≈ 0.34 m/s² std. (With a harsher set, 3.3 kg and 5 N/(m/s), ‖d‖ reached 5.1 m/s²:
+/// at a 4.5 m/s² limit the estimate saturated and the formation settled 1.08 m off.)
+fn observer() -> Option<ObserverConfig> {
+    Some(ObserverConfig {
+        bandwidth_radps: 3.0,
+        max_mps2: 5.0,
+    })
+}
+
+fn rejection(gust_std_mps: f64, fields: VelocityFields) -> Settled {
+    // T_max 10 % too high in the configuration: every thrust comes out 9 % weak.
+    let cfg = config(observer(), true, 64.0 * 1.1);
+    let wind = WindConfig {
+        mean_ned_mps: [3.0, 0.0, 0.0],
+        gust_std_mps,
+        gust_tau_s: 2.0,
+        ..WindConfig::default()
+    };
+    fly(cfg, sim(&MIXED, wind, fields), 80.0, 10.0)
+}
+
+fn assert_bounded(s: &Settled, label: &str) {
+    let cfg = config(observer(), true, 64.0 * 1.1);
+    let report = gcs::service::gain_report(&cfg);
+    for (j, t) in report.thrust.iter().enumerate() {
+        // The report's T^b already includes m·max_mps2 (the compensation's share).
+        assert!(
+            s.peak_thrust_n[j] <= t.thrust_bound_n,
+            "{label}: uav{} thrust {} N above T^b + m·max_mps2 = {} N",
+            j + 1,
+            s.peak_thrust_n[j],
+            t.thrust_bound_n
+        );
+    }
+    assert_eq!(s.law_errors, 0, "{label}: the law failed (condition (8)?)");
+    assert!(s.all_in_law_throughout, "{label}: a vehicle left the law");
+}
+
+#[test]
+fn with_the_estimate_wind_drag_mass_and_thrust_errors_are_rejected() {
+    let s = rejection(0.0, VelocityFields::Real);
+    eprintln!(
+        "steady wind: worst velocity error {:.4} m/s, worst formation error {:.4} m over the last 10 s, peak thrust {:.1?} N",
+        s.max_velocity_error_mps, s.max_formation_error_m, s.peak_thrust_n
+    );
+    assert!(
+        s.max_velocity_error_mps < 0.02,
+        "velocity error {} m/s",
+        s.max_velocity_error_mps
+    );
+    assert!(
+        s.max_formation_error_m < 0.02,
+        "formation error {} m",
+        s.max_formation_error_m
+    );
+    assert_bounded(&s, "steady wind");
+    // The service never reads a velocity field: NaN in every one changes nothing at all.
+    let nan = rejection(0.0, VelocityFields::Nan);
+    let worst = s
+        .trajectory
+        .iter()
+        .zip(&nan.trajectory)
+        .flat_map(|(a, b)| a.iter().zip(b).map(|(p, q)| (p - q).norm()))
+        .fold(0.0, f64::max);
+    assert!(
+        worst <= 1e-9,
+        "NaN velocity fields changed the flight by {worst} m"
+    );
+}
+
+/// Gusts (0.3 m/s std per axis, 2 s correlation, each vehicle its own) on equal vehicles with
+/// Table I's gains: the estimate must cut the worst formation and velocity errors by more than
+/// half against the paper's law alone. (The target of 5 cm and 5 cm/s is not reached:
+/// measured 0.46 m / 0.2 m/s at 5 rad/s, 0.25 m at 15 rad/s; docs/disturbance.md §5.)
+#[test]
+fn with_the_estimate_gusts_are_cut_by_more_than_half() {
+    let gusts = WindConfig {
+        gust_std_mps: 0.3,
+        gust_tau_s: 2.0,
+        ..WindConfig::default()
+    };
+    let run = |observer: Option<ObserverConfig>| {
+        fly(
+            config(observer, false, 64.0),
+            sim(&EQUAL, gusts.clone(), VelocityFields::Real),
+            60.0,
+            30.0,
+        )
+    };
+    let off = run(None);
+    let on = run(Some(ObserverConfig {
+        bandwidth_radps: 5.0,
+        max_mps2: 2.0,
+    }));
+    eprintln!(
+        "gusts, last 30 s: worst formation error {:.3} m (estimate off) → {:.3} m (on); worst velocity error {:.3} → {:.3} m/s",
+        off.max_formation_error_m, on.max_formation_error_m, off.max_velocity_error_mps, on.max_velocity_error_mps
+    );
+    assert!(on.max_formation_error_m < 0.5 * off.max_formation_error_m);
+    assert!(on.max_velocity_error_mps < 0.5 * off.max_velocity_error_mps);
+    assert_eq!(on.law_errors, 0);
+    assert!(on.all_in_law_throughout);
+}
