@@ -41,10 +41,19 @@ pub struct Flight {
     pub engaged_at: Instant,
 }
 
-/// Starts the service on `config`, then the simulator sending to the service's ports, and waits
-/// until every vehicle flies in the law.
+/// Starts the service on `config`, then the paper scenario's simulator sending to the service's
+/// ports, and waits until every vehicle flies in the law.
 pub async fn start(config: Config, sim_cfg: impl FnOnce(&mut SimConfig)) -> Flight {
     let n = config.vehicles.len();
+    let mut cfg = SimConfig::paper(n).expect("paper scenario");
+    cfg.ready_delay_s = 0.5;
+    sim_cfg(&mut cfg);
+    start_with(config, cfg, Duration::from_secs(40)).await
+}
+
+/// The same with any simulator configuration (its ports are replaced by the service's);
+/// `engage_within` bounds the wait for every vehicle to fly (a takeoff takes about 10 s).
+pub async fn start_with(config: Config, mut cfg: SimConfig, engage_within: Duration) -> Flight {
     let opts = ServiceOptions {
         status_lines: false,
         ..ServiceOptions::default()
@@ -55,23 +64,20 @@ pub async fn start(config: Config, sim_cfg: impl FnOnce(&mut SimConfig)) -> Flig
         .iter()
         .map(|l| l.local_addr().unwrap())
         .collect();
-    let mut cfg = SimConfig::paper(n).expect("paper scenario");
     cfg.ports = PortScheme {
         onboard_remotes: Some(remotes),
         ..PortScheme::ephemeral(0)
     };
-    cfg.ready_delay_s = 0.5;
     cfg.status_period_s = None;
-    sim_cfg(&mut cfg);
     let sim = Simulator::spawn(cfg).expect("simulator starts");
-    let until = Instant::now() + Duration::from_secs(40);
+    let until = Instant::now() + engage_within;
     loop {
         if service.phases().iter().all(|p| *p == Phase::Flying) {
             break;
         }
         assert!(
             Instant::now() < until,
-            "not every vehicle engaged in 40 s: {:?}\nevents: {:#?}",
+            "not every vehicle engaged in {engage_within:?}: {:?}\nevents: {:#?}",
             service.phases(),
             service.shared.events.history()
         );
