@@ -1,6 +1,6 @@
 //! Fails if any code in `gcs` reads a velocity field of a MAVLink message (`vx`, `vy`, `vz` of
 //! LOCAL_POSITION_NED, GLOBAL_POSITION_INT, ODOMETRY, ...), whether by field access or by
-//! destructuring. DESIGN.md §3: the law must never see a velocity.
+//! destructuring. docs/design.md §5: the law must never see a velocity.
 
 use std::path::{Path, PathBuf};
 

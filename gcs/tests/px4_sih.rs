@@ -42,6 +42,13 @@ fn fly(estimate: bool) -> (f64, f64, V3) {
         n += 1.0;
     });
     let z1: f64 = f.truth().iter().map(|t| t.p_ned_m.z).sum::<f64>() / 4.0;
+    // What the dashboard shows as each vehicle's velocity is the law's own estimate, never a
+    // velocity field: it must agree with the truth once the flight is steady.
+    let snap = f.snapshot();
+    for (v, t) in snap.vehicles.iter().zip(f.truth()) {
+        let est = V3::from(v.v_est_mps.expect("in the law"));
+        assert!((est - t.v_ned_mps).norm() < 0.01, "{}: estimate {est:?} vs {:?}", v.name, t.v_ned_mps);
+    }
     (-(z1 - z0) / 20.0, worst, v / n)
 }
 

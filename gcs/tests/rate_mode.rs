@@ -1,4 +1,4 @@
-//! Rate mode (DESIGN.md §4.6) closed around an ideal inner loop: the body rate follows
+//! Rate mode (docs/design.md §7) closed around an ideal inner loop: the body rate follows
 //! `ω_c = R(q̃) ω_d + β` exactly, the thrust is `T`, and the controller state advances by RK4 at
 //! the service's 50 Hz with the measurements held over each tick. With `Ω ≡ 0` the paper's
 //! Lyapunov argument holds term by term, so the formation must converge as in torque mode.

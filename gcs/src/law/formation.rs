@@ -1,6 +1,6 @@
 //! The whole law for a formation: one evaluation of every stage for every vehicle (translational
 //! (13)-(14), extraction (6)-(9), attitude error (17), dynamic system (21), `β` (27), then either
-//! the torque (24) or the rate setpoint of docs/design.md §5), and the RK4 step of the controller
+//! the torque (24) or the rate setpoint of docs/design.md §7), and the RK4 step of the controller
 //! state used by the service in rate mode.
 //!
 //! Stateful in the way PX4's `PositionControl` is: it keeps scratch buffers and the active mask,
@@ -9,7 +9,7 @@
 //!
 //! Every vehicle may fly its own reference `v_dj` with moving offsets `δ_j(t)` (a [`Plan`]): a
 //! formation change blended over time is the paper's closed loop in the coordinates
-//! `p_j − δ_j(t)` with `v_dj = v_d + δ̇_j` (docs/design.md §8). With a [`ObserverConfig`] the
+//! `p_j − δ_j(t)` with `v_dj = v_d + δ̇_j` (docs/design.md §12). With a [`ObserverConfig`] the
 //! intermediary control is realised as `F − sat(d̂)` (docs/disturbance.md).
 
 use nalgebra::{Matrix3, Vector3};
@@ -36,7 +36,7 @@ pub struct VehicleModel {
     pub thrust_max_n: f64,
 }
 
-/// One vehicle's measurement: exactly what the law may read (docs/design.md §4).
+/// One vehicle's measurement: exactly what the law may read (docs/design.md §5).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Measurement {
     /// Position in the common NED frame, m.
@@ -69,7 +69,7 @@ pub struct CtrlState {
 }
 
 impl CtrlState {
-    /// The state at engagement (docs/design.md §6): `θ = θ̇ = 0`, `u = 0`, `ξ̂ = ξ = p`, `ψ = ξ`.
+    /// The state at engagement (docs/design.md §8): `θ = θ̇ = 0`, `u = 0`, `ξ̂ = ξ = p`, `ψ = ξ`.
     pub fn engage(p_m: &V3) -> Self {
         Self {
             theta: V3::zeros(),
@@ -131,7 +131,7 @@ impl<F: Fn(f64) -> RefSample> Plan for Common<F> {
     }
 }
 
-/// Which output stage runs (docs/design.md §5).
+/// Which output stage runs (docs/design.md §6.7).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum OutputMode {
     /// Torque (24), with `Ψ1`, the exact `β̇` and the measured `Ω` in (21): the paper's law.
@@ -267,12 +267,6 @@ impl Eval {
         }
     }
 
-    /// The law's own estimate of the vehicle's velocity, `ξ̂̇ + θ̇ = ẑ + θ̇` (ẑ tracks
-    /// `ξ̇ = v − θ̇`, eq. (22)): built from controller states, never from a measurement.
-    #[inline]
-    pub fn velocity_estimate(&self, s: &CtrlState) -> V3 {
-        self.z_hat + s.theta_dot
-    }
 }
 
 /// Why an evaluation could not be completed.
@@ -558,7 +552,7 @@ impl FormationLaw {
 
     /// Advances the controller state of every active vehicle by `dt_s` from law time `t_s` with
     /// classical RK4 in rate mode (`Ω = 0` in (21)), the measurements held over the step
-    /// (docs/design.md §6), then evaluates the law at the new state so that [`Self::evals`] holds
+    /// (docs/design.md §8), then evaluates the law at the new state so that [`Self::evals`] holds
     /// the setpoints for `t_s + dt_s`.
     ///
     /// Atomic: the step integrates into scratch space and `states` changes only if every active
@@ -755,7 +749,7 @@ fn evaluate_into(
         if mode == OutputMode::Rate {
             e.rate_sp = att.r_tilde * omega_d + beta;
         }
-        // Eq. (21) with Ω = 0 in rate mode (docs/design.md §5).
+        // Eq. (21) with Ω = 0 in rate mode (docs/design.md §7).
         chi_t_omega[j] = match mode {
             OutputMode::Torque => {
                 attitude::chi_t_mul(&model.inertia_kgm2, &att.r_tilde, &psi2, &omega_err)

@@ -1,4 +1,4 @@
-//! The law's gains and the checker of docs/design.md §7: condition (26), the thrust bound (16) against
+//! The law's gains and the checker of docs/design.md §9: condition (26), the thrust bound (16) against
 //! each vehicle's `T_max`, and the sufficient conditions (28) with the best `σ1, σ2` they allow.
 
 use std::fmt;

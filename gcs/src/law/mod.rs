@@ -1,6 +1,6 @@
 //! The paper's formation law as a pure library: no I/O, no clock, no MAVLink or tokio types.
 //!
-//! Layout, stage by stage (docs/design.md §5; equation numbers of the paper):
+//! Layout, stage by stage (docs/design.md §6; equation numbers of the paper):
 //! - [`quat`]: the paper's quaternion `(q, η)`, its product and `R(q)` (Section II).
 //! - [`translational`]: `Θ`, `F`, `θ̈`, `ψ̇` (13)-(14), bound (15), `Ḟ` and `F̈` (Appendix).
 //! - [`extraction`]: thrust and desired attitude (6)-(8), `Ξ(F)` (9) and `Ξ̇`.

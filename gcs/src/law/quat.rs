@@ -1,7 +1,7 @@
 //! The paper's unit quaternion `(q, η)` (vector part, scalar part), its Hamilton product and its
 //! rotation matrix, plus the bridge to MAVLink's and nalgebra's `(w, x, y, z)` order.
 //!
-//! DESIGN.md §2: MAVLink's ATTITUDE_QUATERNION is the body-to-NED rotation, which is the same
+//! docs/design.md §4: MAVLink's ATTITUDE_QUATERNION is the body-to-NED rotation, which is the same
 //! quaternion as the paper's; only the matrix convention differs: the paper's `R(q)` maps inertial
 //! vectors into the body frame, so `R_paper(q) = R_hamilton(q)ᵀ`.
 

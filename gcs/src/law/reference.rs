@@ -1,4 +1,4 @@
-//! The reference velocity `v_d` and its first three derivatives (docs/design.md §7).
+//! The reference velocity `v_d` and its first three derivatives (docs/design.md §10).
 //!
 //! `F`, `Ḟ` and `Ψ1` use `v̇_d`, `v̈_d`, `v_d⁽³⁾`, so the reference is C³ and `sup ‖v̇_d‖` must keep
 //! (26). A change is therefore never a step: it is a blend from the current reference to the new

@@ -14,7 +14,7 @@ use crate::law::{
 
 type V3 = Vector3<f64>;
 
-/// The scenario of Section VII (Table I, DESIGN.md §7).
+/// The scenario of Section VII (Table I, docs/paper-notes.md §1).
 #[derive(Debug, Clone)]
 pub struct Scenario {
     pub graph: FormationGraph,
@@ -78,7 +78,7 @@ pub fn table_i() -> Scenario {
     }
 }
 
-/// Copies what the law may read of a plant (DESIGN.md §3): position, attitude, body rate.
+/// Copies what the law may read of a plant (docs/design.md §5): position, attitude, body rate.
 pub fn measure(plants: &[RigidBodyState], out: &mut [Measurement]) {
     for (s, m) in plants.iter().zip(out.iter_mut()) {
         let n = s.q.norm();

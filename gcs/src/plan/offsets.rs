@@ -3,7 +3,7 @@
 //!
 //! Feeding a blend forward keeps the paper's law exact: in the coordinates `p_j − δ_j(t)` the
 //! closed loop is the paper's with fixed offsets, which amounts to flying vehicle `j` with its own
-//! reference `v_d + δ̇_j` (docs/design.md §8). Two checks decide whether a blend may start: every
+//! reference `v_d + δ̇_j` (docs/design.md §12). Two checks decide whether a blend may start: every
 //! pair keeps `min_separation_m` along the way, and `sup ‖v̇_d + δ̈_j‖` keeps condition (26).
 
 use nalgebra::Vector3;

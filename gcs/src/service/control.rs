@@ -95,7 +95,16 @@ pub struct Controller {
     flew: Vec<bool>,
     /// Ticks run so far (the snapshot's `seq`).
     ticks: u64,
+    /// When the last stall of the service was seen.
+    stalled_at: Option<Instant>,
+    /// The law's velocity estimate per vehicle (see [`Self::estimate_velocities`]).
+    v_est: Vec<Option<V3>>,
+    xi_hat_before: Vec<V3>,
 }
+
+/// How long after a stall a vehicle found out of OFFBOARD is taken to have lost it because of
+/// the stall (its heartbeat shows a mode change up to a second late).
+const STALL_RECOVERY: Duration = Duration::from_secs(3);
 
 impl Controller {
     /// `orders[j]` reaches vehicle `j`'s flight task (an empty vector: no flight tasks, as in a
@@ -146,6 +155,9 @@ impl Controller {
             graph_version: 0,
             flew: vec![false; n],
             ticks: 0,
+            stalled_at: None,
+            v_est: vec![None; n],
+            xi_hat_before: vec![V3::zeros(); n],
             cfg,
         })
     }
@@ -196,6 +208,12 @@ impl Controller {
     /// One control tick at `now`, `dt_s` after the previous one, on telemetry `snap`.
     pub fn tick(&mut self, now: Instant, dt_s: f64, snap: &[VehicleSnapshot]) {
         self.ticks += 1;
+        if dt_s > self.cfg.stale_after_s {
+            // Whoever is still in the law re-engages in step_law; the vehicles' own failsafe
+            // may have taken them out of OFFBOARD meanwhile (below).
+            self.emit(None, EventKind::Stall { interval_s: dt_s });
+            self.stalled_at = Some(now);
+        }
         let n = self.cfg.vehicles.len();
         for j in 0..n {
             if let (Some(p), Some(a)) = (snap[j].position_local_m, snap[j].attitude) {
@@ -217,7 +235,7 @@ impl Controller {
                 land_requested,
             });
         }
-        self.leave_if_out_of_offboard(snap);
+        self.leave_if_out_of_offboard(now, snap);
         let mut decisions = std::mem::take(&mut self.decisions);
         self.policy
             .decide(now, &self.status, self.law.graph(), &mut decisions);
@@ -231,7 +249,11 @@ impl Controller {
             let t0 = self.t_law_s;
             // The first tick of the formation only evaluates: its state is the engagement state.
             let h = if started_now { 0.0 } else { dt_s };
+            for (prev, s) in self.xi_hat_before.iter_mut().zip(&self.states) {
+                *prev = s.xi_hat;
+            }
             self.step_law(t0, h);
+            self.estimate_velocities(h);
             self.t_law_s = t0 + h;
             self.note_transitions_done();
             self.plan.prune(self.t_law_s);
@@ -239,9 +261,30 @@ impl Controller {
         self.fill_outbox();
     }
 
-    /// A flying vehicle whose heartbeat shows it left OFFBOARD (an RC takeover, PX4's own
-    /// failsafe) is taken out and held: the service does not fight the vehicle for control.
-    fn leave_if_out_of_offboard(&mut self, snap: &[VehicleSnapshot]) {
+    /// The law's own velocity estimate, from its states only (never a velocity field): the
+    /// step's increment of `ξ̂` (which follows `ξ = p − θ`) plus `θ̇`. The increment averages
+    /// `ξ̂̇` over the step; `ẑ = ξ̂̇` read at the step's end is biased by `L_p` times the
+    /// measurement's age times the speed (7 % at 0.5 m/s, measured), and `u` by `L_p d/L_v²`
+    /// under an unmodelled acceleration `d`.
+    fn estimate_velocities(&mut self, h: f64) {
+        for j in 0..self.states.len() {
+            if !self.policy.in_law()[j] {
+                self.v_est[j] = None;
+            } else if h > 0.0 {
+                let s = &self.states[j];
+                self.v_est[j] = Some((s.xi_hat - self.xi_hat_before[j]) / h + s.theta_dot);
+            }
+        }
+    }
+
+    /// A flying vehicle whose heartbeat shows it left OFFBOARD is taken out of the law. After a
+    /// stall of the service its offboard-loss failsafe was the service's own doing: it is
+    /// treated as lost and comes back by itself. Otherwise (an RC takeover, a failsafe of its
+    /// own) it is held: the service does not fight the vehicle for control.
+    fn leave_if_out_of_offboard(&mut self, now: Instant, snap: &[VehicleSnapshot]) {
+        let after_stall = self
+            .stalled_at
+            .is_some_and(|t| now.duration_since(t) < STALL_RECOVERY);
         for j in 0..self.status.len() {
             if self.status[j].phase != Phase::Flying || !self.policy.in_law()[j] {
                 continue;
@@ -249,18 +292,24 @@ impl Controller {
             let Some(hb) = snap[j].heartbeat else {
                 continue;
             };
-            if hb.px4_main_mode() != 6 && snap[j].heartbeat_age_s < LINK_LOST_S {
-                self.policy.take_out(j);
-                self.law.set_active(j, false);
-                if self.fleet.transition(j, Phase::Flying, Phase::Holding) {
-                    self.status[j].phase = Phase::Holding;
-                    self.emit(
-                        Some(j),
-                        EventKind::Holding {
-                            reason: format!("left OFFBOARD: the vehicle is in {}", hb.mode_name()),
-                        },
-                    );
-                }
+            if hb.px4_main_mode() == 6 || snap[j].heartbeat_age_s >= LINK_LOST_S {
+                continue;
+            }
+            self.policy.take_out(j);
+            self.law.set_active(j, false);
+            let (to, reason) = if after_stall {
+                (Phase::Lost, "left OFFBOARD during a stall of the service: rejoining")
+            } else {
+                (Phase::Holding, "left OFFBOARD")
+            };
+            if self.fleet.transition(j, Phase::Flying, to) {
+                self.status[j].phase = to;
+                self.emit(
+                    Some(j),
+                    EventKind::Holding {
+                        reason: format!("{reason}: the vehicle is in {}", hb.mode_name()),
+                    },
+                );
             }
         }
     }
@@ -324,7 +373,6 @@ impl Controller {
     fn step_law(&mut self, t0: f64, h: f64) {
         let period = 1.0 / self.cfg.rate_hz;
         if h > self.cfg.stale_after_s {
-            self.emit(None, EventKind::Stall { interval_s: h });
             for j in 0..self.states.len() {
                 if self.policy.in_law()[j] {
                     let mut s = CtrlState::engage(&self.meas[j].p_m);
@@ -335,8 +383,7 @@ impl Controller {
             self.step_once(t0 + h, 0.0);
             return;
         }
-        let n = ((h / period) - 1e-9).ceil().max(1.0) as usize;
-        let sub = h / n as f64;
+        let (n, sub) = sub_steps(h, period);
         for i in 0..n {
             if !self.step_once(t0 + i as f64 * sub, sub) {
                 return;
@@ -596,9 +643,8 @@ impl Controller {
             v.dropped = sn.drops;
             if in_law[j] {
                 let e = &self.law.evals()[j];
-                let est = e.velocity_estimate(&self.states[j]);
-                v.v_est_mps = Some(est.into());
-                v.v_err_mps = Some((est - v_ref).norm());
+                v.v_est_mps = self.v_est[j].map(Into::into);
+                v.v_err_mps = self.v_est[j].map(|est| (est - v_ref).norm());
                 v.thrust_n = Some(e.thrust_n);
                 v.omega_err_radps = Some(e.omega_err.into());
                 v.disturbance_mps2 = self.law.observer().map(|_| e.d_comp.into());
@@ -918,6 +964,12 @@ impl Controller {
     }
 }
 
+/// How an interval `h` is integrated: in `n` equal steps of at most one `period`.
+fn sub_steps(h: f64, period: f64) -> (usize, f64) {
+    let n = ((h / period) - 1e-9).ceil().max(1.0) as usize;
+    (n, h / n as f64)
+}
+
 fn by_name(names: &[String], xs: &[V3]) -> BTreeMap<String, [f64; 3]> {
     names
         .iter()
@@ -1064,4 +1116,19 @@ pub fn initial_snapshot(cfg: &Config) -> Snapshot {
         v.offset_m = (*d).into();
     }
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_late_interval_is_cut_into_steps_of_at_most_one_period() {
+        assert_eq!(sub_steps(0.02, 0.02), (1, 0.02));
+        assert_eq!(sub_steps(0.021, 0.02).0, 2);
+        let (n, h) = sub_steps(0.3, 0.02);
+        assert_eq!(n, 15);
+        assert!((h - 0.02).abs() < 1e-15);
+        assert_eq!(sub_steps(0.0001, 0.02), (1, 0.0001));
+    }
 }

@@ -86,7 +86,8 @@ pub struct VehicleView {
     pub omega_radps: Option<[f64; 3]>,
     /// `δ_j(t)` now, m.
     pub offset_m: [f64; 3],
-    /// The law's velocity estimate `ẑ + θ̇`, from controller states only, m/s.
+    /// The law's velocity estimate (the tick's increment of `ξ̂` plus `θ̇`), from controller
+    /// states only, m/s.
     pub v_est_mps: Option<[f64; 3]>,
     /// The vehicle's own reference `v_d + δ̇_j`, m/s.
     pub v_ref_mps: [f64; 3],

@@ -107,6 +107,14 @@ impl LockstepFlight {
     /// One physics step: the vehicles' datagrams into the store, due setpoints to the vehicles,
     /// and every `steps_per_tick` steps a control tick.
     pub fn step(&mut self) {
+        self.step_plant();
+        if self.sim.steps() % self.steps_per_tick == 0 {
+            self.tick(1.0 / self.cfg.rate_hz);
+        }
+    }
+
+    /// As [`Self::step`] without the control tick: the service is held up (a stall).
+    pub fn step_plant(&mut self) {
         self.sim.step();
         let now = self.now();
         let (store, events, ingest, counts) = (
@@ -136,16 +144,13 @@ impl LockstepFlight {
             let (_, j, bytes) = self.uplink.pop_front().unwrap();
             let _ = self.sim.deliver(j, &bytes);
         }
-        if self.sim.steps() % self.steps_per_tick == 0 {
-            self.tick();
-        }
     }
 
-    fn tick(&mut self) {
+    /// One control tick now, `dt_s` after the previous one (as the service's loop would run it).
+    pub fn tick(&mut self, dt_s: f64) {
         let now = self.now();
         self.store.snapshot_into(now, &mut self.snap);
-        self.controller
-            .tick(now, 1.0 / self.cfg.rate_hz, &self.snap);
+        self.controller.tick(now, dt_s, &self.snap);
         let boot_ms = (self.sim.t_s() * 1e3) as u32;
         for j in 0..self.cfg.vehicles.len() {
             if let Some(sp) = self.controller.outbox()[j] {
