@@ -47,7 +47,12 @@ fn fly(estimate: bool) -> (f64, f64, V3) {
     let snap = f.snapshot();
     for (v, t) in snap.vehicles.iter().zip(f.truth()) {
         let est = V3::from(v.v_est_mps.expect("in the law"));
-        assert!((est - t.v_ned_mps).norm() < 0.01, "{}: estimate {est:?} vs {:?}", v.name, t.v_ned_mps);
+        assert!(
+            (est - t.v_ned_mps).norm() < 0.01,
+            "{}: estimate {est:?} vs {:?}",
+            v.name,
+            t.v_ned_mps
+        );
     }
     (-(z1 - z0) / 20.0, worst, v / n)
 }
@@ -69,7 +74,10 @@ fn without_the_estimate_the_sih_formation_climbs_at_the_predicted_fraction_of_v_
     let predicted = 0.5 / (1.0 + g.lambda * c / g.k_d);
     let (climb, fe, _) = fly(false);
     eprintln!("estimate off: climb {climb:.4} m/s, predicted {predicted:.4} m/s; worst formation error {fe:.4} m");
-    assert!((climb - predicted).abs() < 0.1 * predicted, "climb {climb} vs {predicted}");
+    assert!(
+        (climb - predicted).abs() < 0.1 * predicted,
+        "climb {climb} vs {predicted}"
+    );
     // Equal vehicles: the same disturbance on each, so no formation offset.
     assert!(fe < 0.05, "formation error {fe} m");
 }

@@ -45,7 +45,12 @@ fn a_late_tick_advances_law_time_by_its_interval_and_stays_with_the_on_time_flig
     assert!((a.t_law_s().unwrap() - b.t_law_s().unwrap()).abs() < 1e-9);
     for (x, y) in a.controller.states().iter().zip(b.controller.states()) {
         assert!(x.is_finite());
-        assert!((x.theta_dot - y.theta_dot).norm() < 0.05, "{:?} vs {:?}", x.theta_dot, y.theta_dot);
+        assert!(
+            (x.theta_dot - y.theta_dot).norm() < 0.05,
+            "{:?} vs {:?}",
+            x.theta_dot,
+            y.theta_dot
+        );
     }
 }
 
@@ -61,11 +66,18 @@ fn a_stall_under_a_second_re_engages_and_the_formation_recovers() {
     assert_eq!(stalls(&f), 1, "a 0.8 s pause must be reported as a stall");
     assert!(f.controller.in_law().iter().all(|&x| x));
     for s in f.controller.states() {
-        assert_eq!(s.theta, nalgebra::Vector3::zeros(), "re-engaged states start at θ = 0");
+        assert_eq!(
+            s.theta,
+            nalgebra::Vector3::zeros(),
+            "re-engaged states start at θ = 0"
+        );
     }
     let t = f.t_law_s().unwrap();
     f.run_until(t + 20.0, |_| {});
-    eprintln!("20 s after a 0.8 s stall: formation error {:.4} m", f.formation_error_m());
+    eprintln!(
+        "20 s after a 0.8 s stall: formation error {:.4} m",
+        f.formation_error_m()
+    );
     assert!(f.formation_error_m() < 0.05);
 }
 
@@ -84,7 +96,9 @@ fn a_two_second_stall_hands_the_vehicles_back_to_their_flight_sequence() {
     }
     let phases = f.fleet.phases();
     assert!(
-        phases.iter().all(|p| *p == gcs::service::fleet::Phase::Lost),
+        phases
+            .iter()
+            .all(|p| *p == gcs::service::fleet::Phase::Lost),
         "{phases:?}"
     );
     for s in f.controller.states() {

@@ -37,7 +37,12 @@ async fn from_the_ground_the_sih_fleet_takes_off_flies_its_formation_and_lands()
     }
     // Engaged in the air: the takeoff ended above 2 m for every vehicle.
     for t in f.sim.truth() {
-        assert!(-t.p_ned_m.z > 2.0, "vehicle {} engaged at {:.2} m", t.index, -t.p_ned_m.z);
+        assert!(
+            -t.p_ned_m.z > 2.0,
+            "vehicle {} engaged at {:.2} m",
+            t.index,
+            -t.p_ned_m.z
+        );
     }
     let s = f.record_until(25.0, Duration::from_millis(250)).await;
     let all = [0, 1, 2, 3];
@@ -49,7 +54,9 @@ async fn from_the_ground_the_sih_fleet_takes_off_flies_its_formation_and_lands()
         - first.truth.iter().map(|t| t.p_ned_m.z).sum::<f64>())
         / 4.0
         / (end.t_law_s - first.t_law_s);
-    eprintln!("from the ground: formation error {fe:.4} m at 25 s, climb {climb:.4} m/s over 15..25 s");
+    eprintln!(
+        "from the ground: formation error {fe:.4} m at 25 s, climb {climb:.4} m/s over 15..25 s"
+    );
     assert!(fe < 0.05, "formation error {fe} m");
     assert!((climb - 0.5).abs() < 0.02, "climb rate {climb} m/s");
     let landed = f.service.land_all(Duration::from_secs(90)).await;

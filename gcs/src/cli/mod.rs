@@ -20,11 +20,19 @@ use crate::service::Service;
 /// Velocity-free formation flight over MAVLink: the law of "Formation Control of VTOL UAVs
 /// Without Linear-Velocity Measurements" as a ground-control service. It reads only position
 /// (LOCAL_POSITION_NED x, y, z) and attitude (ATTITUDE_QUATERNION) and sends body-rate + thrust
-/// setpoints (SET_ATTITUDE_TARGET). Exit status: 0 every vehicle flew and landed; 1 an error
-/// (configuration, sockets, the law refused); 2 a command-line error; 3 a vehicle was lost,
-/// failed or never flew; 4 a landing was not confirmed (timeout, or a second Ctrl-C).
+/// setpoints (SET_ATTITUDE_TARGET); an HTTP/WebSocket API and a dashboard change the formation
+/// and the reference velocity in flight.
 #[derive(Debug, Parser)]
-#[command(name = "gcs", version, about)]
+#[command(
+    name = "gcs",
+    version,
+    after_help = concat!(
+        "Exit status of `run` and `demo`: 0 every vehicle flew and is down; 1 an error ",
+        "(configuration, sockets, the law refused); 2 a command-line error; 3 a vehicle was ",
+        "lost, failed or never flew (the others are down); 4 a landing was not confirmed ",
+        "(timeout, or a second Ctrl-C)."
+    )
+)]
 pub struct Cli {
     #[command(subcommand)]
     pub command: Command,

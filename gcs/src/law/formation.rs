@@ -266,7 +266,6 @@ impl Eval {
             obs: self.obs_dot,
         }
     }
-
 }
 
 /// Why an evaluation could not be completed.

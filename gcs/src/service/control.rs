@@ -298,7 +298,10 @@ impl Controller {
             self.policy.take_out(j);
             self.law.set_active(j, false);
             let (to, reason) = if after_stall {
-                (Phase::Lost, "left OFFBOARD during a stall of the service: rejoining")
+                (
+                    Phase::Lost,
+                    "left OFFBOARD during a stall of the service: rejoining",
+                )
             } else {
                 (Phase::Holding, "left OFFBOARD")
             };
