@@ -1,6 +1,6 @@
 //! Rigid-body multirotor of the paper's eqs. (1)-(2), integrated with a fixed-step RK4.
 //!
-//! Frames follow DESIGN.md §2: the inertial frame is NED (gravity `+g e3`), the body frame is FRD,
+//! Frames follow docs/design.md §4: the inertial frame is NED (gravity `+g e3`), the body frame is FRD,
 //! thrust acts along `-e3` of the body. The attitude is the body-to-NED unit quaternion (Hamilton,
 //! the one MAVLink's ATTITUDE_QUATERNION carries), so a body vector `b` is `q * b` in NED and the
 //! paper's inertial-to-body matrix is `R_paper(q) = R(q)ᵀ`.
@@ -131,7 +131,7 @@ impl RigidBodyState {
 /// and an extra inertial force (drag, wind, ground reaction), N.
 ///
 /// Eq. (1): `ṗ = v`, `v̇ = g e3 − (T/m) R(q)ᵀ e3` (+ `f_ext/m`).
-/// Eq. (2) (as corrected in DESIGN.md §9): `q̇ = ½ q ⊙ (ω, 0)`, `I ω̇ = τ − ω × I ω`.
+/// Eq. (2) (as read in docs/paper-notes.md §3, erratum 1): `q̇ = ½ q ⊙ (ω, 0)`, `I ω̇ = τ − ω × I ω`.
 pub fn derivative(
     s: &RigidBodyState,
     input: &Wrench,

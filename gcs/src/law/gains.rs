@@ -268,8 +268,13 @@ impl fmt::Display for GainReport {
         )?;
         writeln!(
             f,
-            "  (15) ‖F‖ ≤ {:.4} m/s²; (26) δ_d + √3(kθ1+kθ2) < g: {} (margin {:+.4} m/s²)",
+            "  (15) ‖F‖ ≤ {:.4} m/s²; (26) δ_d + √3(kθ1+kθ2){} < g: {} (margin {:+.4} m/s²)",
             self.f_bound_mps2,
+            if self.compensation_mps2 > 0.0 {
+                " + max_mps2"
+            } else {
+                ""
+            },
             if self.cond26_ok { "ok" } else { "FAILS" },
             self.cond26_margin_mps2
         )?;

@@ -75,7 +75,7 @@ pub enum PlanError {
          reference"
     )]
     Unreachable(f64),
-    #[error("offset of vehicle {vehicle} is not finite")]
+    #[error("offset of vehicle {vehicle} must be finite and within ±{max} m", max = crate::law::graph::MAX_OFFSET_M)]
     NonFinite { vehicle: String },
     #[error(transparent)]
     Reference(#[from] ReferenceError),
@@ -180,7 +180,8 @@ impl FlightPlan {
             return Err(PlanError::FormationMoving { until_s: t0 + d });
         }
         assert_eq!(to.len(), self.offsets.len(), "one offset per vehicle");
-        if let Some(j) = to.iter().position(|d| !d.iter().all(|x| x.is_finite())) {
+        let ok = |x: &f64| x.is_finite() && x.abs() <= crate::law::graph::MAX_OFFSET_M;
+        if let Some(j) = to.iter().position(|d| !d.iter().all(ok)) {
             return Err(PlanError::NonFinite {
                 vehicle: self.names[j].clone(),
             });

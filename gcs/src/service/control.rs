@@ -252,8 +252,9 @@ impl Controller {
             for (prev, s) in self.xi_hat_before.iter_mut().zip(&self.states) {
                 *prev = s.xi_hat;
             }
-            self.step_law(t0, h);
-            self.estimate_velocities(h);
+            let re_engaged = self.step_law(t0, h);
+            // A re-engagement resets ξ̂: its increment over this tick is not a velocity.
+            self.estimate_velocities(if re_engaged { 0.0 } else { h });
             self.t_law_s = t0 + h;
             self.note_transitions_done();
             self.plan.prune(self.t_law_s);
@@ -307,12 +308,13 @@ impl Controller {
             };
             if self.fleet.transition(j, Phase::Flying, to) {
                 self.status[j].phase = to;
-                self.emit(
-                    Some(j),
-                    EventKind::Holding {
-                        reason: format!("{reason}: the vehicle is in {}", hb.mode_name()),
-                    },
-                );
+                let text = format!("{reason}: the vehicle is in {}", hb.mode_name());
+                let kind = if to == Phase::Holding {
+                    EventKind::Holding { reason: text }
+                } else {
+                    EventKind::Info { text }
+                };
+                self.emit(Some(j), kind);
             }
         }
     }
@@ -373,7 +375,8 @@ impl Controller {
     /// must not become one long RK4 step; after a stall longer than `stale_after_s` the held
     /// measurements say nothing about the interval, so the vehicles re-engage from where they
     /// are instead.
-    fn step_law(&mut self, t0: f64, h: f64) {
+    /// Returns whether the vehicles were re-engaged.
+    fn step_law(&mut self, t0: f64, h: f64) -> bool {
         let period = 1.0 / self.cfg.rate_hz;
         if h > self.cfg.stale_after_s {
             for j in 0..self.states.len() {
@@ -384,14 +387,15 @@ impl Controller {
                 }
             }
             self.step_once(t0 + h, 0.0);
-            return;
+            return true;
         }
         let (n, sub) = sub_steps(h, period);
         for i in 0..n {
             if !self.step_once(t0 + i as f64 * sub, sub) {
-                return;
+                break;
             }
         }
+        false
     }
 
     /// One atomic law step (or evaluation when `h` is 0); a vehicle whose law fails is taken out

@@ -37,7 +37,9 @@ const PX4_SUB_LAND: u8 = 6;
 const MAV_LANDED_STATE_ON_GROUND: u8 = 1;
 const MAV_LANDED_STATE_IN_AIR: u8 = 2;
 /// Longest a takeoff to PX4's MIS_TAKEOFF_ALT may take, arming included.
-const TAKEOFF_TIMEOUT: Duration = Duration::from_secs(40);
+pub const TAKEOFF_TIMEOUT: Duration = Duration::from_secs(40);
+/// How long a vehicle about to take off waits for its first EXTENDED_SYS_STATE.
+const LANDED_STATE_WAIT: Duration = Duration::from_secs(3);
 /// The climb counts as over when the altitude moved less than this over [`SETTLE`].
 const SETTLED_M: f64 = 0.03;
 const SETTLE: Duration = Duration::from_millis(500);
@@ -323,6 +325,13 @@ impl FlightCtx {
         self.fleet.set(self.j(), Phase::Landed);
     }
 
+    fn in_offboard_armed(&self) -> bool {
+        self.store
+            .get(self.j())
+            .heartbeat
+            .is_some_and(|h| h.value.armed() && h.value.px4_main_mode() == PX4_MAIN_OFFBOARD)
+    }
+
     fn on_ground(&self) -> bool {
         self.store.get(self.j()).landed_state == Some(MAV_LANDED_STATE_ON_GROUND)
     }
@@ -440,6 +449,16 @@ pub async fn run(ctx: FlightCtx, mut orders: mpsc::Receiver<Order>) {
             Phase::Warmup if ctx.params.takeoff && ctx.on_ground() => {
                 ctx.fleet.transition(j, Phase::Warmup, Phase::TakingOff);
             }
+            // Whether it stands on the ground decides the takeoff: wait for EXTENDED_SYS_STATE
+            // (asked for at 1 Hz) rather than take "not heard yet" for "in the air".
+            Phase::Warmup
+                if ctx.params.takeoff
+                    && ctx.store.get(j).landed_state.is_none()
+                    && ctx.fleet.get(j).since.elapsed() < LANDED_STATE_WAIT =>
+            {
+                tokio::time::sleep(POLL).await;
+            }
+
             Phase::TakingOff => match ctx.take_off().await {
                 Ok(()) => {
                     arming_failures = 0;
@@ -464,8 +483,23 @@ pub async fn run(ctx: FlightCtx, mut orders: mpsc::Receiver<Order>) {
                 }
             },
             Phase::Warmup => {
-                tokio::time::sleep(Duration::from_secs_f64(ctx.params.warmup_s)).await;
-                ctx.fleet.transition(j, Phase::Warmup, Phase::Arming);
+                let until = Instant::now() + Duration::from_secs_f64(ctx.params.warmup_s);
+                while Instant::now() < until
+                    && !ctx.in_offboard_armed()
+                    && ctx.fleet.phase(j) == Phase::Warmup
+                {
+                    tokio::time::sleep(POLL).await;
+                }
+                if ctx.in_offboard_armed() {
+                    // Back from Lost with PX4 in OFFBOARD again (v1.15 returns to it when
+                    // setpoints resume): it is flying the hover setpoints open-loop, so
+                    // straight back into the law.
+                    if ctx.fleet.transition(j, Phase::Warmup, Phase::Ready) {
+                        ctx.answer(&mut order, true, None);
+                    }
+                } else {
+                    ctx.fleet.transition(j, Phase::Warmup, Phase::Arming);
+                }
             }
             Phase::Arming => match ctx.offboard_and_arm().await {
                 Ok(()) => {

@@ -25,6 +25,11 @@ use super::frame::{encode, parse_datagram, FrameError};
 use super::record::Recorder;
 use super::telemetry::{HeartbeatInfo, Store};
 
+/// How long a vehicle's address stays its link's only accepted source after its last valid
+/// frame (MAVSDK's disconnect threshold): a vehicle that restarts on another port is heard again
+/// after that.
+pub const PEER_LOCK: Duration = Duration::from_secs(3);
+
 /// How a command ended when it did not end in MAV_RESULT_ACCEPTED.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum CommandError {
@@ -274,6 +279,10 @@ impl Link {
     pub async fn receive_loop(self: Arc<Self>, store: Arc<Store>, events: Arc<Events>) {
         let mut buf = vec![0u8; 65_536];
         let mut ingest = Ingest::new(self.index, &self.name, self.system_id, self.component_id);
+        // When the peer last sent a valid frame: while it is heard, datagrams from any other
+        // address are someone else's (a second process with the same system id on the same
+        // port, seen on a shared machine) and are dropped before they are read.
+        let mut peer_heard: Option<Instant> = None;
         loop {
             let (n, from) = match self.socket.recv_from(&mut buf).await {
                 Ok(x) => x,
@@ -284,15 +293,29 @@ impl Link {
                     continue;
                 }
             };
+            let now = Instant::now();
+            let current = self.peer();
+            let other = current.is_some_and(|p| p != from);
+            let locked = match self.address {
+                LinkAddress::UdpOut(_) => other,
+                LinkAddress::UdpIn(_) => {
+                    other && peer_heard.is_some_and(|t| now.duration_since(t) < PEER_LOCK)
+                }
+            };
+            if locked {
+                store.count_drop(self.index, |d| d.other_source += 1);
+                continue;
+            }
             let valid = ingest.datagram(
                 &buf[..n],
-                Instant::now(),
+                now,
                 &store,
                 &events,
                 self.recorder.as_deref(),
                 |command, result| self.resolve_ack(command, result),
             );
             if valid {
+                peer_heard = Some(now);
                 if let LinkAddress::UdpIn(_) = self.address {
                     *self.peer.lock().unwrap_or_else(|p| p.into_inner()) = Some(from);
                 }
@@ -415,6 +438,7 @@ impl Ingest {
 mod tests {
     use super::*;
     use crate::service::config::VehicleConfig;
+    use mavlink::dialects::common::{MavAutopilot, MavModeFlag, MavState, MavType};
     use mavlink::dialects::common::{MavResult, COMMAND_ACK_DATA};
     use nalgebra::{Matrix3, Vector3};
 
@@ -575,6 +599,60 @@ mod tests {
             took >= Duration::from_millis(450) && took < Duration::from_secs(3),
             "gave up after {took:?}"
         );
+    }
+
+    #[tokio::test]
+    async fn a_second_source_with_the_same_system_id_is_dropped_while_the_vehicle_is_heard() {
+        let v = VehicleConfig {
+            name: "uav1".into(),
+            address: LinkAddress::UdpIn("127.0.0.1:0".parse().unwrap()),
+            system_id: 7,
+            component_id: 1,
+            mass_kg: 1.0,
+            thrust_max_n: 20.0,
+            inertia_kgm2: Matrix3::identity(),
+            origin_ned_m: Vector3::zeros(),
+        };
+        let link = Link::open(0, &v, 255, 190, None).await.unwrap();
+        let to = link.local_addr().unwrap();
+        let store = Arc::new(Store::new(1));
+        let events = Arc::new(Events::new(Instant::now()));
+        tokio::spawn(link.clone().receive_loop(store.clone(), events));
+        let vehicle = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+        let stranger = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+        let heartbeat = |seq| {
+            let mut raw = MAVLinkV2MessageRaw::new();
+            let hb = MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+                custom_mode: 0,
+                mavtype: MavType::MAV_TYPE_QUADROTOR,
+                autopilot: MavAutopilot::MAV_AUTOPILOT_PX4,
+                base_mode: MavModeFlag::empty(),
+                system_status: MavState::MAV_STATE_ACTIVE,
+                mavlink_version: 3,
+            });
+            let h = MavHeader {
+                system_id: 7,
+                component_id: 1,
+                sequence: seq,
+            };
+            encode(&mut raw, h, &hb).to_vec()
+        };
+        vehicle.send_to(&heartbeat(0), to).await.unwrap();
+        tokio::time::sleep(Duration::from_millis(50)).await;
+        assert_eq!(link.peer(), Some(vehicle.local_addr().unwrap()));
+        for i in 0..5 {
+            stranger.send_to(&heartbeat(i), to).await.unwrap();
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+        assert_eq!(link.peer(), Some(vehicle.local_addr().unwrap()), "hijacked");
+        let t = store.get(0);
+        assert_eq!(t.drops.other_source, 5);
+        assert_eq!(t.frames_received, 1, "the stranger's frames were read");
+        // Once the vehicle has been silent for PEER_LOCK, a new source is heard (a restart).
+        tokio::time::sleep(PEER_LOCK).await;
+        stranger.send_to(&heartbeat(9), to).await.unwrap();
+        tokio::time::sleep(Duration::from_millis(50)).await;
+        assert_eq!(link.peer(), Some(stranger.local_addr().unwrap()));
     }
 
     #[tokio::test]

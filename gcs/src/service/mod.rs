@@ -169,11 +169,16 @@ impl Service {
                 names: config.vehicles.iter().map(|v| v.name.clone()).collect(),
                 rate_hz: config.rate_hz,
                 ws_rate_hz: config.ws_rate_hz,
+                // A start may include a takeoff before its arming is acknowledged.
                 command_wait: Duration::from_secs_f64(
                     config.setpoint_warmup_s
                         + 3.0 * (config.command_timeout_s * config.command_retries as f64 + 3.0)
                         + 5.0,
-                ),
+                ) + if config.takeoff {
+                    flight::TAKEOFF_TIMEOUT
+                } else {
+                    Duration::ZERO
+                },
                 auth_required: Default::default(),
             }),
         };
@@ -439,12 +444,13 @@ impl std::fmt::Display for RunSummary {
         )?;
         write!(
             f,
-            "frames received {}, sent {}; dropped input: {} undecodable, {} unknown message, {} wrong system, {} non-finite, {} non-unit, {} out of order",
+            "frames received {}, sent {}; dropped input: {} undecodable, {} unknown message, {} wrong system, {} other source, {} non-finite, {} non-unit, {} out of order",
             self.frames_received,
             self.frames_sent,
             self.dropped.undecodable,
             self.dropped.unknown_message,
             self.dropped.wrong_system,
+            self.dropped.other_source,
             self.dropped.non_finite,
             self.dropped.non_unit,
             self.dropped.out_of_order

@@ -129,7 +129,11 @@ impl Policy {
             && status.iter().any(|st| {
                 matches!(
                     st.phase,
-                    Phase::Connecting | Phase::WaitingReady | Phase::Warmup | Phase::Arming
+                    Phase::Connecting
+                        | Phase::WaitingReady
+                        | Phase::Warmup
+                        | Phase::TakingOff
+                        | Phase::Arming
                 )
             })
             && self

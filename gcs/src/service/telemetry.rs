@@ -25,6 +25,9 @@ pub struct DropCounts {
     pub unknown_message: u64,
     /// Frames from a system id other than the configured one.
     pub wrong_system: u64,
+    /// Datagrams from an address other than the vehicle's while the vehicle is heard (another
+    /// process with the same system id on the same port).
+    pub other_source: u64,
     /// Position or attitude with a NaN or infinite value.
     pub non_finite: u64,
     /// ATTITUDE_QUATERNION whose quaternion is not unit.
@@ -38,6 +41,7 @@ impl DropCounts {
         self.undecodable
             + self.unknown_message
             + self.wrong_system
+            + self.other_source
             + self.non_finite
             + self.non_unit
             + self.out_of_order
@@ -48,6 +52,7 @@ impl DropCounts {
         self.undecodable += o.undecodable;
         self.unknown_message += o.unknown_message;
         self.wrong_system += o.wrong_system;
+        self.other_source += o.other_source;
         self.non_finite += o.non_finite;
         self.non_unit += o.non_unit;
         self.out_of_order += o.out_of_order;
