@@ -400,6 +400,7 @@ pub const DROPPED_KEYS: &[&str] = &[
     "undecodable",
     "unknown_message",
     "wrong_system",
+    "other_source",
     "non_finite",
     "non_unit",
     "out_of_order",
