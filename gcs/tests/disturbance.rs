@@ -10,7 +10,7 @@
 
 mod support;
 
-use gcs::law::{ObserverConfig, ReferenceKind};
+use gcs::law::{DisturbanceModel, ObserverConfig, ReferenceKind};
 use gcs::service::events::EventKind;
 use gcs::service::Config;
 use nalgebra::{DMatrix, DVector, Vector3};
@@ -91,6 +91,9 @@ struct Settled {
     rel_m: Vec<Vec<V3>>,
     max_velocity_error_mps: f64,
     max_formation_error_m: f64,
+    /// Means over the window of the worst vehicle's `‖v_j − v_d‖` and the worst pair's error.
+    mean_velocity_error_mps: f64,
+    mean_formation_error_m: f64,
     peak_thrust_n: Vec<f64>,
     trajectory: Vec<Vec<V3>>,
     law_errors: usize,
@@ -106,6 +109,7 @@ fn fly(cfg: Config, sim_cfg: SimConfig, t_s: f64, window_s: f64) -> Settled {
     let mut rel = vec![vec![V3::zeros(); 4]; 4];
     let mut max_ve: f64 = 0.0;
     let mut max_fe: f64 = 0.0;
+    let (mut sum_ve, mut sum_fe) = (0.0, 0.0);
     let mut peak = vec![0.0f64; 4];
     let mut trajectory = Vec::new();
     let mut all_in = true;
@@ -123,14 +127,19 @@ fn fly(cfg: Config, sim_cfg: SimConfig, t_s: f64, window_s: f64) -> Settled {
         n += 1;
         let mean_v = tr.iter().map(|x| x.v_ned_mps).sum::<V3>() / 4.0;
         v += mean_v;
+        let (mut ve, mut fe): (f64, f64) = (0.0, 0.0);
         for j in 0..4 {
-            max_ve = max_ve.max((tr[j].v_ned_mps - V3::from(V_D)).norm());
+            ve = ve.max((tr[j].v_ned_mps - V3::from(V_D)).norm());
             for k in 0..4 {
                 let r = tr[j].p_ned_m - tr[k].p_ned_m - (offsets[j] - offsets[k]);
                 rel[j][k] += r;
-                max_fe = max_fe.max(r.norm());
+                fe = fe.max(r.norm());
             }
         }
+        max_ve = max_ve.max(ve);
+        max_fe = max_fe.max(fe);
+        sum_ve += ve;
+        sum_fe += fe;
     });
     let law_errors = f
         .events
@@ -148,6 +157,8 @@ fn fly(cfg: Config, sim_cfg: SimConfig, t_s: f64, window_s: f64) -> Settled {
         rel_m: rel,
         max_velocity_error_mps: max_ve,
         max_formation_error_m: max_fe,
+        mean_velocity_error_mps: sum_ve / n as f64,
+        mean_formation_error_m: sum_fe / n as f64,
         peak_thrust_n: peak,
         trajectory,
         law_errors,
@@ -337,28 +348,40 @@ fn without_the_estimate_the_law_settles_where_its_equations_predict_for_mixed_ve
 /// The compensation must cover the largest disturbance with the gusts on top: uav4 (3.2 kg,
 /// 3.6 N/(m/s)) in 3 m/s of wind with a 9 % weak thrust needs ‖d‖ ≈ 3.1 m/s², gusts of 0.3 m/s
 /// std add ≈ 0.34 m/s² std. (With a harsher set, 3.3 kg and 5 N/(m/s), ‖d‖ reached 5.1 m/s²:
-/// at a 4.5 m/s² limit the estimate saturated and the formation settled 1.08 m off.)
-fn observer() -> Option<ObserverConfig> {
-    Some(ObserverConfig {
-        bandwidth_radps: 3.0,
+/// at a 4.5 m/s² limit the estimate saturated and the formation settled 1.08 m off.) The
+/// constant model at 3 rad/s as `config/px4-sitl.toml` first shipped it; the ramp model at
+/// 8 rad/s, within its limit of 9.
+fn observer(model: DisturbanceModel) -> ObserverConfig {
+    ObserverConfig {
+        bandwidth_radps: match model {
+            DisturbanceModel::Constant => 3.0,
+            DisturbanceModel::Ramp => 8.0,
+        },
         max_mps2: 5.0,
-    })
+        model,
+    }
 }
 
-fn rejection(gust_std_mps: f64, fields: VelocityFields) -> Settled {
-    // T_max 10 % too high in the configuration: every thrust comes out 9 % weak.
-    let cfg = config(observer(), true, 64.0 * 1.1);
+/// The rejection flight: mixed vehicles, 3 m/s of mean wind (plus gusts of
+/// `gust_std_mps`), `T_max` configured 10 % too high, so every thrust comes out 9 % weak.
+fn rejection(
+    model: DisturbanceModel,
+    gust_std_mps: f64,
+    fields: VelocityFields,
+    window_s: f64,
+) -> Settled {
+    let cfg = config(Some(observer(model)), true, 64.0 * 1.1);
     let wind = WindConfig {
         mean_ned_mps: [3.0, 0.0, 0.0],
         gust_std_mps,
         gust_tau_s: 2.0,
         ..WindConfig::default()
     };
-    fly(cfg, sim(&MIXED, wind, fields), 80.0, 10.0)
+    fly(cfg, sim(&MIXED, wind, fields), 80.0, window_s)
 }
 
-fn assert_bounded(s: &Settled, label: &str) {
-    let cfg = config(observer(), true, 64.0 * 1.1);
+fn assert_bounded(s: &Settled, model: DisturbanceModel, label: &str) {
+    let cfg = config(Some(observer(model)), true, 64.0 * 1.1);
     let report = gcs::service::gain_report(&cfg);
     for (j, t) in report.thrust.iter().enumerate() {
         // The report's T^b already includes m·max_mps2 (the compensation's share).
@@ -374,44 +397,51 @@ fn assert_bounded(s: &Settled, label: &str) {
     assert!(s.all_in_law_throughout, "{label}: a vehicle left the law");
 }
 
-#[test]
-fn with_the_estimate_wind_drag_mass_and_thrust_errors_are_rejected() {
-    let s = rejection(0.0, VelocityFields::Real);
-    eprintln!(
-        "steady wind: worst velocity error {:.4} m/s, worst formation error {:.4} m over the last 10 s, peak thrust {:.1?} N",
-        s.max_velocity_error_mps, s.max_formation_error_m, s.peak_thrust_n
-    );
-    assert!(
-        s.max_velocity_error_mps < 0.02,
-        "velocity error {} m/s",
-        s.max_velocity_error_mps
-    );
-    assert!(
-        s.max_formation_error_m < 0.02,
-        "formation error {} m",
-        s.max_formation_error_m
-    );
-    assert_bounded(&s, "steady wind");
-    // The service never reads a velocity field: NaN in every one changes nothing at all.
-    let nan = rejection(0.0, VelocityFields::Nan);
-    let worst = s
-        .trajectory
+fn largest_difference_m(a: &Settled, b: &Settled) -> f64 {
+    a.trajectory
         .iter()
-        .zip(&nan.trajectory)
-        .flat_map(|(a, b)| a.iter().zip(b).map(|(p, q)| (p - q).norm()))
-        .fold(0.0, f64::max);
-    assert!(
-        worst <= 1e-9,
-        "NaN velocity fields changed the flight by {worst} m"
-    );
+        .zip(&b.trajectory)
+        .flat_map(|(p, q)| p.iter().zip(q).map(|(x, y)| (x - y).norm()))
+        .fold(0.0, f64::max)
 }
 
-/// Gusts (0.3 m/s std per axis, 2 s correlation, each vehicle its own) on equal vehicles with
-/// Table I's gains: the estimate must cut the worst formation and velocity errors by more than
-/// half against the paper's law alone. (The target of 5 cm and 5 cm/s is not reached:
-/// measured 0.46 m / 0.2 m/s at 5 rad/s, 0.25 m at 15 rad/s; docs/disturbance.md §5.)
 #[test]
-fn with_the_estimate_gusts_are_cut_by_more_than_half() {
+fn with_the_estimate_wind_drag_mass_and_thrust_errors_are_rejected() {
+    for model in [DisturbanceModel::Constant, DisturbanceModel::Ramp] {
+        let s = rejection(model, 0.0, VelocityFields::Real, 10.0);
+        eprintln!(
+            "{model:?}, steady wind: worst velocity error {:.4} m/s, worst formation error {:.4} m over the last 10 s, peak thrust {:.1?} N",
+            s.max_velocity_error_mps, s.max_formation_error_m, s.peak_thrust_n
+        );
+        assert!(
+            s.max_velocity_error_mps < 0.02,
+            "{model:?}: velocity error {} m/s",
+            s.max_velocity_error_mps
+        );
+        assert!(
+            s.max_formation_error_m < 0.02,
+            "{model:?}: formation error {} m",
+            s.max_formation_error_m
+        );
+        assert_bounded(&s, model, "steady wind");
+        // The service never reads a velocity field: NaN in every one changes nothing at all.
+        let nan = rejection(model, 0.0, VelocityFields::Nan, 10.0);
+        let worst = largest_difference_m(&s, &nan);
+        assert!(
+            worst <= 1e-9,
+            "{model:?}: NaN velocity fields changed the flight by {worst} m"
+        );
+    }
+}
+
+/// Gusts of 0.3 m/s std per axis with 2 s correlation, each vehicle its own, on equal vehicles
+/// with Table I's gains. Means over the last 30 s of the worst pair's formation error and the
+/// worst vehicle's velocity error, measured: the paper's law alone 0.83 m / 0.51 m/s, the
+/// constant model at 5 rad/s 0.36 m / 0.21 m/s, the ramp model at 8 rad/s 0.093 m / 0.105 m/s.
+/// The 5 cm / 5 cm/s is not reached: what is left is the paper's own stiffness against
+/// what the estimate misses below the loop's bandwidth (docs/disturbance.md §5).
+#[test]
+fn gusts_are_cut_by_the_constant_model_and_cut_again_by_the_ramp_model() {
     let gusts = WindConfig {
         gust_std_mps: 0.3,
         gust_tau_s: 2.0,
@@ -426,16 +456,54 @@ fn with_the_estimate_gusts_are_cut_by_more_than_half() {
         )
     };
     let off = run(None);
-    let on = run(Some(ObserverConfig {
+    let constant = run(Some(ObserverConfig {
         bandwidth_radps: 5.0,
         max_mps2: 2.0,
+        model: DisturbanceModel::Constant,
     }));
-    eprintln!(
-        "gusts, last 30 s: worst formation error {:.3} m (estimate off) → {:.3} m (on); worst velocity error {:.3} → {:.3} m/s",
-        off.max_formation_error_m, on.max_formation_error_m, off.max_velocity_error_mps, on.max_velocity_error_mps
+    let ramp = run(Some(ObserverConfig {
+        bandwidth_radps: 8.0,
+        max_mps2: 2.0,
+        model: DisturbanceModel::Ramp,
+    }));
+    for (label, s) in [("off", &off), ("constant", &constant), ("ramp", &ramp)] {
+        eprintln!(
+            "gusts, {label}: mean over the last 30 s of the worst formation error {:.3} m (max {:.3}), of the worst velocity error {:.3} m/s (max {:.3})",
+            s.mean_formation_error_m, s.max_formation_error_m, s.mean_velocity_error_mps, s.max_velocity_error_mps
+        );
+    }
+    assert!(constant.mean_formation_error_m < 0.5 * off.mean_formation_error_m);
+    assert!(constant.mean_velocity_error_mps < 0.5 * off.mean_velocity_error_mps);
+    assert!(ramp.mean_formation_error_m < 0.4 * constant.mean_formation_error_m);
+    assert!(ramp.mean_velocity_error_mps < 0.7 * constant.mean_velocity_error_mps);
+    for s in [&constant, &ramp] {
+        assert_eq!(s.law_errors, 0);
+        assert!(s.all_in_law_throughout);
+    }
+}
+
+/// The rejection flight with the gusts on top (means over the last 30 s, measured: the
+/// constant model 0.77 m / 0.31 m/s, the ramp model 0.149 m / 0.125 m/s; the 5 cm and
+/// 5 cm/s are not reached): thrust within `T^b + m·max_mps2`, (8) never broken, the ramp model
+/// well ahead, and NaN velocity fields change nothing.
+#[test]
+fn gusts_on_top_of_wind_and_model_errors_stay_bounded_and_the_ramp_model_cuts_them() {
+    let constant = rejection(DisturbanceModel::Constant, 0.3, VelocityFields::Real, 30.0);
+    let ramp = rejection(DisturbanceModel::Ramp, 0.3, VelocityFields::Real, 30.0);
+    for (label, s) in [("constant", &constant), ("ramp", &ramp)] {
+        eprintln!(
+            "wind, model errors and gusts, {label}: mean worst formation error {:.3} m (max {:.3}), mean worst velocity error {:.3} m/s (max {:.3}), peak thrust {:.1?} N",
+            s.mean_formation_error_m, s.max_formation_error_m, s.mean_velocity_error_mps, s.max_velocity_error_mps, s.peak_thrust_n
+        );
+    }
+    assert_bounded(&constant, DisturbanceModel::Constant, "gusts, constant");
+    assert_bounded(&ramp, DisturbanceModel::Ramp, "gusts, ramp");
+    assert!(ramp.mean_formation_error_m < 0.3 * constant.mean_formation_error_m);
+    assert!(ramp.mean_velocity_error_mps < 0.6 * constant.mean_velocity_error_mps);
+    let nan = rejection(DisturbanceModel::Ramp, 0.3, VelocityFields::Nan, 30.0);
+    let worst = largest_difference_m(&ramp, &nan);
+    assert!(
+        worst <= 1e-9,
+        "NaN velocity fields changed the gusty flight by {worst} m"
     );
-    assert!(on.max_formation_error_m < 0.5 * off.max_formation_error_m);
-    assert!(on.max_velocity_error_mps < 0.5 * off.max_velocity_error_mps);
-    assert_eq!(on.law_errors, 0);
-    assert!(on.all_in_law_throughout);
 }

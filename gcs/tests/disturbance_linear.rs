@@ -6,8 +6,8 @@
 //! anchors (they sit at exactly 1).
 
 use gcs::law::{
-    Common, CtrlState, Edge, FormationGraph, FormationLaw, Gains, Measurement, ObserverConfig,
-    Quat, RefSample, VehicleModel,
+    Common, CtrlState, DisturbanceModel, Edge, FormationGraph, FormationLaw, Gains, Measurement,
+    ObserverConfig, Quat, RefSample, VehicleModel,
 };
 use nalgebra::{DMatrix, DVector, Matrix3, UnitQuaternion, Vector3};
 
@@ -43,7 +43,23 @@ struct Loop {
     held: Vec<(V3, f64)>,
 }
 
-fn law(bandwidth_radps: f64) -> FormationLaw {
+/// One closed loop to check: Table I's gains, the paper's edge weight, and this observer.
+#[derive(Clone, Copy, Debug)]
+struct Case {
+    bandwidth_radps: f64,
+    model: DisturbanceModel,
+}
+
+impl Case {
+    fn paper(bandwidth_radps: f64, model: DisturbanceModel) -> Self {
+        Case {
+            bandwidth_radps,
+            model,
+        }
+    }
+}
+
+fn law(case: Case) -> FormationLaw {
     let names = (1..=N).map(|i| format!("uav{i}")).collect();
     let offsets = vec![
         V3::new(2.0, 2.0, 0.0),
@@ -63,8 +79,9 @@ fn law(bandwidth_radps: f64) -> FormationLaw {
     };
     let mut l = FormationLaw::new(graph, Gains::paper(), vec![model; N]).unwrap();
     l.set_observer(Some(ObserverConfig {
-        bandwidth_radps,
+        bandwidth_radps: case.bandwidth_radps,
         max_mps2: 2.5,
+        model: case.model,
     }))
     .unwrap();
     l
@@ -118,7 +135,7 @@ fn tick(law: &mut FormationLaw, s: &Loop) -> Loop {
 }
 
 const PER_BODY: usize = 13;
-const PER_CTRL: usize = 24;
+const PER_CTRL: usize = 27;
 const PER_HELD: usize = 4;
 const DIM: usize = N * (PER_BODY + PER_CTRL + PER_HELD);
 
@@ -142,6 +159,7 @@ fn flatten(s: &Loop, eq: &Loop) -> DVector<f64> {
             c.obs.p_hat,
             c.obs.v_hat,
             c.obs.d_hat,
+            c.obs.s_hat,
         ] {
             x.extend(v.iter());
         }
@@ -179,6 +197,7 @@ fn unflatten(x: &DVector<f64>, eq: &Loop) -> Loop {
             &mut c.obs.p_hat,
             &mut c.obs.v_hat,
             &mut c.obs.d_hat,
+            &mut c.obs.s_hat,
         ]
         .into_iter()
         .enumerate()
@@ -227,8 +246,8 @@ fn converged(law: &mut FormationLaw) -> Loop {
     s
 }
 
-fn spectral_radius_without_translations(bandwidth_radps: f64) -> (f64, usize) {
-    let mut l = law(bandwidth_radps);
+fn spectral_radius_without_translations(case: Case) -> (f64, usize) {
+    let mut l = law(case);
     let eq = converged(&mut l);
     // Settled: one more tick changes nothing but the translation-free parts by rounding.
     let x0 = flatten(&eq, &eq);
@@ -269,19 +288,44 @@ fn spectral_radius_without_translations(bandwidth_radps: f64) -> (f64, usize) {
     (rest, unit)
 }
 
-#[test]
-fn the_closed_loop_with_the_estimate_is_stable_about_the_converged_formation() {
-    for bw in [1.0, 2.0, 3.0, 5.0, 8.0, 12.0] {
-        let (rho, unit) = spectral_radius_without_translations(bw);
+/// Every case must be stable: exactly the three translations at `|z| = 1`, every other mode
+/// inside the unit circle.
+fn assert_stable(cases: &[Case]) {
+    for &case in cases {
+        let (rho, unit) = spectral_radius_without_translations(case);
         eprintln!(
-            "bandwidth {bw:>4} rad/s: spectral radius {rho:.6} (|z| = 1: {unit} modes), \
-             slowest time constant {:.1} s",
+            "{case:?}: spectral radius {rho:.6} (|z| = 1: {unit} modes), slowest time constant {:.1} s",
             -TICK_S / rho.ln()
         );
+        // The constant model never moves `ŝ`: its 3 N components are modes at exactly 1 that
+        // nothing else sees.
+        let expected = match case.model {
+            DisturbanceModel::Constant => 3 + 3 * N,
+            DisturbanceModel::Ramp => 3,
+        };
         assert_eq!(
-            unit, 3,
-            "bandwidth {bw}: expected exactly the 3 translations at |z| = 1"
+            unit, expected,
+            "{case:?}: expected exactly the 3 translations (and any unused ŝ) at |z| = 1"
         );
-        assert!(rho < 1.0, "bandwidth {bw} rad/s: unstable mode |z| = {rho}");
+        assert!(rho < 1.0, "{case:?}: unstable mode |z| = {rho}");
     }
+}
+
+#[test]
+fn the_closed_loop_with_the_estimate_is_stable_about_the_converged_formation() {
+    let cases: Vec<Case> = [1.0, 2.0, 3.0, 5.0, 8.0, 12.0]
+        .iter()
+        .map(|&w| Case::paper(w, DisturbanceModel::Constant))
+        .collect();
+    assert_stable(&cases);
+}
+
+#[test]
+fn the_ramp_model_is_stable_up_to_its_bandwidth_limit() {
+    let max = DisturbanceModel::Ramp.max_bandwidth_radps();
+    let cases: Vec<Case> = [1.0, 3.0, 5.0, 8.0, max]
+        .iter()
+        .map(|&w| Case::paper(w, DisturbanceModel::Ramp))
+        .collect();
+    assert_stable(&cases);
 }

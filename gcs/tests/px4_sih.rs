@@ -6,6 +6,7 @@
 
 mod support;
 
+use gcs::law::{DisturbanceModel, ObserverConfig};
 use gcs::service::Config;
 use nalgebra::Vector3;
 use support::lockstep::LockstepFlight;
@@ -17,11 +18,10 @@ type V3 = Vector3<f64>;
 const PX4_SITL: &str = include_str!("../../config/px4-sitl.toml");
 
 /// Climb rate and worst formation error over law time 20..40 s.
-fn fly(estimate: bool) -> (f64, f64, V3) {
+fn fly(observer: Option<ObserverConfig>) -> (f64, f64, V3) {
     let mut cfg = Config::parse(PX4_SITL).unwrap();
-    if !estimate {
-        cfg.observer = None;
-    }
+    cfg.observer = observer;
+    cfg.check_derived().expect("a valid configuration");
     // Every SIH instance starts on one spot; here they start there in the air (a lockstep run
     // skips the takeoff, which the UDP flight tests cover).
     let sim = SimConfig {
@@ -57,13 +57,31 @@ fn fly(estimate: bool) -> (f64, f64, V3) {
     (-(z1 - z0) / 20.0, worst, v / n)
 }
 
+/// The shipped estimate, and each model at the bandwidth the configuration's comments offer.
 #[test]
 fn with_the_estimate_the_sih_formation_holds_5_cm_and_climbs_within_2_cm_per_s() {
-    let (climb, fe, v) = fly(true);
-    eprintln!("estimate on: climb {climb:.4} m/s (v_d 0.5), worst formation error {fe:.4} m, mean velocity {:.4?}", v.as_slice());
-    assert!((climb - 0.5).abs() < 0.02, "climb rate {climb} m/s");
-    assert!(fe < 0.05, "formation error {fe} m");
-    assert!(v.xy().norm() < 0.02, "horizontal drift {:?}", v.xy());
+    let shipped = Config::parse(PX4_SITL).unwrap().observer;
+    assert!(
+        shipped.is_some(),
+        "config/px4-sitl.toml flies with the estimate"
+    );
+    let constant = ObserverConfig {
+        bandwidth_radps: 3.0,
+        max_mps2: 1.5,
+        model: DisturbanceModel::Constant,
+    };
+    let ramp = ObserverConfig {
+        bandwidth_radps: 8.0,
+        model: DisturbanceModel::Ramp,
+        ..constant
+    };
+    for o in [shipped, Some(constant), Some(ramp)] {
+        let (climb, fe, v) = fly(o);
+        eprintln!("estimate {o:?}: climb {climb:.4} m/s (v_d 0.5), worst formation error {fe:.4} m, mean velocity {:.4?}", v.as_slice());
+        assert!((climb - 0.5).abs() < 0.02, "{o:?}: climb rate {climb} m/s");
+        assert!(fe < 0.05, "{o:?}: formation error {fe} m");
+        assert!(v.xy().norm() < 0.02, "{o:?}: horizontal drift {:?}", v.xy());
+    }
 }
 
 #[test]
@@ -72,7 +90,7 @@ fn without_the_estimate_the_sih_formation_climbs_at_the_predicted_fraction_of_v_
     let g = cfg.gains;
     let c = 1.0; // SIH_KDV / mass, 1/s
     let predicted = 0.5 / (1.0 + g.lambda * c / g.k_d);
-    let (climb, fe, _) = fly(false);
+    let (climb, fe, _) = fly(None);
     eprintln!("estimate off: climb {climb:.4} m/s, predicted {predicted:.4} m/s; worst formation error {fe:.4} m");
     assert!(
         (climb - predicted).abs() < 0.1 * predicted,

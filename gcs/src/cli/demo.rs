@@ -12,7 +12,7 @@ use nalgebra::{Matrix3, Vector3};
 use vehicle_sim::{PortScheme, SimConfig, Simulator};
 
 use super::{check, ApiArgs, Exit, DURATION};
-use crate::law::{ObserverConfig, ReferenceKind};
+use crate::law::{DisturbanceModel, ObserverConfig, ReferenceKind};
 use crate::service::config::{LinkAddress, Range};
 use crate::service::handle::ReferenceRequest;
 use crate::service::{Config, Service, ServiceHandle, ServiceOptions};
@@ -121,6 +121,7 @@ fn ground_config(offset: u32, sim: &vehicle_sim::SimHandle) -> anyhow::Result<Co
     cfg.observer = Some(ObserverConfig {
         bandwidth_radps: 3.0,
         max_mps2: 1.5,
+        model: DisturbanceModel::Constant,
     });
     cfg.check_derived()
         .map_err(|e| anyhow::anyhow!("built-in ground demo config: {e}"))?;

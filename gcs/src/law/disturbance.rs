@@ -9,7 +9,12 @@
 //! `p̂̇ = v̂ + 3ω (p − p̂)`, `v̂̇ = a_c + d̂ + 3ω² (p − p̂)`, `d̂̇ = ω³ (p − p̂)`,
 //! with `a_c = g e3 − (T/m) R(q)ᵀ e3`,
 //!
-//! whose error dynamics have the triple pole `−ω` (`ω` the configured bandwidth). The law's
+//! whose error dynamics have the triple pole `−ω` (`ω` the configured bandwidth). That model
+//! takes `d` as constant and lags a changing one by about `3ḋ/ω`; the `ramp` model adds an
+//! estimate `ŝ` of `ḋ` (`d̂̇ = ŝ + 4ω³ (p − p̂)`, `ŝ̇ = ω⁴ (p − p̂)`, gains `4ω, 6ω²` on the first
+//! two), with the quadruple pole `−ω`: its error is of second order in `s/ω` (about `6 s²/ω²`
+//! below the bandwidth) instead of first, which is what gusts and a wandering estimator bias
+//! need (docs/disturbance.md §2). The law's
 //! intermediary control is then realised as `F − sat(d̂)` (`sat` limits the norm to `max_mps2`),
 //! so that the plant sees `F + (d − sat(d̂))` and, once `d̂ = d`, the paper's closed loop again.
 //! The estimate enters the thrust and the desired attitude, not the feedforward rate
@@ -23,26 +28,62 @@ use serde::{Deserialize, Serialize};
 type V3 = Vector3<f64>;
 type M3 = Matrix3<f64>;
 
-/// Largest observer bandwidth accepted, rad/s. The closed loop at 50 Hz with a 50 ms rate loop,
-/// 50 ms motor lag and a tick of setpoint delay stays stable to 12 rad/s and is unstable at 20
-/// (gcs/tests/disturbance_linear.rs); beyond 15 the margin is gone.
-pub const MAX_BANDWIDTH_RADPS: f64 = 15.0;
+/// How the observer models the disturbance between measurements.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DisturbanceModel {
+    /// `ḋ = 0`: states `p̂, v̂, d̂`, triple pole.
+    #[default]
+    Constant,
+    /// `d̈ = 0`: states `p̂, v̂, d̂, ŝ` (`ŝ` estimates `ḋ`), quadruple pole.
+    Ramp,
+}
+
+impl DisturbanceModel {
+    /// Largest bandwidth accepted, rad/s. The closed loop at 50 Hz with a 50 ms rate loop, 50 ms
+    /// motor lag and a tick of setpoint delay (gcs/tests/disturbance_linear.rs) stays stable to
+    /// 12 rad/s and is unstable at 20 with the constant model; with the ramp model, whose four
+    /// poles leave less phase, it is stable to 10 and no longer settles at 11, so its limit
+    /// keeps 1 rad/s of margin (docs/disturbance.md §4).
+    pub fn max_bandwidth_radps(self) -> f64 {
+        match self {
+            DisturbanceModel::Constant => 15.0,
+            DisturbanceModel::Ramp => 9.0,
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            DisturbanceModel::Constant => "constant",
+            DisturbanceModel::Ramp => "ramp",
+        }
+    }
+}
 
 /// The `[disturbance]` settings.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ObserverConfig {
-    /// `ω` of the observer's triple pole, rad/s.
+    /// `ω` of the observer's multiple pole, rad/s.
     pub bandwidth_radps: f64,
     /// Largest `‖sat(d̂)‖` fed to the law, m/s².
     pub max_mps2: f64,
+    /// What the observer assumes of `d` between measurements.
+    #[serde(default)]
+    pub model: DisturbanceModel,
 }
 
 /// Why observer settings cannot be used.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum ObserverError {
-    #[error("bandwidth_radps = {0} must be finite and in (0, {MAX_BANDWIDTH_RADPS}] rad/s")]
-    Bandwidth(f64),
+    #[error(
+        "bandwidth_radps = {value} must be finite and in (0, {max}] rad/s with the {model} model"
+    )]
+    Bandwidth {
+        value: f64,
+        max: f64,
+        model: &'static str,
+    },
     #[error("max_mps2 = {0} must be finite and in [0, g)")]
     Max(f64),
 }
@@ -51,11 +92,16 @@ impl ObserverConfig {
     /// Checks the settings against gravity `g_mps2` (the compensation alone must not be able to
     /// cancel gravity, or (8) could fail).
     pub fn validate(&self, g_mps2: f64) -> Result<(), ObserverError> {
+        let max = self.model.max_bandwidth_radps();
         if !(self.bandwidth_radps.is_finite()
             && self.bandwidth_radps > 0.0
-            && self.bandwidth_radps <= MAX_BANDWIDTH_RADPS)
+            && self.bandwidth_radps <= max)
         {
-            return Err(ObserverError::Bandwidth(self.bandwidth_radps));
+            return Err(ObserverError::Bandwidth {
+                value: self.bandwidth_radps,
+                max,
+                model: self.model.name(),
+            });
         }
         if !(self.max_mps2.is_finite() && self.max_mps2 >= 0.0 && self.max_mps2 < g_mps2) {
             return Err(ObserverError::Max(self.max_mps2));
@@ -63,20 +109,27 @@ impl ObserverConfig {
         Ok(())
     }
 
-    /// Gains `(l1, l2, l3) = (3ω, 3ω², ω³)`: `(s + ω)³` as the error's characteristic polynomial.
+    /// Gains `(l1, l2, l3, l4)`: `(3ω, 3ω², ω³, 0)` for the constant model, `(s + ω)³` as the
+    /// error's characteristic polynomial; `(4ω, 6ω², 4ω³, ω⁴)` for the ramp model, `(s + ω)⁴`.
     #[inline]
-    pub fn gains(&self) -> (f64, f64, f64) {
+    pub fn gains(&self) -> [f64; 4] {
         let w = self.bandwidth_radps;
-        (3.0 * w, 3.0 * w * w, w * w * w)
+        let w2 = w * w;
+        match self.model {
+            DisturbanceModel::Constant => [3.0 * w, 3.0 * w2, w2 * w, 0.0],
+            DisturbanceModel::Ramp => [4.0 * w, 6.0 * w2, 4.0 * w2 * w, w2 * w2],
+        }
     }
 }
 
-/// The observer's state for one vehicle: position, velocity and disturbance estimates.
+/// The observer's state for one vehicle: position, velocity and disturbance estimates, and the
+/// estimate of the disturbance's rate (zero throughout with the constant model).
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct ObserverState {
     pub p_hat: V3,
     pub v_hat: V3,
     pub d_hat: V3,
+    pub s_hat: V3,
 }
 
 impl ObserverState {
@@ -87,6 +140,7 @@ impl ObserverState {
             p_hat: *p_m,
             v_hat: *v_guess_mps,
             d_hat: V3::zeros(),
+            s_hat: V3::zeros(),
         }
     }
 }
@@ -111,15 +165,41 @@ pub fn commanded_accel(g_mps2: f64, thrust_n: f64, mass_kg: f64, r_q: &M3) -> V3
     V3::new(0.0, 0.0, g_mps2) - z_body_in_ned * (thrust_n / mass_kg)
 }
 
-/// The observer's time derivative at measured position `p_m` under commanded acceleration `a_c`.
+/// The observer's time derivative at measured position `p_m`, held for `held_s` so far in the
+/// step, under commanded acceleration `a_c`.
+///
+/// The ramp model compares `p̂` with the measurement carried forward by its own `v̂` over the
+/// hold: a measurement held over a step is a sawtooth against a moving `p̂`, and the ramp
+/// model's extra integration turns that sawtooth into a bias of `d̂` proportional to the speed
+/// (docs/disturbance.md §2). The constant model is left as it was validated.
 #[inline]
-pub fn state_dot(cfg: &ObserverConfig, s: &ObserverState, p_m: &V3, a_c: &V3) -> ObserverState {
-    let (l1, l2, l3) = cfg.gains();
-    let e = p_m - s.p_hat;
-    ObserverState {
-        p_hat: s.v_hat + e * l1,
-        v_hat: a_c + s.d_hat + e * l2,
-        d_hat: e * l3,
+pub fn state_dot(
+    cfg: &ObserverConfig,
+    s: &ObserverState,
+    p_m: &V3,
+    held_s: f64,
+    a_c: &V3,
+) -> ObserverState {
+    let [l1, l2, l3, l4] = cfg.gains();
+    match cfg.model {
+        DisturbanceModel::Constant => {
+            let e = p_m - s.p_hat;
+            ObserverState {
+                p_hat: s.v_hat + e * l1,
+                v_hat: a_c + s.d_hat + e * l2,
+                d_hat: e * l3,
+                s_hat: V3::zeros(),
+            }
+        }
+        DisturbanceModel::Ramp => {
+            let e = p_m + s.v_hat * held_s - s.p_hat;
+            ObserverState {
+                p_hat: s.v_hat + e * l1,
+                v_hat: a_c + s.d_hat + e * l2,
+                d_hat: s.s_hat + e * l3,
+                s_hat: e * l4,
+            }
+        }
     }
 }
 
@@ -131,29 +211,73 @@ mod tests {
         ObserverConfig {
             bandwidth_radps: 3.0,
             max_mps2: 2.0,
+            model: DisturbanceModel::Constant,
         }
     }
 
-    /// Integrates the observer along a known trajectory with a constant disturbance: the
-    /// estimate converges to it, from positions and the commanded acceleration alone.
-    #[test]
-    fn a_constant_disturbance_is_recovered_from_positions() {
-        let c = cfg();
-        let d_true = V3::new(-0.7, 0.3, 0.5);
+    /// Integrates the observer for `t_s` along a trajectory driven by `a_c` and the disturbance
+    /// `d(t)` (forward Euler, 0.1 ms); returns the final state, the disturbance of the last step
+    /// and the true velocity.
+    fn track(c: &ObserverConfig, d: impl Fn(f64) -> V3, t_s: f64) -> (ObserverState, V3, V3) {
         let a_c = V3::new(0.2, 0.0, -0.1);
         let (mut p, mut v) = (V3::new(1.0, 2.0, -3.0), V3::new(0.5, -0.2, 0.0));
         let mut s = ObserverState::engage(&p, &V3::zeros());
-        let dt = 1e-3;
-        for _ in 0..10_000 {
-            let ds = state_dot(&c, &s, &p, &a_c);
+        let dt = 1e-4;
+        let steps = (t_s / dt).round() as usize;
+        for i in 0..steps {
+            let ds = state_dot(c, &s, &p, 0.0, &a_c);
             s.p_hat += ds.p_hat * dt;
             s.v_hat += ds.v_hat * dt;
             s.d_hat += ds.d_hat * dt;
-            v += (a_c + d_true) * dt;
+            s.s_hat += ds.s_hat * dt;
+            v += (a_c + d(i as f64 * dt)) * dt;
             p += v * dt;
         }
-        assert!((s.d_hat - d_true).norm() < 1e-3, "d̂ = {:?}", s.d_hat);
-        assert!((s.v_hat - v).norm() < 1e-3);
+        (s, d((steps - 1) as f64 * dt), v)
+    }
+
+    /// A constant disturbance is recovered from positions and the commanded acceleration alone,
+    /// by either model.
+    #[test]
+    fn a_constant_disturbance_is_recovered_from_positions() {
+        let d_true = V3::new(-0.7, 0.3, 0.5);
+        for model in [DisturbanceModel::Constant, DisturbanceModel::Ramp] {
+            let (s, d, v) = track(&ObserverConfig { model, ..cfg() }, |_| d_true, 10.0);
+            assert!((s.d_hat - d).norm() < 1e-3, "{model:?}: d̂ = {:?}", s.d_hat);
+            assert!((s.v_hat - v).norm() < 1e-3, "{model:?}");
+            assert!(s.s_hat.norm() < 1e-3, "{model:?}: ŝ = {:?}", s.s_hat);
+        }
+    }
+
+    /// A disturbance changing at a constant rate: the constant model lags it by `3ḋ/ω` (the
+    /// first-order error of its transfer function; 1 % for the Euler steps), the ramp model
+    /// catches it and its rate.
+    #[test]
+    fn a_ramp_is_lagged_by_the_constant_model_and_caught_by_the_ramp_model() {
+        let rate = V3::new(0.1, -0.05, 0.02);
+        let d = |t: f64| V3::new(-0.7, 0.3, 0.5) + rate * t;
+        let (s, d_end, _) = track(&cfg(), d, 10.0);
+        let lag = d_end - s.d_hat;
+        let expected = rate * (3.0 / cfg().bandwidth_radps);
+        assert!(
+            (lag - expected).norm() < 0.01 * expected.norm(),
+            "constant model lags by {lag:?}, expected {expected:?}"
+        );
+        let ramp = ObserverConfig {
+            model: DisturbanceModel::Ramp,
+            ..cfg()
+        };
+        let (s, d_end, _) = track(&ramp, d, 10.0);
+        assert!(
+            (s.d_hat - d_end).norm() < 1e-4,
+            "ramp model: d̂ − d = {:?}",
+            s.d_hat - d_end
+        );
+        assert!(
+            (s.s_hat - rate).norm() < 1e-4,
+            "ramp model: ŝ = {:?}",
+            s.s_hat
+        );
     }
 
     #[test]
@@ -183,5 +307,22 @@ mod tests {
         }
         .validate(9.8)
         .is_err());
+        for model in [DisturbanceModel::Constant, DisturbanceModel::Ramp] {
+            let at = |w: f64| {
+                ObserverConfig {
+                    bandwidth_radps: w,
+                    model,
+                    ..cfg()
+                }
+                .validate(9.8)
+            };
+            let max = model.max_bandwidth_radps();
+            assert!(at(max).is_ok());
+            let err = at(max * 1.01).unwrap_err().to_string();
+            assert!(
+                err.contains(model.name()) && err.contains(&format!("{max}")),
+                "{err}"
+            );
+        }
     }
 }

@@ -94,6 +94,7 @@ impl CtrlState {
                 p_hat: self.obs.p_hat + d.obs.p_hat * h,
                 v_hat: self.obs.v_hat + d.obs.v_hat * h,
                 d_hat: self.obs.d_hat + d.obs.d_hat * h,
+                s_hat: self.obs.s_hat + d.obs.s_hat * h,
             },
         }
     }
@@ -108,6 +109,7 @@ impl CtrlState {
             self.obs.p_hat,
             self.obs.v_hat,
             self.obs.d_hat,
+            self.obs.s_hat,
         ]
         .iter()
         .all(|v| v.iter().all(|x| x.is_finite()))
@@ -328,6 +330,8 @@ struct Inputs<'a> {
     refs: &'a [RefSample],
     offsets: &'a [V3],
     flown_thrust_n: &'a [f64],
+    /// How long the measurements have been held at this evaluation, s (0 at a step's start).
+    held_s: f64,
 }
 
 impl FormationLaw {
@@ -498,7 +502,7 @@ impl FormationLaw {
     ) -> Result<(), LawError> {
         self.check_lengths(meas, states)?;
         self.sample_plan(plan, t_s);
-        self.evaluate_at(mode, meas, states)?;
+        self.evaluate_at(mode, meas, states, 0.0)?;
         self.note_flown_thrust();
         Ok(())
     }
@@ -525,6 +529,7 @@ impl FormationLaw {
         mode: OutputMode,
         meas: &[Measurement],
         states: &[CtrlState],
+        held_s: f64,
     ) -> Result<(), LawError> {
         if mode == OutputMode::Torque && self.observer.is_some() {
             return Err(LawError::ObserverInTorqueMode);
@@ -540,6 +545,7 @@ impl FormationLaw {
                 refs: &self.refs,
                 offsets: &self.offsets,
                 flown_thrust_n: &self.flown_thrust_n,
+                held_s,
             },
             meas,
             states,
@@ -584,7 +590,7 @@ impl FormationLaw {
                 }
             }
             let stage = std::mem::take(&mut self.stage);
-            let r = self.evaluate_at(OutputMode::Rate, meas, &stage);
+            let r = self.evaluate_at(OutputMode::Rate, meas, &stage, stage_scales[s]);
             self.stage = stage;
             r?;
             for j in 0..n {
@@ -609,7 +615,7 @@ impl FormationLaw {
             self.next[j] = next;
         }
         let next = std::mem::take(&mut self.next);
-        let r = self.evaluate_at(OutputMode::Rate, meas, &next);
+        let r = self.evaluate_at(OutputMode::Rate, meas, &next, h);
         if r.is_ok() {
             states.copy_from_slice(&next);
             self.note_flown_thrust();
@@ -672,8 +678,8 @@ fn evaluate_into(
             &s.theta_dot,
             &theta_ddot,
         );
-        // The realised control: F − sat(d̂). Its rate feeds forward Ḟ only: d̂̇ = ω³ (p − p̂)
-        // is the observer's innovation, and at the instant the setpoint is computed the held
+        // The realised control: F − sat(d̂). Its rate feeds forward Ḟ only: d̂̇ is (or, with
+        // the ramp model, contains) the observer's innovation, and at the instant the setpoint is computed the held
         // measurement is a tick and a latency older than p̂, so feeding it forward as a body
         // rate biases the attitude (docs/disturbance.md §3).
         let (d_comp, f_cmd, f_cmd_dot) = match observer {
@@ -718,7 +724,7 @@ fn evaluate_into(
                     ex.thrust_n.clamp(0.0, model.thrust_max_n)
                 };
                 let a_c = disturbance::commanded_accel(g.g_mps2, thrust_n, model.mass_kg, &r_q);
-                disturbance::state_dot(o, &s.obs, &m.p_m, &a_c)
+                disturbance::state_dot(o, &s.obs, &m.p_m, inputs.held_s, &a_c)
             }
             None => ObserverState::default(),
         };

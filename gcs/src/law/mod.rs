@@ -21,7 +21,7 @@ pub mod quat;
 pub mod reference;
 pub mod translational;
 
-pub use disturbance::{ObserverConfig, ObserverState};
+pub use disturbance::{DisturbanceModel, ObserverConfig, ObserverState};
 pub use formation::{
     Common, CtrlState, Eval, FormationLaw, LawError, Measurement, OutputMode, Plan, VehicleModel,
 };

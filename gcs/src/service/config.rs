@@ -9,7 +9,8 @@ use nalgebra::{Matrix3, Vector3};
 use serde::Deserialize;
 
 use crate::law::{
-    Edge, FormationGraph, Gains, ObserverConfig, ReferenceGenerator, ReferenceKind, VehicleModel,
+    DisturbanceModel, Edge, FormationGraph, Gains, ObserverConfig, ReferenceGenerator,
+    ReferenceKind, VehicleModel,
 };
 
 /// A configuration problem: which key, and why.
@@ -142,6 +143,8 @@ struct RawDisturbance {
     bandwidth_radps: f64,
     #[serde(default = "default_max_disturbance")]
     max_mps2: f64,
+    #[serde(default)]
+    model: DisturbanceModel,
 }
 
 fn default_bandwidth() -> f64 {
@@ -409,6 +412,7 @@ impl Config {
                 let o = ObserverConfig {
                     bandwidth_radps: d.bandwidth_radps,
                     max_mps2: d.max_mps2,
+                    model: d.model,
                 };
                 o.validate(gains.g_mps2)
                     .map_err(|e| bad("disturbance", e.to_string()))?;
@@ -678,6 +682,53 @@ mod tests {
             assert_eq!(v.thrust_max_n, 20.0);
             assert_eq!(v.mass_kg, 1.0);
         }
+    }
+
+    #[test]
+    fn the_disturbance_model_is_chosen_by_name_and_bounds_its_bandwidth() {
+        let sitl = |model: &str, bw: f64| {
+            let line = SITL
+                .lines()
+                .find(|l| l.starts_with("bandwidth_radps"))
+                .expect("px4-sitl.toml sets bandwidth_radps");
+            let text = SITL.replacen(line, &format!("bandwidth_radps = {bw}\n{model}"), 1);
+            // The shipped file may name its model already: keep one line of each key.
+            let mut seen = false;
+            let text: String = text
+                .lines()
+                .filter(|l| {
+                    if l.starts_with("model =") {
+                        let keep = !seen;
+                        seen = true;
+                        keep
+                    } else {
+                        true
+                    }
+                })
+                .map(|l| format!("{l}\n"))
+                .collect();
+            Config::parse(&text)
+        };
+        let ramp = sitl("model = \"ramp\"", 8.0).unwrap().observer.unwrap();
+        assert_eq!(ramp.model, DisturbanceModel::Ramp);
+        assert_eq!(ramp.bandwidth_radps, 8.0);
+        let constant = sitl("model = \"constant\"", 12.0)
+            .unwrap()
+            .observer
+            .unwrap();
+        assert_eq!(constant.model, DisturbanceModel::Constant);
+        let e = sitl("model = \"ramp\"", 12.0).unwrap_err();
+        assert_eq!(e.key, "disturbance");
+        assert!(
+            e.reason.contains("(0, 9]") && e.reason.contains("ramp"),
+            "{e}"
+        );
+        let e = sitl("model = \"quadratic\"", 3.0).unwrap_err();
+        assert!(
+            e.key.starts_with("line") && e.key.contains("disturbance.model"),
+            "{e}"
+        );
+        assert!(e.reason.contains("quadratic"), "{e}");
     }
 
     fn with(replace: &str, by: &str) -> Result<Config, ConfigError> {
