@@ -1,5 +1,6 @@
 //! One rate-mode law step (RK4 of the controller state plus the setpoint evaluation, what the
-//! service does every tick) for N vehicles on ring and random connected graphs.
+//! service does every tick) for N vehicles on ring and random connected graphs, and on the ring
+//! with the disturbance estimate's ramp model (what `config/px4-sitl.toml` flies).
 //! Target: under 2 µs per vehicle per step. Run: `cargo bench -p gcs --bench law`.
 //!
 //! Before a configuration is timed it is validated: every vehicle must be active in the law, and
@@ -10,8 +11,8 @@
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 use gcs::law::{
-    Common, CtrlState, Edge, FormationGraph, FormationLaw, Gains, Measurement, Quat, ReferenceKind,
-    VehicleModel,
+    Common, CtrlState, DisturbanceModel, Edge, FormationGraph, FormationLaw, Gains, Measurement,
+    ObserverConfig, Quat, ReferenceKind, VehicleModel,
 };
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 
@@ -100,8 +101,17 @@ fn check_vehicles(id: &str, when: &str, law: &FormationLaw, states: &[CtrlState]
 
 fn bench_rate_step(c: &mut Criterion) {
     let mut group = c.benchmark_group("rate_step");
+    let ramp = ObserverConfig {
+        bandwidth_radps: 6.0,
+        max_mps2: 1.5,
+        model: DisturbanceModel::Ramp,
+    };
     for &n in &[4usize, 100, 1000] {
-        for random in [false, true] {
+        for (name, random, observer) in [
+            ("ring", false, None),
+            ("random", true, None),
+            ("ring_ramp_estimate", false, Some(ramp)),
+        ] {
             let mut rng = Lcg(42);
             let g = graph(n, random, &mut rng);
             let model = VehicleModel {
@@ -110,6 +120,7 @@ fn bench_rate_step(c: &mut Criterion) {
                 thrust_max_n: 30.0,
             };
             let mut law = FormationLaw::new(g, Gains::paper(), vec![model; n]).unwrap();
+            law.set_observer(observer).unwrap();
             let meas: Vec<Measurement> = (0..n)
                 .map(|_| Measurement {
                     p_m: Vector3::new(
@@ -129,7 +140,6 @@ fn bench_rate_step(c: &mut Criterion) {
                 meas.iter().map(|m| CtrlState::engage(&m.p_m)).collect();
             let reference = ReferenceKind::PaperSinusoid;
             let mut t = 0.0;
-            let name = if random { "random" } else { "ring" };
             let id = format!("rate_step/{name}/{n}");
             assert!(
                 law.active().iter().all(|&a| a),

@@ -687,25 +687,17 @@ mod tests {
     #[test]
     fn the_disturbance_model_is_chosen_by_name_and_bounds_its_bandwidth() {
         let sitl = |model: &str, bw: f64| {
-            let line = SITL
+            // The shipped file names its model already: keep only the one under test.
+            let text: String = SITL
                 .lines()
-                .find(|l| l.starts_with("bandwidth_radps"))
-                .expect("px4-sitl.toml sets bandwidth_radps");
-            let text = SITL.replacen(line, &format!("bandwidth_radps = {bw}\n{model}"), 1);
-            // The shipped file may name its model already: keep one line of each key.
-            let mut seen = false;
-            let text: String = text
-                .lines()
-                .filter(|l| {
-                    if l.starts_with("model =") {
-                        let keep = !seen;
-                        seen = true;
-                        keep
+                .filter(|l| !l.starts_with("model ="))
+                .map(|l| {
+                    if l.starts_with("bandwidth_radps") {
+                        format!("bandwidth_radps = {bw}\n{model}\n")
                     } else {
-                        true
+                        format!("{l}\n")
                     }
                 })
-                .map(|l| format!("{l}\n"))
                 .collect();
             Config::parse(&text)
         };
@@ -717,6 +709,8 @@ mod tests {
             .observer
             .unwrap();
         assert_eq!(constant.model, DisturbanceModel::Constant);
+        let default = sitl("", 3.0).unwrap().observer.unwrap();
+        assert_eq!(default.model, DisturbanceModel::Constant);
         let e = sitl("model = \"ramp\"", 12.0).unwrap_err();
         assert_eq!(e.key, "disturbance");
         assert!(
