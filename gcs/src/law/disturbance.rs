@@ -181,25 +181,17 @@ pub fn state_dot(
     a_c: &V3,
 ) -> ObserverState {
     let [l1, l2, l3, l4] = cfg.gains();
-    match cfg.model {
-        DisturbanceModel::Constant => {
-            let e = p_m - s.p_hat;
-            ObserverState {
-                p_hat: s.v_hat + e * l1,
-                v_hat: a_c + s.d_hat + e * l2,
-                d_hat: e * l3,
-                s_hat: V3::zeros(),
-            }
-        }
-        DisturbanceModel::Ramp => {
-            let e = p_m + s.v_hat * held_s - s.p_hat;
-            ObserverState {
-                p_hat: s.v_hat + e * l1,
-                v_hat: a_c + s.d_hat + e * l2,
-                d_hat: s.s_hat + e * l3,
-                s_hat: e * l4,
-            }
-        }
+    // The constant model has no rate state (l4 = 0 keeps ŝ at zero) and compares p̂ with the
+    // measurement as held.
+    let (e, s_hat) = match cfg.model {
+        DisturbanceModel::Constant => (p_m - s.p_hat, V3::zeros()),
+        DisturbanceModel::Ramp => (p_m + s.v_hat * held_s - s.p_hat, s.s_hat),
+    };
+    ObserverState {
+        p_hat: s.v_hat + e * l1,
+        v_hat: a_c + s.d_hat + e * l2,
+        d_hat: s_hat + e * l3,
+        s_hat: e * l4,
     }
 }
 

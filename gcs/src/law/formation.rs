@@ -679,9 +679,9 @@ fn evaluate_into(
             &theta_ddot,
         );
         // The realised control: F − sat(d̂). Its rate feeds forward Ḟ only: d̂̇ is (or, with
-        // the ramp model, contains) the observer's innovation, and at the instant the setpoint is computed the held
-        // measurement is a tick and a latency older than p̂, so feeding it forward as a body
-        // rate biases the attitude (docs/disturbance.md §3).
+        // the ramp model, contains) the observer's innovation, and at the instant the setpoint
+        // is computed the held measurement is a tick and a latency older than p̂, so feeding it
+        // forward as a body rate biases the attitude (docs/disturbance.md §3).
         let (d_comp, f_cmd, f_cmd_dot) = match observer {
             Some(o) => {
                 let d_comp = disturbance::saturate(&s.obs.d_hat, o.max_mps2);
