@@ -56,7 +56,19 @@ const MIXED: [Body; 4] = [
 ];
 
 fn config(observer: Option<ObserverConfig>, soft_gains: bool, thrust_max_n: f64) -> Config {
+    config_at(observer, soft_gains, thrust_max_n, 50.0)
+}
+
+/// The same at control rate `rate_hz` (telemetry asked for at that rate too).
+fn config_at(
+    observer: Option<ObserverConfig>,
+    soft_gains: bool,
+    thrust_max_n: f64,
+    rate_hz: f64,
+) -> Config {
     let mut cfg = demo_config_ephemeral();
+    cfg.rate_hz = rate_hz;
+    cfg.telemetry_rate_hz = rate_hz;
     cfg.reference = ReferenceKind::Constant { velocity_mps: V_D };
     if soft_gains {
         // Room under g for the compensation: √3 (kθ1 + kθ2) = 3.46 m/s² instead of 6.93.
@@ -370,7 +382,19 @@ fn rejection(
     fields: VelocityFields,
     window_s: f64,
 ) -> Settled {
-    let cfg = config(Some(observer(model)), true, 64.0 * 1.1);
+    fly_rejection(
+        rejection_config(observer(model), 50.0),
+        gust_std_mps,
+        fields,
+        window_s,
+    )
+}
+
+fn rejection_config(observer: ObserverConfig, rate_hz: f64) -> Config {
+    config_at(Some(observer), true, 64.0 * 1.1, rate_hz)
+}
+
+fn fly_rejection(cfg: Config, gust_std_mps: f64, fields: VelocityFields, window_s: f64) -> Settled {
     let wind = WindConfig {
         mean_ned_mps: [3.0, 0.0, 0.0],
         gust_std_mps,
@@ -381,8 +405,11 @@ fn rejection(
 }
 
 fn assert_bounded(s: &Settled, model: DisturbanceModel, label: &str) {
-    let cfg = config(Some(observer(model)), true, 64.0 * 1.1);
-    let report = gcs::service::gain_report(&cfg);
+    assert_bounded_with(s, &rejection_config(observer(model), 50.0), label);
+}
+
+fn assert_bounded_with(s: &Settled, cfg: &Config, label: &str) {
+    let report = gcs::service::gain_report(cfg);
     for (j, t) in report.thrust.iter().enumerate() {
         // The report's T^b already includes m·max_mps2 (the compensation's share).
         assert!(
@@ -437,9 +464,9 @@ fn with_the_estimate_wind_drag_mass_and_thrust_errors_are_rejected() {
 /// Gusts of 0.3 m/s std per axis with 2 s correlation, each vehicle its own, on equal vehicles
 /// with Table I's gains. Means over the last 30 s of the worst pair's formation error and the
 /// worst vehicle's velocity error, measured: the paper's law alone 0.83 m / 0.51 m/s, the
-/// constant model at 5 rad/s 0.36 m / 0.21 m/s, the ramp model at 8 rad/s 0.093 m / 0.105 m/s.
-/// The 5 cm / 5 cm/s is not reached: what is left is the paper's own stiffness against
-/// what the estimate misses below the loop's bandwidth (docs/disturbance.md §5).
+/// constant model at 5 rad/s 0.36 m / 0.21 m/s, the ramp model at 8 rad/s 0.093 m / 0.105 m/s
+/// (50 Hz), and at 125 Hz the ramp model at its limit of 18 rad/s 0.043 m / 0.052 m/s: the
+/// issue's 5 cm is reached there, its 5 cm/s not quite (docs/disturbance.md §5).
 #[test]
 fn gusts_are_cut_by_the_constant_model_and_cut_again_by_the_ramp_model() {
     let gusts = WindConfig {
@@ -447,26 +474,41 @@ fn gusts_are_cut_by_the_constant_model_and_cut_again_by_the_ramp_model() {
         gust_tau_s: 2.0,
         ..WindConfig::default()
     };
-    let run = |observer: Option<ObserverConfig>| {
+    let run = |observer: Option<ObserverConfig>, rate_hz: f64| {
         fly(
-            config(observer, false, 64.0),
+            config_at(observer, false, 64.0, rate_hz),
             sim(&EQUAL, gusts.clone(), VelocityFields::Real),
             60.0,
             30.0,
         )
     };
-    let off = run(None);
-    let constant = run(Some(ObserverConfig {
-        bandwidth_radps: 5.0,
-        max_mps2: 2.0,
-        model: DisturbanceModel::Constant,
-    }));
-    let ramp = run(Some(ObserverConfig {
-        bandwidth_radps: 8.0,
-        max_mps2: 2.0,
-        model: DisturbanceModel::Ramp,
-    }));
-    for (label, s) in [("off", &off), ("constant", &constant), ("ramp", &ramp)] {
+    let off = run(None, 50.0);
+    let constant = run(
+        Some(ObserverConfig {
+            bandwidth_radps: 5.0,
+            max_mps2: 2.0,
+            model: DisturbanceModel::Constant,
+        }),
+        50.0,
+    );
+    let ramp_at = |bandwidth_radps: f64, rate_hz: f64| {
+        run(
+            Some(ObserverConfig {
+                bandwidth_radps,
+                max_mps2: 2.0,
+                model: DisturbanceModel::Ramp,
+            }),
+            rate_hz,
+        )
+    };
+    let ramp = ramp_at(8.0, 50.0);
+    let fast = ramp_at(DisturbanceModel::Ramp.max_bandwidth_radps(125.0), 125.0);
+    for (label, s) in [
+        ("off", &off),
+        ("constant", &constant),
+        ("ramp", &ramp),
+        ("ramp at 18 rad/s and 125 Hz", &fast),
+    ] {
         eprintln!(
             "gusts, {label}: mean over the last 30 s of the worst formation error {:.3} m (max {:.3}), of the worst velocity error {:.3} m/s (max {:.3})",
             s.mean_formation_error_m, s.max_formation_error_m, s.mean_velocity_error_mps, s.max_velocity_error_mps
@@ -476,21 +518,40 @@ fn gusts_are_cut_by_the_constant_model_and_cut_again_by_the_ramp_model() {
     assert!(constant.mean_velocity_error_mps < 0.5 * off.mean_velocity_error_mps);
     assert!(ramp.mean_formation_error_m < 0.4 * constant.mean_formation_error_m);
     assert!(ramp.mean_velocity_error_mps < 0.7 * constant.mean_velocity_error_mps);
-    for s in [&constant, &ramp] {
+    assert!(
+        fast.mean_formation_error_m < 0.05,
+        "{} m",
+        fast.mean_formation_error_m
+    );
+    assert!(fast.mean_velocity_error_mps < 0.6 * ramp.mean_velocity_error_mps);
+    for s in [&constant, &ramp, &fast] {
         assert_eq!(s.law_errors, 0);
         assert!(s.all_in_law_throughout);
     }
 }
 
 /// The rejection flight with the gusts on top (means over the last 30 s, measured: the
-/// constant model 0.77 m / 0.31 m/s, the ramp model 0.149 m / 0.125 m/s; the 5 cm and
-/// 5 cm/s are not reached): thrust within `T^b + m·max_mps2`, (8) never broken, the ramp model
-/// well ahead, and NaN velocity fields change nothing.
+/// constant model 0.78 m / 0.32 m/s, the ramp model 0.151 m / 0.125 m/s at 50 Hz, and
+/// 0.068 m / 0.059 m/s at its limit of 18 rad/s at 125 Hz; the 5 cm and 5 cm/s are not
+/// reached): thrust within `T^b + m·max_mps2`, (8) never broken, the ramp model well ahead and
+/// further ahead at the faster rate, and NaN velocity fields change nothing.
 #[test]
 fn gusts_on_top_of_wind_and_model_errors_stay_bounded_and_the_ramp_model_cuts_them() {
     let constant = rejection(DisturbanceModel::Constant, 0.3, VelocityFields::Real, 30.0);
     let ramp = rejection(DisturbanceModel::Ramp, 0.3, VelocityFields::Real, 30.0);
-    for (label, s) in [("constant", &constant), ("ramp", &ramp)] {
+    let fast_cfg = rejection_config(
+        ObserverConfig {
+            bandwidth_radps: DisturbanceModel::Ramp.max_bandwidth_radps(125.0),
+            ..observer(DisturbanceModel::Ramp)
+        },
+        125.0,
+    );
+    let fast = fly_rejection(fast_cfg.clone(), 0.3, VelocityFields::Real, 30.0);
+    for (label, s) in [
+        ("constant", &constant),
+        ("ramp", &ramp),
+        ("ramp at 18 rad/s and 125 Hz", &fast),
+    ] {
         eprintln!(
             "wind, model errors and gusts, {label}: mean worst formation error {:.3} m (max {:.3}), mean worst velocity error {:.3} m/s (max {:.3}), peak thrust {:.1?} N",
             s.mean_formation_error_m, s.max_formation_error_m, s.mean_velocity_error_mps, s.max_velocity_error_mps, s.peak_thrust_n
@@ -500,6 +561,9 @@ fn gusts_on_top_of_wind_and_model_errors_stay_bounded_and_the_ramp_model_cuts_th
     assert_bounded(&ramp, DisturbanceModel::Ramp, "gusts, ramp");
     assert!(ramp.mean_formation_error_m < 0.3 * constant.mean_formation_error_m);
     assert!(ramp.mean_velocity_error_mps < 0.6 * constant.mean_velocity_error_mps);
+    assert_bounded_with(&fast, &fast_cfg, "gusts, ramp at 125 Hz");
+    assert!(fast.mean_formation_error_m < 0.6 * ramp.mean_formation_error_m);
+    assert!(fast.mean_velocity_error_mps < 0.6 * ramp.mean_velocity_error_mps);
     let nan = rejection(DisturbanceModel::Ramp, 0.3, VelocityFields::Nan, 30.0);
     let worst = largest_difference_m(&ramp, &nan);
     assert!(

@@ -14,8 +14,8 @@ use nalgebra::{DMatrix, DVector, Matrix3, UnitQuaternion, Vector3};
 type V3 = Vector3<f64>;
 
 const N: usize = 4;
-const TICK_S: f64 = 0.02;
-const SUB: usize = 10;
+/// Plant sub-step.
+const SUB_S: f64 = 0.002;
 const MASS_KG: f64 = 1.0;
 const DRAG_PER_S: f64 = 1.0;
 const RATE_TAU_S: f64 = 0.05;
@@ -41,6 +41,8 @@ struct Loop {
     ctrl: Vec<CtrlState>,
     /// (rate, thrust) sent last tick, flown during the next one.
     held: Vec<(V3, f64)>,
+    /// The control tick, s (a parameter: the linearisation leaves it out).
+    tick_s: f64,
 }
 
 /// One closed loop to check: Table I's gains, the paper's edge weight, and this observer.
@@ -48,6 +50,7 @@ struct Loop {
 struct Case {
     bandwidth_radps: f64,
     model: DisturbanceModel,
+    rate_hz: f64,
 }
 
 impl Case {
@@ -55,6 +58,7 @@ impl Case {
         Case {
             bandwidth_radps,
             model,
+            rate_hz: 50.0,
         }
     }
 }
@@ -103,21 +107,23 @@ fn tick(law: &mut FormationLaw, s: &Loop) -> Loop {
     let meas = measure(&s.bodies);
     let mut ctrl = s.ctrl.clone();
     let hold = Common(|_| RefSample::default());
-    law.step_rate(0.0, TICK_S, &hold, &meas, &mut ctrl).unwrap();
+    law.step_rate(0.0, s.tick_s, &hold, &meas, &mut ctrl)
+        .unwrap();
     let held = law
         .evals()
         .iter()
         .map(|e| (e.rate_sp, e.thrust_n.clamp(0.0, 20.0)))
         .collect();
     let wind = V3::from(WIND_MPS);
-    let h = TICK_S / SUB as f64;
+    let sub = (s.tick_s / SUB_S).round() as usize;
+    let h = s.tick_s / sub as f64;
     let bodies = s
         .bodies
         .iter()
         .zip(&s.held)
         .map(|(b, &(w_c, t_c))| {
             let mut b = *b;
-            for _ in 0..SUB {
+            for _ in 0..sub {
                 // Semi-implicit Euler at 2 ms is plenty for a linearisation of 20 ms steps.
                 b.w += (w_c - b.w) * (h / RATE_TAU_S);
                 b.thrust_n += (t_c - b.thrust_n) * (h / MOTOR_TAU_S);
@@ -131,11 +137,16 @@ fn tick(law: &mut FormationLaw, s: &Loop) -> Loop {
             b
         })
         .collect();
-    Loop { bodies, ctrl, held }
+    Loop {
+        bodies,
+        ctrl,
+        held,
+        tick_s: s.tick_s,
+    }
 }
 
 const PER_BODY: usize = 13;
-const PER_CTRL: usize = 27;
+const PER_CTRL: usize = 28;
 const PER_HELD: usize = 4;
 const DIM: usize = N * (PER_BODY + PER_CTRL + PER_HELD);
 
@@ -163,6 +174,7 @@ fn flatten(s: &Loop, eq: &Loop) -> DVector<f64> {
         ] {
             x.extend(v.iter());
         }
+        x.push(c.obs.tilt_loss_mps2);
     }
     for (w, t) in &s.held {
         x.extend(w.iter());
@@ -204,6 +216,7 @@ fn unflatten(x: &DVector<f64>, eq: &Loop) -> Loop {
         {
             *slot = v3(i + 3 * k);
         }
+        c.obs.tilt_loss_mps2 = x[i + 27];
         ctrl.push(c);
         i += PER_CTRL;
     }
@@ -212,11 +225,16 @@ fn unflatten(x: &DVector<f64>, eq: &Loop) -> Loop {
         held.push((v3(i), x[i + 3]));
         i += PER_HELD;
     }
-    Loop { bodies, ctrl, held }
+    Loop {
+        bodies,
+        ctrl,
+        held,
+        tick_s: eq.tick_s,
+    }
 }
 
 /// Flies from a hover near the formation until it has settled; returns the settled loop.
-fn converged(law: &mut FormationLaw) -> Loop {
+fn converged(law: &mut FormationLaw, tick_s: f64) -> Loop {
     let p0 = [
         V3::new(2.3, 1.8, -10.0),
         V3::new(-1.9, 2.2, -10.2),
@@ -239,8 +257,9 @@ fn converged(law: &mut FormationLaw) -> Loop {
         bodies,
         ctrl,
         held: vec![(V3::zeros(), MASS_KG * G); N],
+        tick_s,
     };
-    for _ in 0..(200.0 / TICK_S) as usize {
+    for _ in 0..(200.0 / tick_s) as usize {
         s = tick(law, &s);
     }
     s
@@ -248,7 +267,7 @@ fn converged(law: &mut FormationLaw) -> Loop {
 
 fn spectral_radius_without_translations(case: Case) -> (f64, usize) {
     let mut l = law(case);
-    let eq = converged(&mut l);
+    let eq = converged(&mut l, 1.0 / case.rate_hz);
     // Settled: one more tick changes nothing but the translation-free parts by rounding.
     let x0 = flatten(&eq, &eq);
     let x1 = flatten(&tick(&mut l, &eq), &eq);
@@ -295,7 +314,7 @@ fn assert_stable(cases: &[Case]) {
         let (rho, unit) = spectral_radius_without_translations(case);
         eprintln!(
             "{case:?}: spectral radius {rho:.6} (|z| = 1: {unit} modes), slowest time constant {:.1} s",
-            -TICK_S / rho.ln()
+            -1.0 / (case.rate_hz * rho.ln())
         );
         // The constant model never moves `ŝ`: its 3 N components are modes at exactly 1 that
         // nothing else sees.
@@ -313,19 +332,33 @@ fn assert_stable(cases: &[Case]) {
 
 #[test]
 fn the_closed_loop_with_the_estimate_is_stable_about_the_converged_formation() {
-    let cases: Vec<Case> = [1.0, 2.0, 3.0, 5.0, 8.0, 12.0]
+    let mut cases: Vec<Case> = [1.0, 2.0, 3.0, 5.0, 8.0, 12.0]
         .iter()
         .map(|&w| Case::paper(w, DisturbanceModel::Constant))
         .collect();
+    cases.push(Case {
+        rate_hz: 100.0,
+        ..Case::paper(
+            DisturbanceModel::Constant.max_bandwidth_radps(100.0),
+            DisturbanceModel::Constant,
+        )
+    });
     assert_stable(&cases);
 }
 
+/// Up to its limit at 50 Hz, and at the limit of faster control rates.
 #[test]
 fn the_ramp_model_is_stable_up_to_its_bandwidth_limit() {
-    let max = DisturbanceModel::Ramp.max_bandwidth_radps();
-    let cases: Vec<Case> = [1.0, 3.0, 5.0, 8.0, max]
+    let ramp = DisturbanceModel::Ramp;
+    let mut cases: Vec<Case> = [1.0, 3.0, 5.0, 8.0, ramp.max_bandwidth_radps(50.0)]
         .iter()
-        .map(|&w| Case::paper(w, DisturbanceModel::Ramp))
+        .map(|&w| Case::paper(w, ramp))
         .collect();
+    for rate_hz in [100.0, 125.0] {
+        cases.push(Case {
+            rate_hz,
+            ..Case::paper(ramp.max_bandwidth_radps(rate_hz), ramp)
+        });
+    }
     assert_stable(&cases);
 }

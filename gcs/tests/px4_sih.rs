@@ -27,6 +27,8 @@ fn fly(observer: Option<ObserverConfig>) -> (f64, f64, V3) {
     let sim = SimConfig {
         vehicles: hover_with(4, AirframeKind::Px4Sih),
         ready_delay_s: 0.2,
+        // The control tick (100 Hz) must divide the physics rate.
+        physics_hz: 500.0,
         ..SimConfig::default()
     };
     let mut f = LockstepFlight::new(cfg, sim);

@@ -183,6 +183,7 @@ pub const STATUS_MAX_VEHICLES: IntBound = IntBound::new(0, 65_000);
 pub const POSITION_NOISE_STD_M: Bound = Bound::closed(0.0, 1000.0, "m");
 pub const ATTITUDE_NOISE_STD_RAD: Bound = Bound::closed(0.0, std::f64::consts::PI, "rad");
 pub const RATE_NOISE_STD_RADPS: Bound = Bound::closed(0.0, 100.0, "rad/s");
+pub const DRIFT_TAU_S: Bound = Bound::closed(0.01, 1e4, "s");
 pub const VELOCITY_NOISE_STD_MPS: Bound = Bound::closed(0.0, 1000.0, "m/s");
 pub const PROBABILITY: Bound = Bound::closed(0.0, 1.0, "");
 pub const LATENCY_S: Bound = Bound::closed(0.0, 60.0, "s");

@@ -173,6 +173,21 @@ pub struct Cli {
     #[arg(long, default_value_t = 0.0, value_name = "M", value_parser = bounds::POSITION_NOISE_STD_M.parser())]
     pub position_noise_std_m: f64,
 
+    /// A slow error of the published position, north and east, as an autopilot's estimator
+    /// wanders from the truth: stationary std in [0, 1000] of a second-order Gauss-Markov process
+    /// per axis (0 = none). PX4 v1.15 SIH's EKF2 is like 0.14 m with 1.5 s (docs/px4.md). The
+    /// truth log stays exact.
+    #[arg(long, default_value_t = 0.0, value_name = "M", value_parser = bounds::POSITION_NOISE_STD_M.parser())]
+    pub position_drift_std_m: f64,
+
+    /// The same error, down, in [0, 1000].
+    #[arg(long, default_value_t = 0.0, value_name = "M", value_parser = bounds::POSITION_NOISE_STD_M.parser())]
+    pub position_drift_down_std_m: f64,
+
+    /// Time constant of each of the drift's two lags, in [0.01, 1e4].
+    #[arg(long, default_value_t = 1.5, value_name = "S", value_parser = bounds::DRIFT_TAU_S.parser())]
+    pub position_drift_tau_s: f64,
+
     /// Std of a random rotation applied to the published attitude, in [0, pi] (0 = none).
     #[arg(long, default_value_t = 0.0, value_name = "RAD", value_parser = bounds::ATTITUDE_NOISE_STD_RAD.parser())]
     pub attitude_noise_std_rad: f64,
@@ -360,6 +375,9 @@ impl Cli {
         cfg.noise.velocity_noise_std_mps = self.velocity_noise_std_mps;
         cfg.noise.position_std_m = self.position_noise_std_m;
         cfg.noise.attitude_std_rad = self.attitude_noise_std_rad;
+        cfg.noise.position_drift_std_m = self.position_drift_std_m;
+        cfg.noise.position_drift_down_std_m = self.position_drift_down_std_m;
+        cfg.noise.position_drift_tau_s = self.position_drift_tau_s;
         cfg.noise.rate_std_radps = self.rate_noise_std_radps;
         cfg.uplink = Impairment {
             loss: self.up_loss,

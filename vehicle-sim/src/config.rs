@@ -162,6 +162,20 @@ pub struct NoiseConfig {
     pub rate_std_radps: f64,
     /// Std of the velocity fields in `--velocity-fields noise`, m/s.
     pub velocity_noise_std_mps: f64,
+    /// The estimator's slow error of the published position ([`crate::drift`]): stationary std
+    /// north and east, m.
+    pub position_drift_std_m: f64,
+    /// The same, down, m.
+    pub position_drift_down_std_m: f64,
+    /// Time constant of each of the drift's two lags, s.
+    pub position_drift_tau_s: f64,
+}
+
+impl NoiseConfig {
+    /// Whether the published position drifts at all.
+    pub fn drifts(&self) -> bool {
+        self.position_drift_std_m > 0.0 || self.position_drift_down_std_m > 0.0
+    }
 }
 
 /// The CSV truth log.
@@ -262,6 +276,7 @@ impl Default for SimConfig {
             velocity_fields: VelocityFields::Real,
             noise: NoiseConfig {
                 velocity_noise_std_mps: 1.0,
+                position_drift_tau_s: 1.5,
                 ..NoiseConfig::default()
             },
             uplink: Impairment::default(),
@@ -399,6 +414,20 @@ impl SimConfig {
             "noise.velocity_noise_std_mps (--velocity-noise-std-mps)",
             no.velocity_noise_std_mps,
         )?;
+        bounds::POSITION_NOISE_STD_M.check(
+            "noise.position_drift_std_m (--position-drift-std-m)",
+            no.position_drift_std_m,
+        )?;
+        bounds::POSITION_NOISE_STD_M.check(
+            "noise.position_drift_down_std_m (--position-drift-down-std-m)",
+            no.position_drift_down_std_m,
+        )?;
+        if no.drifts() {
+            bounds::DRIFT_TAU_S.check(
+                "noise.position_drift_tau_s (--position-drift-tau-s)",
+                no.position_drift_tau_s,
+            )?;
+        }
         self.uplink.validate("--up")?;
         self.downlink.validate("--down")?;
         self.wind

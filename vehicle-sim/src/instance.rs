@@ -8,6 +8,7 @@ use nalgebra::Vector3;
 use crate::autopilot::Autopilot;
 use crate::commander::{Commander, CommanderParams, Notice};
 use crate::config::{NoiseConfig, SimConfig};
+use crate::drift::Drift;
 use crate::faults::{Impairment, VelocityFields};
 use crate::link::{DelayQueue, Link, TxPath};
 use crate::params::{ParamId, Params};
@@ -67,6 +68,8 @@ pub struct Instance {
     pub origin_global: (i32, i32, i32),
     pub rng: fastrand::Rng,
     gust: Gust,
+    /// The estimator's slow error of the published position.
+    pub drift: Drift,
     /// The links are silent (both ways) while `t_s < link_cut_until_s`.
     pub link_cut_until_s: f64,
     pub link_cut_from_s: f64,
@@ -150,6 +153,7 @@ impl Instance {
                     .wrapping_add(index as u64),
             ),
             gust: Gust::default(),
+            drift: Drift::default(),
             link_cut_until_s: f64::NEG_INFINITY,
             link_cut_from_s: f64::NEG_INFINITY,
             nan_attitude_until_s: f64::NEG_INFINITY,
@@ -222,7 +226,14 @@ impl Instance {
     }
 
     /// One physics step from `t_s`: flight stack, release of a frozen vehicle, wind, physics.
-    pub fn step(&mut self, t_s: f64, dt_s: f64, wind: &WindConfig, calm: bool) {
+    pub fn step(
+        &mut self,
+        t_s: f64,
+        dt_s: f64,
+        wind: &WindConfig,
+        calm: bool,
+        noise: &NoiseConfig,
+    ) {
         let command = self
             .autopilot
             .update(t_s, dt_s, &self.physics, &mut self.notices);
@@ -241,6 +252,7 @@ impl Instance {
             self.gust.step(wind, &mut self.rng, dt_s)
         };
         self.last_wind_mps = wind_mps;
+        self.drift.step(noise, &mut self.rng, dt_s);
         let info = self.physics.step(&command, &wind_mps, dt_s);
         self.autopilot.after_step(&info);
     }

@@ -48,6 +48,7 @@
 //! - [`px4_sih`]: PX4 v1.15 SIH's default quadrotor (`--airframe px4-sih`) and PX4's default
 //!   rate gains converted through PX4's control allocation into this simulator's units. Pure.
 //! - [`wind`]: mean wind plus Ornstein-Uhlenbeck gusts. Pure.
+//! - [`drift`]: an estimator's slow error of the published position (`--position-drift-*`). Pure.
 //! - [`rate_control`]: PX4-like body-rate PID with feed-forward (`RateControl`). Pure.
 //! - [`attitude_control`]: PX4-like quaternion attitude controller (tilt first, then yaw). Pure.
 //! - [`position_control`]: hold/takeoff/land position and velocity control, thrust-to-attitude
@@ -106,6 +107,7 @@ pub mod bounds;
 pub mod cli;
 pub mod commander;
 pub mod config;
+pub mod drift;
 pub mod faults;
 pub mod frame;
 pub mod instance;

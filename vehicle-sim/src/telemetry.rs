@@ -36,7 +36,7 @@ pub fn estimate(inst: &mut Instance, env: &Env) -> Estimate {
     let s = *inst.physics.state();
     let n = &env.noise;
     let rng = &mut inst.rng;
-    let mut p = s.p_m - inst.origin_ned_m;
+    let mut p = s.p_m - inst.origin_ned_m + inst.drift.error_m();
     if n.position_std_m > 0.0 {
         p += Vector3::new(gaussian(rng), gaussian(rng), gaussian(rng)) * n.position_std_m;
     }

@@ -60,14 +60,31 @@ impl Gust {
         if cfg.gust_std_mps <= 0.0 || cfg.gust_tau_s <= 0.0 {
             return mean;
         }
-        // Exact discretisation of dx = -x/τ dt + σ √(2/τ) dW: stationary std stays σ at any dt.
-        let a = (-dt_s / cfg.gust_tau_s).exp();
-        let b = cfg.gust_std_mps * (1.0 - a * a).sqrt();
         for axis in 0..3 {
-            self.velocity_mps[axis] = a * self.velocity_mps[axis] + b * gaussian(rng);
+            self.velocity_mps[axis] = gauss_markov_step(
+                self.velocity_mps[axis],
+                cfg.gust_std_mps,
+                cfg.gust_tau_s,
+                dt_s,
+                rng,
+            );
         }
         mean + self.velocity_mps
     }
+}
+
+/// One step of a first-order Gauss-Markov (Ornstein-Uhlenbeck) process of stationary std
+/// `std` and correlation time `tau_s`. The exact discretisation of
+/// `dx = -x/τ dt + σ √(2/τ) dW`, so the std stays `std` at any `dt_s`.
+pub(crate) fn gauss_markov_step(
+    x: f64,
+    std: f64,
+    tau_s: f64,
+    dt_s: f64,
+    rng: &mut fastrand::Rng,
+) -> f64 {
+    let a = (-dt_s / tau_s).exp();
+    a * x + std * (1.0 - a * a).sqrt() * gaussian(rng)
 }
 
 #[cfg(test)]

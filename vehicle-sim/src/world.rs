@@ -252,8 +252,9 @@ impl World {
         }
 
         let wind = self.cfg.wind;
+        let noise = self.env.noise;
         for v in &mut self.vehicles {
-            v.step(t, dt, &wind, self.wind_calm);
+            v.step(t, dt, &wind, self.wind_calm, &noise);
             protocol::send_notices(v, &mut self.env);
         }
 

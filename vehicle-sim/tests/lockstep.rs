@@ -383,3 +383,68 @@ fn a_lockstep_simulator_can_move_to_another_thread() {
     .unwrap();
     assert!(t > 0.0);
 }
+
+/// `noise.position_drift_*` makes LOCAL_POSITION_NED wander from the truth as an estimator does:
+/// the published minus the true position has the configured std per axis (down its own) and
+/// the correlation `(1 + lag/τ) exp(−lag/τ)` of a second-order Gauss-Markov process; the truth
+/// stays exact.
+#[test]
+fn position_drift_has_the_configured_spread_and_correlation_time() {
+    let mut cfg = paper_config();
+    cfg.noise.position_drift_std_m = 0.05;
+    cfg.noise.position_drift_down_std_m = 0.1;
+    cfg.noise.position_drift_tau_s = 0.5;
+    let mut sim = Lockstep::new(cfg).unwrap();
+    let start: Vec<_> = sim.truth().iter().map(|t| t.p_ned_m).collect();
+    // errors[vehicle] = one published-minus-true sample every 0.1 s.
+    let mut errors = vec![Vec::new(); 4];
+    let mut t_next = 1.0;
+    while sim.t_s() < 120.0 {
+        sim.step();
+        let msgs = drain_messages(&mut sim);
+        if sim.t_s() < t_next {
+            continue;
+        }
+        for (v, _, m) in msgs {
+            if let MavMessage::LOCAL_POSITION_NED(p) = m {
+                if errors[v].len() as f64 * 0.1 + 1.0 <= sim.t_s() {
+                    let truth = sim.truth()[v].local_p_ned_m();
+                    errors[v].push([
+                        p.x as f64 - truth.x,
+                        p.y as f64 - truth.y,
+                        p.z as f64 - truth.z,
+                    ]);
+                }
+            }
+        }
+        t_next = 1.0 + errors.iter().map(Vec::len).min().unwrap() as f64 * 0.1;
+    }
+    for (t, p0) in sim.truth().iter().zip(&start) {
+        assert_eq!(t.p_ned_m, *p0, "the truth moved (the vehicles are frozen)");
+    }
+    for (axis, want) in [0.05, 0.05, 0.1].into_iter().enumerate() {
+        let xs: Vec<Vec<f64>> = errors
+            .iter()
+            .map(|e| e.iter().map(|s| s[axis]).collect())
+            .collect();
+        let n: usize = xs.iter().map(Vec::len).sum();
+        let var = xs.iter().flatten().map(|x| x * x).sum::<f64>() / n as f64;
+        let std = var.sqrt();
+        assert!(
+            (std - want).abs() < 0.15 * want,
+            "axis {axis}: std {std} m, configured {want}"
+        );
+        // Lag 5 samples = 0.5 s = τ: correlation 2/e.
+        let lagged: f64 = xs
+            .iter()
+            .map(|x| x.windows(6).map(|w| w[0] * w[5]).sum::<f64>())
+            .sum();
+        let pairs: usize = xs.iter().map(|x| x.len() - 5).sum();
+        let rho = lagged / pairs as f64 / var;
+        eprintln!("axis {axis}: {n} samples, std {std:.4} m, correlation over τ {rho:.3}");
+        assert!(
+            (rho - 2.0 * (-1.0f64).exp()).abs() < 0.1,
+            "axis {axis}: correlation {rho} over τ, expected 2/e"
+        );
+    }
+}

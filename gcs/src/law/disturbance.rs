@@ -40,16 +40,23 @@ pub enum DisturbanceModel {
 }
 
 impl DisturbanceModel {
-    /// Largest bandwidth accepted, rad/s. The closed loop at 50 Hz with a 50 ms rate loop, 50 ms
-    /// motor lag and a tick of setpoint delay (gcs/tests/disturbance_linear.rs) stays stable to
-    /// 12 rad/s and is unstable at 20 with the constant model; with the ramp model, whose four
-    /// poles leave less phase, it is stable to 10 and no longer settles at 11, so its limit
-    /// keeps 1 rad/s of margin (docs/disturbance.md §4).
-    pub fn max_bandwidth_radps(self) -> f64 {
-        match self {
-            DisturbanceModel::Constant => 15.0,
-            DisturbanceModel::Ramp => 9.0,
-        }
+    /// Largest bandwidth accepted at control rate `rate_hz`, rad/s. What limits it is the
+    /// sampling: the observer is integrated against a measurement held over each tick and its
+    /// estimate reaches the vehicle a tick later, so the limit is a fraction of the rate. The
+    /// closed loop with a 50 ms rate loop, 50 ms motor lag and a tick of setpoint delay
+    /// (gcs/tests/disturbance_linear.rs) at 50 Hz is stable to 12 rad/s and unstable at 20 with
+    /// the constant model; with the ramp model, whose four poles leave less phase, it is stable
+    /// to 10 and no longer settles at 11 (with 5 ms of motor lag instead of 50 it is still
+    /// unstable at 12: the lags are not the limit). At 100 Hz the ramp model is stable to 18.
+    /// Hence `0.3 rate_hz` and `0.18 rate_hz` (15 and 9 rad/s at 50 Hz), capped at what was
+    /// checked: 15 and 18 rad/s (docs/disturbance.md §4). The law, which does not know the
+    /// rate, checks the caps alone (`rate_hz` = ∞); the service's configuration checks its rate.
+    pub fn max_bandwidth_radps(self, rate_hz: f64) -> f64 {
+        let (per_hz, cap) = match self {
+            DisturbanceModel::Constant => (0.3, 15.0),
+            DisturbanceModel::Ramp => (0.18, 18.0),
+        };
+        (per_hz * rate_hz).min(cap)
     }
 
     pub fn name(self) -> &'static str {
@@ -77,12 +84,13 @@ pub struct ObserverConfig {
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum ObserverError {
     #[error(
-        "bandwidth_radps = {value} must be finite and in (0, {max}] rad/s with the {model} model"
+        "bandwidth_radps = {value} must be finite and in (0, {max}] rad/s with the {model} model at a control rate of {rate_hz} Hz"
     )]
     Bandwidth {
         value: f64,
         max: f64,
         model: &'static str,
+        rate_hz: f64,
     },
     #[error("max_mps2 = {0} must be finite and in [0, g)")]
     Max(f64),
@@ -90,9 +98,10 @@ pub enum ObserverError {
 
 impl ObserverConfig {
     /// Checks the settings against gravity `g_mps2` (the compensation alone must not be able to
-    /// cancel gravity, or (8) could fail).
-    pub fn validate(&self, g_mps2: f64) -> Result<(), ObserverError> {
-        let max = self.model.max_bandwidth_radps();
+    /// cancel gravity, or (8) could fail) and the control rate `rate_hz` (∞ when unknown: the
+    /// bandwidth's caps alone).
+    pub fn validate(&self, g_mps2: f64, rate_hz: f64) -> Result<(), ObserverError> {
+        let max = self.model.max_bandwidth_radps(rate_hz);
         if !(self.bandwidth_radps.is_finite()
             && self.bandwidth_radps > 0.0
             && self.bandwidth_radps <= max)
@@ -101,6 +110,7 @@ impl ObserverConfig {
                 value: self.bandwidth_radps,
                 max,
                 model: self.model.name(),
+                rate_hz,
             });
         }
         if !(self.max_mps2.is_finite() && self.max_mps2 >= 0.0 && self.max_mps2 < g_mps2) {
@@ -130,6 +140,9 @@ pub struct ObserverState {
     pub v_hat: V3,
     pub d_hat: V3,
     pub s_hat: V3,
+    /// `ℓ`: the vertical acceleration lost, on average, to the attitude error, m/s² down
+    /// (see [`tilt_loss_dot`]).
+    pub tilt_loss_mps2: f64,
 }
 
 impl ObserverState {
@@ -141,6 +154,7 @@ impl ObserverState {
             v_hat: *v_guess_mps,
             d_hat: V3::zeros(),
             s_hat: V3::zeros(),
+            tilt_loss_mps2: 0.0,
         }
     }
 }
@@ -163,6 +177,23 @@ pub fn saturate(d: &V3, max_mps2: f64) -> V3 {
 pub fn commanded_accel(g_mps2: f64, thrust_n: f64, mass_kg: f64, r_q: &M3) -> V3 {
     let z_body_in_ned = V3::new(r_q[(2, 0)], r_q[(2, 1)], r_q[(2, 2)]);
     V3::new(0.0, 0.0, g_mps2) - z_body_in_ned * (thrust_n / mass_kg)
+}
+
+/// Time constant of `ℓ`, the tilt loss: long against the attitude loop (its errors come and go
+/// in a fraction of a second), short against the flight.
+pub const TILT_LOSS_TAU_S: f64 = 1.0;
+
+/// `ℓ̇ = (−(T/m) f_z(q, q_d) − ℓ) / τ_ℓ`: `ℓ` follows the mean of the vertical acceleration the
+/// attitude error costs. The plant flies `F_cmd − (T/m) f(q, q_d) + d`; the paper's law drives
+/// `f` to zero, but when the attitude keeps chasing a moving `q_d` (an estimator's wander, gusts)
+/// the thrust is tilted off its target both ways and `f_z ≈ −ε²/2` on average: a loss of lift
+/// that `d̂` never sees (its model flies the measured attitude) and that the law's own loop
+/// leaves as a velocity error, `(λ/k_d) ℓ` (docs/disturbance.md §3). Only the vertical part
+/// is taken: horizontally `f` is the law's own transient, and feeding its mean forward cost
+/// formation accuracy.
+#[inline]
+pub fn tilt_loss_dot(tilt_loss_mps2: f64, thrust_per_mass_mps2: f64, f_att: &V3) -> f64 {
+    (-thrust_per_mass_mps2 * f_att.z - tilt_loss_mps2) / TILT_LOSS_TAU_S
 }
 
 /// The observer's time derivative at measured position `p_m`, held for `held_s` so far in the
@@ -192,6 +223,7 @@ pub fn state_dot(
         v_hat: a_c + s.d_hat + e * l2,
         d_hat: s_hat + e * l3,
         s_hat: e * l4,
+        tilt_loss_mps2: 0.0,
     }
 }
 
@@ -286,18 +318,18 @@ mod tests {
     fn commanded_accel_of_a_level_hover_is_zero() {
         let r = M3::identity();
         assert!(commanded_accel(9.8, 9.8 * 1.5, 1.5, &r).norm() < 1e-12);
-        assert!(cfg().validate(9.8).is_ok());
+        assert!(cfg().validate(9.8, 50.0).is_ok());
         assert!(ObserverConfig {
             max_mps2: 9.8,
             ..cfg()
         }
-        .validate(9.8)
+        .validate(9.8, 50.0)
         .is_err());
         assert!(ObserverConfig {
             bandwidth_radps: f64::NAN,
             ..cfg()
         }
-        .validate(9.8)
+        .validate(9.8, 50.0)
         .is_err());
         for model in [DisturbanceModel::Constant, DisturbanceModel::Ramp] {
             let at = |w: f64| {
@@ -306,9 +338,9 @@ mod tests {
                     model,
                     ..cfg()
                 }
-                .validate(9.8)
+                .validate(9.8, 50.0)
             };
-            let max = model.max_bandwidth_radps();
+            let max = model.max_bandwidth_radps(50.0);
             assert!(at(max).is_ok());
             let err = at(max * 1.01).unwrap_err().to_string();
             assert!(
@@ -316,5 +348,25 @@ mod tests {
                 "{err}"
             );
         }
+    }
+
+    #[test]
+    fn the_bandwidth_limit_follows_the_control_rate_up_to_what_was_checked() {
+        use DisturbanceModel::{Constant, Ramp};
+        assert_eq!(Constant.max_bandwidth_radps(50.0), 15.0);
+        assert_eq!(Ramp.max_bandwidth_radps(50.0), 9.0);
+        assert_eq!(Ramp.max_bandwidth_radps(25.0), 4.5);
+        assert_eq!(Ramp.max_bandwidth_radps(100.0), 18.0);
+        assert_eq!(Ramp.max_bandwidth_radps(250.0), 18.0);
+        assert_eq!(Constant.max_bandwidth_radps(20.0), 6.0);
+        assert_eq!(Constant.max_bandwidth_radps(f64::INFINITY), 15.0);
+        let ramp = |w: f64| ObserverConfig {
+            bandwidth_radps: w,
+            model: Ramp,
+            ..cfg()
+        };
+        assert!(ramp(12.0).validate(9.8, 100.0).is_ok());
+        let err = ramp(12.0).validate(9.8, 50.0).unwrap_err().to_string();
+        assert!(err.contains("50 Hz") && err.contains("(0, 9]"), "{err}");
     }
 }

@@ -95,6 +95,7 @@ impl CtrlState {
                 v_hat: self.obs.v_hat + d.obs.v_hat * h,
                 d_hat: self.obs.d_hat + d.obs.d_hat * h,
                 s_hat: self.obs.s_hat + d.obs.s_hat * h,
+                tilt_loss_mps2: self.obs.tilt_loss_mps2 + d.obs.tilt_loss_mps2 * h,
             },
         }
     }
@@ -113,6 +114,7 @@ impl CtrlState {
         ]
         .iter()
         .all(|v| v.iter().all(|x| x.is_finite()))
+            && self.obs.tilt_loss_mps2.is_finite()
     }
 }
 
@@ -420,7 +422,7 @@ impl FormationLaw {
     /// Switches the disturbance estimate on (rate mode only) or off.
     pub fn set_observer(&mut self, observer: Option<ObserverConfig>) -> Result<(), LawError> {
         if let Some(o) = &observer {
-            o.validate(self.gains.g_mps2)?;
+            o.validate(self.gains.g_mps2, f64::INFINITY)?;
         }
         self.observer = observer;
         Ok(())
@@ -678,13 +680,16 @@ fn evaluate_into(
             &s.theta_dot,
             &theta_ddot,
         );
-        // The realised control: F − sat(d̂). Its rate feeds forward Ḟ only: d̂̇ is (or, with
+        // The realised control: F − sat(d̂ + ℓ e3). Its rate feeds forward Ḟ only: d̂̇ is (or, with
         // the ramp model, contains) the observer's innovation, and at the instant the setpoint
         // is computed the held measurement is a tick and a latency older than p̂, so feeding it
         // forward as a body rate biases the attitude (docs/disturbance.md §3).
         let (d_comp, f_cmd, f_cmd_dot) = match observer {
             Some(o) => {
-                let d_comp = disturbance::saturate(&s.obs.d_hat, o.max_mps2);
+                let d_comp = disturbance::saturate(
+                    &(s.obs.d_hat + V3::new(0.0, 0.0, s.obs.tilt_loss_mps2)),
+                    o.max_mps2,
+                );
                 (d_comp, f - d_comp, f_dot)
             }
             None => (V3::zeros(), f, f_dot),
@@ -724,7 +729,13 @@ fn evaluate_into(
                     ex.thrust_n.clamp(0.0, model.thrust_max_n)
                 };
                 let a_c = disturbance::commanded_accel(g.g_mps2, thrust_n, model.mass_kg, &r_q);
-                disturbance::state_dot(o, &s.obs, &m.p_m, inputs.held_s, &a_c)
+                let mut d = disturbance::state_dot(o, &s.obs, &m.p_m, inputs.held_s, &a_c);
+                d.tilt_loss_mps2 = disturbance::tilt_loss_dot(
+                    s.obs.tilt_loss_mps2,
+                    ex.thrust_n / model.mass_kg,
+                    &f_att,
+                );
+                d
             }
             None => ObserverState::default(),
         };

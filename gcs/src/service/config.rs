@@ -414,7 +414,7 @@ impl Config {
                     max_mps2: d.max_mps2,
                     model: d.model,
                 };
-                o.validate(gains.g_mps2)
+                o.validate(gains.g_mps2, rate_hz)
                     .map_err(|e| bad("disturbance", e.to_string()))?;
                 Some(o)
             }
@@ -580,7 +580,7 @@ impl Config {
             .validate()
             .map_err(|e| bad("gains", e.to_string()))?;
         if let Some(o) = &self.observer {
-            o.validate(self.gains.g_mps2)
+            o.validate(self.gains.g_mps2, self.rate_hz)
                 .map_err(|e| bad("disturbance", e.to_string()))?;
         }
         for (i, v) in self.vehicles.iter().enumerate() {
@@ -711,10 +711,14 @@ mod tests {
         assert_eq!(constant.model, DisturbanceModel::Constant);
         let default = sitl("", 3.0).unwrap().observer.unwrap();
         assert_eq!(default.model, DisturbanceModel::Constant);
-        let e = sitl("model = \"ramp\"", 12.0).unwrap_err();
+        // px4-sitl.toml runs at 100 Hz: the ramp model may go to 18 rad/s there.
+        assert!(sitl("model = \"ramp\"", 12.0).is_ok());
+        let e = sitl("model = \"ramp\"", 19.0).unwrap_err();
         assert_eq!(e.key, "disturbance");
         assert!(
-            e.reason.contains("(0, 9]") && e.reason.contains("ramp"),
+            e.reason.contains("(0, 18]")
+                && e.reason.contains("ramp")
+                && e.reason.contains("100 Hz"),
             "{e}"
         );
         let e = sitl("model = \"quadratic\"", 3.0).unwrap_err();

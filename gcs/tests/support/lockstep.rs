@@ -56,7 +56,9 @@ pub struct LockstepFlight {
 impl LockstepFlight {
     /// The service on `cfg` and the simulator on `sim_cfg` (its ports are ignored). The control
     /// rate must divide the physics rate.
-    pub fn new(cfg: Config, sim_cfg: SimConfig) -> Self {
+    pub fn new(cfg: Config, mut sim_cfg: SimConfig) -> Self {
+        // What the service asks for with SET_MESSAGE_INTERVAL over a real link.
+        sim_cfg.telemetry.onboard_state_hz = cfg.telemetry_rate_hz;
         let n = cfg.vehicles.len();
         assert_eq!(
             n,
@@ -260,6 +262,27 @@ impl LockstepFlight {
             }
         }
         worst
+    }
+
+    /// `max ‖p_a − p_b − (δ_a − δ_b)‖` over the configured edges, from the positions the
+    /// vehicles publish (their LOCAL_POSITION_NED, each moved into the common frame by its
+    /// configured origin): what docs/px4.md measures on PX4 from its logs. With an estimator's
+    /// drift it differs from the truth's.
+    pub fn measured_formation_error_m(&self) -> f64 {
+        let offsets = self.controller.law().offsets();
+        let mut snap = Vec::new();
+        self.store.snapshot_into(self.now(), &mut snap);
+        let p: Vec<V3> = snap
+            .iter()
+            .zip(&self.cfg.vehicles)
+            .map(|(s, v)| s.position_local_m.expect("a position") + v.origin_ned_m)
+            .collect();
+        self.cfg
+            .graph
+            .edges()
+            .iter()
+            .map(|e| (p[e.a] - p[e.b] - (offsets[e.a] - offsets[e.b])).norm())
+            .fold(0.0, f64::max)
     }
 
     /// Every vehicle's own reference velocity now.
