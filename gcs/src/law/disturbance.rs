@@ -350,6 +350,26 @@ mod tests {
         }
     }
 
+    /// A thrust tilted off its target costs lift (`f_z < 0` in the paper's frame, where `Rᵀ e3`
+    /// is the body's z axis seen from the world): `ℓ` rises towards the loss, settles on it
+    /// with the 1 s time constant, and the horizontal part of `f` leaves it alone.
+    #[test]
+    fn the_tilt_loss_settles_on_the_lift_a_tilted_thrust_loses() {
+        let (t, tilt) = (10.0_f64, 0.1_f64);
+        // Thrust tilted by 0.1 rad about x while the target is level.
+        let f = V3::new(0.0, -tilt.sin(), tilt.cos() - 1.0);
+        let lost = -t * f.z;
+        assert!(lost > 0.0);
+        let mut l = 0.0;
+        let dt = 1e-3;
+        for _ in 0..(5.0 * TILT_LOSS_TAU_S / dt) as usize {
+            l += tilt_loss_dot(l, t, &f) * dt;
+        }
+        assert!((l - lost).abs() < 0.01 * lost, "ℓ = {l}, lost {lost}");
+        let sideways = V3::new(0.3, -0.2, 0.0);
+        assert_eq!(tilt_loss_dot(0.0, t, &sideways), 0.0);
+    }
+
     #[test]
     fn the_bandwidth_limit_follows_the_control_rate_up_to_what_was_checked() {
         use DisturbanceModel::{Constant, Ramp};
