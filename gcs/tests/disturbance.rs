@@ -10,7 +10,7 @@
 
 mod support;
 
-use gcs::law::{DisturbanceModel, ObserverConfig, ReferenceKind};
+use gcs::law::{DisturbanceModel, Edge, FormationGraph, ObserverConfig, ReferenceKind};
 use gcs::service::events::EventKind;
 use gcs::service::Config;
 use nalgebra::{DMatrix, DVector, Vector3};
@@ -466,7 +466,8 @@ fn with_the_estimate_wind_drag_mass_and_thrust_errors_are_rejected() {
 /// worst vehicle's velocity error, measured: the paper's law alone 0.83 m / 0.51 m/s, the
 /// constant model at 5 rad/s 0.36 m / 0.21 m/s, the ramp model at 8 rad/s 0.093 m / 0.105 m/s
 /// (50 Hz), and at 125 Hz the ramp model at its limit of 18 rad/s 0.043 m / 0.052 m/s: the
-/// issue's 5 cm is reached there, its 5 cm/s not quite (docs/disturbance.md §5).
+/// issue's 5 cm is reached there, its 5 cm/s not quite; with k_d = 20 and every k_jk = 10 as
+/// well, 0.034 m / 0.047 m/s, both reached (docs/disturbance.md §5).
 #[test]
 fn gusts_are_cut_by_the_constant_model_and_cut_again_by_the_ramp_model() {
     let gusts = WindConfig {
@@ -502,12 +503,40 @@ fn gusts_are_cut_by_the_constant_model_and_cut_again_by_the_ramp_model() {
         )
     };
     let ramp = ramp_at(8.0, 50.0);
-    let fast = ramp_at(DisturbanceModel::Ramp.max_bandwidth_radps(125.0), 125.0);
+    let fast_observer = ObserverConfig {
+        bandwidth_radps: DisturbanceModel::Ramp.max_bandwidth_radps(125.0),
+        max_mps2: 2.0,
+        model: DisturbanceModel::Ramp,
+    };
+    let fast = run(Some(fast_observer), 125.0);
+    // Stiffer formation gains than Table I's: k_d = 20 and every k_jk = 10.
+    let mut stiff_cfg = config_at(Some(fast_observer), false, 64.0, 125.0);
+    stiff_cfg.gains.k_d = 20.0;
+    let edges = stiff_cfg
+        .graph
+        .edges()
+        .iter()
+        .map(|e| Edge { k: 10.0, ..*e })
+        .collect();
+    stiff_cfg.graph = FormationGraph::new(
+        stiff_cfg.graph.names().to_vec(),
+        stiff_cfg.graph.offsets().to_vec(),
+        edges,
+    )
+    .unwrap();
+    stiff_cfg.check_derived().unwrap();
+    let stiff = fly(
+        stiff_cfg,
+        sim(&EQUAL, gusts.clone(), VelocityFields::Real),
+        60.0,
+        30.0,
+    );
     for (label, s) in [
         ("off", &off),
         ("constant", &constant),
         ("ramp", &ramp),
         ("ramp at 18 rad/s and 125 Hz", &fast),
+        ("the same with k_d = 20, k_jk = 10", &stiff),
     ] {
         eprintln!(
             "gusts, {label}: mean over the last 30 s of the worst formation error {:.3} m (max {:.3}), of the worst velocity error {:.3} m/s (max {:.3})",
@@ -524,7 +553,14 @@ fn gusts_are_cut_by_the_constant_model_and_cut_again_by_the_ramp_model() {
         fast.mean_formation_error_m
     );
     assert!(fast.mean_velocity_error_mps < 0.6 * ramp.mean_velocity_error_mps);
-    for s in [&constant, &ramp, &fast] {
+    // The 5 cm and 5 cm/s, with the stiffer gains.
+    assert!(
+        stiff.mean_formation_error_m < 0.05 && stiff.mean_velocity_error_mps < 0.05,
+        "{} m, {} m/s",
+        stiff.mean_formation_error_m,
+        stiff.mean_velocity_error_mps
+    );
+    for s in [&constant, &ramp, &fast, &stiff] {
         assert_eq!(s.law_errors, 0);
         assert!(s.all_in_law_throughout);
     }
