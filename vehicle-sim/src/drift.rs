@@ -11,7 +11,7 @@
 use nalgebra::Vector3;
 
 use crate::config::NoiseConfig;
-use crate::wind::gauss_markov_step;
+use crate::wind::GaussMarkov;
 
 /// One vehicle's drift state.
 #[derive(Debug, Clone, Default)]
@@ -34,23 +34,22 @@ impl Drift {
             return;
         }
         let tau_s = cfg.position_drift_tau_s;
-        let a = (-dt_s / tau_s).exp();
-        let stds = [
-            cfg.position_drift_std_m,
-            cfg.position_drift_std_m,
-            cfg.position_drift_down_std_m,
-        ];
-        for (axis, std) in stds.into_iter().enumerate() {
-            // Two equal lags halve the variance: the inner process carries √2 of the std.
-            self.inner_m[axis] = gauss_markov_step(
-                self.inner_m[axis],
-                std * std::f64::consts::SQRT_2,
-                tau_s,
-                dt_s,
-                rng,
-            );
-            // Exact for an input held over the step.
-            self.error_m[axis] = self.inner_m[axis] + (self.error_m[axis] - self.inner_m[axis]) * a;
+        // Two equal lags halve the variance: the inner process carries √2 of the std.
+        let horizontal = GaussMarkov::new(
+            cfg.position_drift_std_m * std::f64::consts::SQRT_2,
+            tau_s,
+            dt_s,
+        );
+        let down = GaussMarkov::new(
+            cfg.position_drift_down_std_m * std::f64::consts::SQRT_2,
+            tau_s,
+            dt_s,
+        );
+        for (axis, step) in [&horizontal, &horizontal, &down].into_iter().enumerate() {
+            self.inner_m[axis] = step.next(self.inner_m[axis], rng);
+            // The second lag, exact for an input held over the step.
+            self.error_m[axis] =
+                self.inner_m[axis] + (self.error_m[axis] - self.inner_m[axis]) * step.decay;
         }
     }
 }

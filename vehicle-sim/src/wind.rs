@@ -60,31 +60,36 @@ impl Gust {
         if cfg.gust_std_mps <= 0.0 || cfg.gust_tau_s <= 0.0 {
             return mean;
         }
+        let step = GaussMarkov::new(cfg.gust_std_mps, cfg.gust_tau_s, dt_s);
         for axis in 0..3 {
-            self.velocity_mps[axis] = gauss_markov_step(
-                self.velocity_mps[axis],
-                cfg.gust_std_mps,
-                cfg.gust_tau_s,
-                dt_s,
-                rng,
-            );
+            self.velocity_mps[axis] = step.next(self.velocity_mps[axis], rng);
         }
         mean + self.velocity_mps
     }
 }
 
-/// One step of a first-order Gauss-Markov (Ornstein-Uhlenbeck) process of stationary std
-/// `std` and correlation time `tau_s`. The exact discretisation of
-/// `dx = -x/τ dt + σ √(2/τ) dW`, so the std stays `std` at any `dt_s`.
-pub(crate) fn gauss_markov_step(
-    x: f64,
-    std: f64,
-    tau_s: f64,
-    dt_s: f64,
-    rng: &mut fastrand::Rng,
-) -> f64 {
-    let a = (-dt_s / tau_s).exp();
-    a * x + std * (1.0 - a * a).sqrt() * gaussian(rng)
+/// One step of `dt_s` of a first-order Gauss-Markov (Ornstein-Uhlenbeck) process of stationary
+/// std `std` and correlation time `tau_s`: the exact discretisation of
+/// `dx = -x/τ dt + σ √(2/τ) dW`, so the std stays `std` at any `dt_s`. Built once per step and
+/// applied to every axis.
+pub(crate) struct GaussMarkov {
+    /// `exp(−dt/τ)`, the decay over the step.
+    pub decay: f64,
+    noise: f64,
+}
+
+impl GaussMarkov {
+    pub fn new(std: f64, tau_s: f64, dt_s: f64) -> Self {
+        let decay = (-dt_s / tau_s).exp();
+        Self {
+            decay,
+            noise: std * (1.0 - decay * decay).sqrt(),
+        }
+    }
+
+    pub fn next(&self, x: f64, rng: &mut fastrand::Rng) -> f64 {
+        self.decay * x + self.noise * gaussian(rng)
+    }
 }
 
 #[cfg(test)]
