@@ -105,6 +105,7 @@ fn bench_rate_step(c: &mut Criterion) {
         bandwidth_radps: 6.0,
         max_mps2: 1.5,
         model: DisturbanceModel::Ramp,
+        rate_feedforward: false,
     };
     for &n in &[4usize, 100, 1000] {
         for (name, random, observer) in [

@@ -371,6 +371,7 @@ fn observer(model: DisturbanceModel) -> ObserverConfig {
         },
         max_mps2: 5.0,
         model,
+        rate_feedforward: false,
     }
 }
 
@@ -466,8 +467,9 @@ fn with_the_estimate_wind_drag_mass_and_thrust_errors_are_rejected() {
 /// worst vehicle's velocity error, measured: the paper's law alone 0.83 m / 0.51 m/s, the
 /// constant model at 5 rad/s 0.36 m / 0.21 m/s, the ramp model at 8 rad/s 0.093 m / 0.105 m/s
 /// (50 Hz), and at 125 Hz the ramp model at its limit of 18 rad/s 0.043 m / 0.052 m/s: the
-/// issue's 5 cm is reached there, its 5 cm/s not quite; with k_d = 20 and every k_jk = 10 as
-/// well, 0.034 m / 0.047 m/s, both reached (docs/disturbance.md §5).
+/// issue's 5 cm is reached there, its 5 cm/s not quite. Both are reached with `ŝ` fed forward
+/// (`rate_feedforward`), 0.028 m / 0.046 m/s, and without it with k_d = 20 and every
+/// k_jk = 10, 0.034 m / 0.047 m/s (docs/disturbance.md §5).
 #[test]
 fn gusts_are_cut_by_the_constant_model_and_cut_again_by_the_ramp_model() {
     let gusts = WindConfig {
@@ -489,6 +491,7 @@ fn gusts_are_cut_by_the_constant_model_and_cut_again_by_the_ramp_model() {
             bandwidth_radps: 5.0,
             max_mps2: 2.0,
             model: DisturbanceModel::Constant,
+            rate_feedforward: false,
         }),
         50.0,
     );
@@ -498,6 +501,7 @@ fn gusts_are_cut_by_the_constant_model_and_cut_again_by_the_ramp_model() {
                 bandwidth_radps,
                 max_mps2: 2.0,
                 model: DisturbanceModel::Ramp,
+                rate_feedforward: false,
             }),
             rate_hz,
         )
@@ -507,8 +511,16 @@ fn gusts_are_cut_by_the_constant_model_and_cut_again_by_the_ramp_model() {
         bandwidth_radps: DisturbanceModel::Ramp.max_bandwidth_radps(125.0),
         max_mps2: 2.0,
         model: DisturbanceModel::Ramp,
+        rate_feedforward: false,
     };
     let fast = run(Some(fast_observer), 125.0);
+    let fast_ff = run(
+        Some(ObserverConfig {
+            rate_feedforward: true,
+            ..fast_observer
+        }),
+        125.0,
+    );
     // Stiffer formation gains than Table I's: k_d = 20 and every k_jk = 10.
     let mut stiff_cfg = config_at(Some(fast_observer), false, 64.0, 125.0);
     stiff_cfg.gains.k_d = 20.0;
@@ -536,7 +548,8 @@ fn gusts_are_cut_by_the_constant_model_and_cut_again_by_the_ramp_model() {
         ("constant", &constant),
         ("ramp", &ramp),
         ("ramp at 18 rad/s and 125 Hz", &fast),
-        ("the same with k_d = 20, k_jk = 10", &stiff),
+        ("the same with the rate feedforward", &fast_ff),
+        ("the same without it but k_d = 20, k_jk = 10", &stiff),
     ] {
         eprintln!(
             "gusts, {label}: mean over the last 30 s of the worst formation error {:.3} m (max {:.3}), of the worst velocity error {:.3} m/s (max {:.3})",
@@ -553,24 +566,30 @@ fn gusts_are_cut_by_the_constant_model_and_cut_again_by_the_ramp_model() {
         fast.mean_formation_error_m
     );
     assert!(fast.mean_velocity_error_mps < 0.6 * ramp.mean_velocity_error_mps);
-    // The issue's 5 cm and 5 cm/s, with the stiffer gains.
-    assert!(
-        stiff.mean_formation_error_m < 0.05 && stiff.mean_velocity_error_mps < 0.05,
-        "{} m, {} m/s",
-        stiff.mean_formation_error_m,
-        stiff.mean_velocity_error_mps
-    );
-    for s in [&constant, &ramp, &fast, &stiff] {
+    // The issue's 5 cm and 5 cm/s: with Table I's gains once ŝ is fed forward, or with the
+    // stiffer gains without it.
+    for (label, s) in [("rate feedforward", &fast_ff), ("stiffer gains", &stiff)] {
+        assert!(
+            s.mean_formation_error_m < 0.05 && s.mean_velocity_error_mps < 0.05,
+            "{label}: {} m, {} m/s",
+            s.mean_formation_error_m,
+            s.mean_velocity_error_mps
+        );
+    }
+    assert!(fast_ff.mean_formation_error_m < 0.75 * fast.mean_formation_error_m);
+    assert!(fast_ff.mean_velocity_error_mps < fast.mean_velocity_error_mps);
+    for s in [&constant, &ramp, &fast, &fast_ff, &stiff] {
         assert_eq!(s.law_errors, 0);
         assert!(s.all_in_law_throughout);
     }
 }
 
 /// The issue's rejection flight with the gusts on top (means over the last 30 s, measured: the
-/// constant model 0.78 m / 0.32 m/s, the ramp model 0.151 m / 0.125 m/s at 50 Hz, and
-/// 0.068 m / 0.059 m/s at its limit of 18 rad/s at 125 Hz; the issue's 5 cm and 5 cm/s are not
-/// reached): thrust within `T^b + m·max_mps2`, (8) never broken, the ramp model well ahead and
-/// further ahead at the faster rate, and NaN velocity fields change nothing.
+/// constant model 0.78 m / 0.32 m/s, the ramp model 0.151 m / 0.125 m/s at 50 Hz,
+/// 0.068 m / 0.059 m/s at its limit of 18 rad/s at 125 Hz, and with `ŝ` fed forward there
+/// 0.039 m / 0.047 m/s, within the issue's 5 cm and 5 cm/s): thrust within `T^b + m·max_mps2`,
+/// (8) never broken, each step well ahead of the one before, and NaN velocity fields change
+/// nothing.
 #[test]
 fn gusts_on_top_of_wind_and_model_errors_stay_bounded_and_the_ramp_model_cuts_them() {
     let constant = rejection(DisturbanceModel::Constant, 0.3, VelocityFields::Real, 30.0);
@@ -583,10 +602,13 @@ fn gusts_on_top_of_wind_and_model_errors_stay_bounded_and_the_ramp_model_cuts_th
         125.0,
     );
     let fast = fly_rejection(fast_cfg.clone(), 0.3, VelocityFields::Real, 30.0);
+    let ff_cfg = feedforward_config();
+    let fast_ff = fly_rejection(ff_cfg.clone(), 0.3, VelocityFields::Real, 30.0);
     for (label, s) in [
         ("constant", &constant),
         ("ramp", &ramp),
         ("ramp at 18 rad/s and 125 Hz", &fast),
+        ("the same with the rate feedforward", &fast_ff),
     ] {
         eprintln!(
             "wind, model errors and gusts, {label}: mean worst formation error {:.3} m (max {:.3}), mean worst velocity error {:.3} m/s (max {:.3}), peak thrust {:.1?} N",
@@ -600,10 +622,83 @@ fn gusts_on_top_of_wind_and_model_errors_stay_bounded_and_the_ramp_model_cuts_th
     assert_bounded_with(&fast, &fast_cfg, "gusts, ramp at 125 Hz");
     assert!(fast.mean_formation_error_m < 0.6 * ramp.mean_formation_error_m);
     assert!(fast.mean_velocity_error_mps < 0.6 * ramp.mean_velocity_error_mps);
-    let nan = rejection(DisturbanceModel::Ramp, 0.3, VelocityFields::Nan, 30.0);
-    let worst = largest_difference_m(&ramp, &nan);
+    assert_bounded_with(&fast_ff, &ff_cfg, "gusts, rate feedforward at 125 Hz");
+    assert!(fast_ff.mean_formation_error_m < 0.7 * fast.mean_formation_error_m);
+    assert!(fast_ff.mean_velocity_error_mps < fast.mean_velocity_error_mps);
+    let nan = fly_rejection(ff_cfg, 0.3, VelocityFields::Nan, 30.0);
+    let worst = largest_difference_m(&fast_ff, &nan);
     assert!(
         worst <= 1e-9,
         "NaN velocity fields changed the gusty flight by {worst} m"
     );
+}
+
+/// The issue's rejection flight at 125 Hz with the ramp model at 18 rad/s and `ŝ` fed forward.
+fn feedforward_config() -> Config {
+    rejection_config(
+        ObserverConfig {
+            bandwidth_radps: DisturbanceModel::Ramp.max_bandwidth_radps(125.0),
+            rate_feedforward: true,
+            ..observer(DisturbanceModel::Ramp)
+        },
+        125.0,
+    )
+}
+
+/// The issue's gust targets, 5 cm and 5 cm/s (means over the last 30 s of the worst pair and
+/// the worst vehicle), over five draws of the gusts, for its rejection flight (mixed vehicles,
+/// 3 m/s wind, `T_max` 10 % wrong, kθ = 1) and for equal vehicles with Table I's gains: the
+/// ramp model at 18 rad/s and 125 Hz with `ŝ` fed forward. Measured: 0.035-0.039 m and
+/// 0.043-0.047 m/s for the issue's flight, 0.025-0.030 m and 0.044-0.046 m/s for equal vehicles;
+/// without the feedforward the issue's flight gave 0.066-0.068 m and 0.052-0.059 m/s. The
+/// positions are exact here: white noise on them reaches `d̂` amplified by `ω²` and `ŝ` by `ω³`
+/// (docs/disturbance.md §5 has the figures: 1 mm per sample still nearly holds, 5 mm does not).
+#[test]
+fn with_the_rate_feedforward_gusts_stay_within_5_cm_and_5_cm_per_s_over_five_draws() {
+    let gusts = WindConfig {
+        gust_std_mps: 0.3,
+        gust_tau_s: 2.0,
+        ..WindConfig::default()
+    };
+    let issue_cfg = feedforward_config();
+    let equal_cfg = config_at(
+        Some(ObserverConfig {
+            max_mps2: 2.0,
+            ..issue_cfg.observer.unwrap()
+        }),
+        false,
+        64.0,
+        125.0,
+    );
+    for seed in 1..=5u64 {
+        let mut issue_sim = sim(
+            &MIXED,
+            WindConfig {
+                mean_ned_mps: [3.0, 0.0, 0.0],
+                ..gusts.clone()
+            },
+            VelocityFields::Real,
+        );
+        issue_sim.seed = seed;
+        let issue = fly(issue_cfg.clone(), issue_sim, 80.0, 30.0);
+        let mut equal_sim = sim(&EQUAL, gusts.clone(), VelocityFields::Real);
+        equal_sim.seed = seed;
+        let equal = fly(equal_cfg.clone(), equal_sim, 60.0, 30.0);
+        for (label, s, cfg) in [
+            ("the issue's flight", &issue, &issue_cfg),
+            ("equal vehicles", &equal, &equal_cfg),
+        ] {
+            eprintln!(
+                "gust seed {seed}, {label}: mean worst formation error {:.4} m, mean worst velocity error {:.4} m/s",
+                s.mean_formation_error_m, s.mean_velocity_error_mps
+            );
+            assert_bounded_with(s, cfg, label);
+            assert!(
+                s.mean_formation_error_m < 0.05 && s.mean_velocity_error_mps < 0.05,
+                "seed {seed}, {label}: {} m, {} m/s",
+                s.mean_formation_error_m,
+                s.mean_velocity_error_mps
+            );
+        }
+    }
 }

@@ -51,6 +51,7 @@ struct Case {
     bandwidth_radps: f64,
     model: DisturbanceModel,
     rate_hz: f64,
+    rate_feedforward: bool,
 }
 
 impl Case {
@@ -59,6 +60,7 @@ impl Case {
             bandwidth_radps,
             model,
             rate_hz: 50.0,
+            rate_feedforward: false,
         }
     }
 }
@@ -86,6 +88,7 @@ fn law(case: Case) -> FormationLaw {
         bandwidth_radps: case.bandwidth_radps,
         max_mps2: 2.5,
         model: case.model,
+        rate_feedforward: case.rate_feedforward,
     }))
     .unwrap();
     l
@@ -346,7 +349,9 @@ fn the_closed_loop_with_the_estimate_is_stable_about_the_converged_formation() {
     assert_stable(&cases);
 }
 
-/// Up to its limit at 50 Hz, and at the limit of faster control rates.
+/// Up to its limit at 50 Hz, and at the limit of faster control rates; at each limit also with
+/// `ŝ` fed forward into the rate setpoint (`rate_feedforward`), which leaves the limits where
+/// they were: 12 rad/s at 50 Hz and 22.5 at 125 Hz do not settle either way.
 #[test]
 fn the_ramp_model_is_stable_up_to_its_bandwidth_limit() {
     let ramp = DisturbanceModel::Ramp;
@@ -357,6 +362,13 @@ fn the_ramp_model_is_stable_up_to_its_bandwidth_limit() {
     for rate_hz in [100.0, 125.0] {
         cases.push(Case {
             rate_hz,
+            ..Case::paper(ramp.max_bandwidth_radps(rate_hz), ramp)
+        });
+    }
+    for rate_hz in [50.0, 100.0, 125.0] {
+        cases.push(Case {
+            rate_hz,
+            rate_feedforward: true,
             ..Case::paper(ramp.max_bandwidth_radps(rate_hz), ramp)
         });
     }

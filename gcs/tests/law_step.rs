@@ -165,3 +165,66 @@ fn moving_offsets_are_the_paper_law_in_shifted_coordinates() {
         assert!((x.xi - y.xi - offsets[j]).norm() < 1e-12);
     }
 }
+
+/// With `rate_feedforward`, the compensation's rate in `ω_d = Ξ (Ḟ − d/dt sat(d̂))` is the ramp
+/// model's `ŝ` and nothing else: a different `ŝ` moves `ω_d` by exactly `−Ξ ŝ`, while the
+/// observer's innovation (here a `p̂` off the measurement) leaves the feedforward untouched.
+/// Without the option `ŝ` does not reach `ω_d` at all.
+#[test]
+fn the_feedforward_takes_the_ramp_models_rate_estimate_and_not_the_innovation() {
+    let (mut law, meas, mut states) = setup();
+    for (j, s) in states.iter_mut().enumerate() {
+        s.obs.p_hat = meas[j].p_m;
+        s.obs.d_hat = V3::new(0.3, -0.2, 0.1 * j as f64);
+    }
+    let s_hat = V3::new(0.8, -0.5, 0.3);
+    let mut with_rate = states.clone();
+    for s in &mut with_rate {
+        s.obs.s_hat = s_hat;
+    }
+    let mut innovation = states.clone();
+    for s in &mut innovation {
+        s.obs.p_hat += V3::new(0.05, -0.03, 0.02);
+    }
+    let r = RefSample::default();
+    for rate_feedforward in [true, false] {
+        law.set_observer(Some(gcs::law::ObserverConfig {
+            bandwidth_radps: 8.0,
+            max_mps2: 5.0,
+            model: gcs::law::DisturbanceModel::Ramp,
+            rate_feedforward,
+        }))
+        .unwrap();
+        law.evaluate(OutputMode::Rate, &r, &meas, &states).unwrap();
+        let base: Vec<_> = law.evals().to_vec();
+
+        law.evaluate(OutputMode::Rate, &r, &meas, &with_rate)
+            .unwrap();
+        for (j, (b, e)) in base.iter().zip(law.evals()).enumerate() {
+            assert_eq!(e.f_cmd, b.f_cmd, "vehicle {j}: ŝ moved F_cmd");
+            if rate_feedforward {
+                let expected = b.omega_d - b.xi_mat * s_hat;
+                assert!(
+                    (e.omega_d - expected).norm() < 1e-12 && (e.omega_d - b.omega_d).norm() > 1e-3,
+                    "vehicle {j}: ω_d {:?}, expected {expected:?}",
+                    e.omega_d
+                );
+            } else {
+                assert_eq!(e.omega_d, b.omega_d, "vehicle {j}: ŝ reached ω_d when off");
+            }
+        }
+
+        law.evaluate(OutputMode::Rate, &r, &meas, &innovation)
+            .unwrap();
+        for (j, (b, e)) in base.iter().zip(law.evals()).enumerate() {
+            assert_eq!(
+                e.omega_d, b.omega_d,
+                "vehicle {j}: the innovation reached ω_d"
+            );
+            assert_ne!(
+                e.obs_dot.d_hat, b.obs_dot.d_hat,
+                "vehicle {j}: no innovation"
+            );
+        }
+    }
+}

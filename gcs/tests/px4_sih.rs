@@ -71,6 +71,7 @@ fn with_the_estimate_the_sih_formation_holds_5_cm_and_climbs_within_2_cm_per_s()
         bandwidth_radps: 3.0,
         max_mps2: 1.5,
         model: DisturbanceModel::Constant,
+        rate_feedforward: false,
     };
     let ramp = ObserverConfig {
         bandwidth_radps: 8.0,

@@ -50,12 +50,17 @@ async fn from_the_ground_the_sih_fleet_takes_off_flies_its_formation_and_lands()
     let fe = formation_error(last, &all);
     let tail: Vec<_> = s.iter().filter(|x| x.t_law_s >= 15.0).collect();
     let (first, end) = (tail.first().unwrap(), tail.last().unwrap());
+    // Over the simulator's own time: a loop that falls 0.25 s behind the wall clock gives the
+    // time up (a slip), and over the law's (wall) time such a pause would read as a slow climb.
+    // The law has no absolute position to catch up on, so over simulated time it is v_d.
+    let sim_s = end.truth[0].t_s - first.truth[0].t_s;
     let climb = -(end.truth.iter().map(|t| t.p_ned_m.z).sum::<f64>()
         - first.truth.iter().map(|t| t.p_ned_m.z).sum::<f64>())
         / 4.0
-        / (end.t_law_s - first.t_law_s);
+        / sim_s;
     eprintln!(
-        "from the ground: formation error {fe:.4} m at 25 s, climb {climb:.4} m/s over 15..25 s"
+        "from the ground: formation error {fe:.4} m at 25 s, climb {climb:.4} m/s over law time 15..25 s ({:.3} s of law time, {sim_s:.3} s simulated)",
+        end.t_law_s - first.t_law_s
     );
     assert!(fe < 0.05, "formation error {fe} m");
     assert!((climb - 0.5).abs() < 0.02, "climb rate {climb} m/s");
@@ -64,4 +69,9 @@ async fn from_the_ground_the_sih_fleet_takes_off_flies_its_formation_and_lands()
     assert!(f.service.phases().iter().all(|p| *p == Phase::Landed));
     assert!(f.sim.truth().iter().all(|t| !t.armed && t.landed));
     f.service.stop().await;
+    let report = f.sim.stop().unwrap();
+    eprintln!(
+        "vehicle-sim: {} slips ({:.3} s given up)",
+        report.slips, report.slipped_s
+    );
 }

@@ -122,6 +122,7 @@ fn ground_config(offset: u32, sim: &vehicle_sim::SimHandle) -> anyhow::Result<Co
         bandwidth_radps: 3.0,
         max_mps2: 1.5,
         model: DisturbanceModel::Constant,
+        rate_feedforward: false,
     });
     cfg.check_derived()
         .map_err(|e| anyhow::anyhow!("built-in ground demo config: {e}"))?;

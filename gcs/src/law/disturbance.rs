@@ -78,6 +78,12 @@ pub struct ObserverConfig {
     /// What the observer assumes of `d` between measurements.
     #[serde(default)]
     pub model: DisturbanceModel,
+    /// Feed the ramp model's `ŝ` (its estimate of `ḋ`) forward into the rate setpoint, so that
+    /// the compensation turns the vehicle without waiting for the attitude loop's feedback. It
+    /// rejects real, fast disturbances (gusts) sooner, and it passes a noisy position estimate's
+    /// noise to the attitude (docs/disturbance.md §3).
+    #[serde(default)]
+    pub rate_feedforward: bool,
 }
 
 /// Why observer settings cannot be used.
@@ -94,6 +100,10 @@ pub enum ObserverError {
     },
     #[error("max_mps2 = {0} must be finite and in [0, g)")]
     Max(f64),
+    #[error(
+        "rate_feedforward needs model = \"ramp\": the constant model has no estimate of the disturbance's rate"
+    )]
+    FeedforwardWithoutRamp,
 }
 
 impl ObserverConfig {
@@ -115,6 +125,9 @@ impl ObserverConfig {
         }
         if !(self.max_mps2.is_finite() && self.max_mps2 >= 0.0 && self.max_mps2 < g_mps2) {
             return Err(ObserverError::Max(self.max_mps2));
+        }
+        if self.rate_feedforward && self.model != DisturbanceModel::Ramp {
+            return Err(ObserverError::FeedforwardWithoutRamp);
         }
         Ok(())
     }
@@ -168,6 +181,19 @@ pub fn saturate(d: &V3, max_mps2: f64) -> V3 {
         *d
     } else {
         d * (max_mps2 / n)
+    }
+}
+
+/// The rate of `sat(d)` along `ḋ`: `ḋ` inside the limit; on it, the part of `ḋ` that turns the
+/// vector, scaled by `max/‖d‖` (the norm is held, so its radial part does not pass).
+#[inline]
+pub fn saturate_rate(d: &V3, d_dot: &V3, max_mps2: f64) -> V3 {
+    let n = d.norm();
+    if n <= max_mps2 {
+        *d_dot
+    } else {
+        let u = d / n;
+        (d_dot - u * u.dot(d_dot)) * (max_mps2 / n)
     }
 }
 
@@ -236,6 +262,7 @@ mod tests {
             bandwidth_radps: 3.0,
             max_mps2: 2.0,
             model: DisturbanceModel::Constant,
+            rate_feedforward: false,
         }
     }
 
@@ -312,6 +339,23 @@ mod tests {
         assert!((s.normalize() - d.normalize()).norm() < 1e-12);
         let small = V3::new(0.1, 0.2, 0.3);
         assert_eq!(saturate(&small, 2.0), small);
+    }
+
+    /// `saturate_rate` is the derivative of `saturate`, checked by a central difference inside
+    /// the limit and on it.
+    #[test]
+    fn the_saturated_estimate_moves_at_saturate_rate() {
+        let d_dot = V3::new(0.4, -1.1, 0.7);
+        for d in [V3::new(0.3, 0.2, -0.5), V3::new(3.0, -1.0, 2.0)] {
+            let h = 1e-6;
+            let numeric =
+                (saturate(&(d + d_dot * h), 2.0) - saturate(&(d - d_dot * h), 2.0)) / (2.0 * h);
+            let analytic = saturate_rate(&d, &d_dot, 2.0);
+            assert!(
+                (numeric - analytic).norm() < 1e-7,
+                "at {d:?}: {analytic:?} against {numeric:?}"
+            );
+        }
     }
 
     #[test]

@@ -680,17 +680,23 @@ fn evaluate_into(
             &s.theta_dot,
             &theta_ddot,
         );
-        // The realised control: F − sat(d̂ + ℓ e3). Its rate feeds forward Ḟ only: d̂̇ is (or, with
-        // the ramp model, contains) the observer's innovation, and at the instant the setpoint
-        // is computed the held measurement is a tick and a latency older than p̂, so feeding it
-        // forward as a body rate biases the attitude (docs/disturbance.md §3).
+        // The realised control: F − sat(d̂ + ℓ e3). Its rate takes from the estimate at most ŝ,
+        // the ramp model's own estimate of ḋ: the rest of d̂̇ is the observer's innovation, which
+        // the held measurement (a tick and a latency older than p̂) biases with the speed, and
+        // fed forward as a body rate that tilts the vehicle. Without ŝ the compensation reaches
+        // the attitude only through the attitude loop's feedback, late by its lag; with it, a
+        // noisy estimate's noise reaches the attitude too, hence the option
+        // (docs/disturbance.md §3).
         let (d_comp, f_cmd, f_cmd_dot) = match observer {
             Some(o) => {
-                let d_comp = disturbance::saturate(
-                    &(s.obs.d_hat + V3::new(0.0, 0.0, s.obs.tilt_loss_mps2)),
-                    o.max_mps2,
-                );
-                (d_comp, f - d_comp, f_dot)
+                let raw = s.obs.d_hat + V3::new(0.0, 0.0, s.obs.tilt_loss_mps2);
+                let d_comp = disturbance::saturate(&raw, o.max_mps2);
+                let f_cmd_dot = if o.rate_feedforward {
+                    f_dot - disturbance::saturate_rate(&raw, &s.obs.s_hat, o.max_mps2)
+                } else {
+                    f_dot
+                };
+                (d_comp, f - d_comp, f_cmd_dot)
             }
             None => (V3::zeros(), f, f_dot),
         };

@@ -145,6 +145,8 @@ struct RawDisturbance {
     max_mps2: f64,
     #[serde(default)]
     model: DisturbanceModel,
+    #[serde(default)]
+    rate_feedforward: bool,
 }
 
 fn default_bandwidth() -> f64 {
@@ -413,6 +415,7 @@ impl Config {
                     bandwidth_radps: d.bandwidth_radps,
                     max_mps2: d.max_mps2,
                     model: d.model,
+                    rate_feedforward: d.rate_feedforward,
                 };
                 o.validate(gains.g_mps2, rate_hz)
                     .map_err(|e| bad("disturbance", e.to_string()))?;
@@ -687,10 +690,11 @@ mod tests {
     #[test]
     fn the_disturbance_model_is_chosen_by_name_and_bounds_its_bandwidth() {
         let sitl = |model: &str, bw: f64| {
-            // The shipped file names its model already: keep only the one under test.
+            // The shipped file names its model and feedforward already: keep only those under
+            // test.
             let text: String = SITL
                 .lines()
-                .filter(|l| !l.starts_with("model ="))
+                .filter(|l| !l.starts_with("model =") && !l.starts_with("rate_feedforward"))
                 .map(|l| {
                     if l.starts_with("bandwidth_radps") {
                         format!("bandwidth_radps = {bw}\n{model}\n")
@@ -727,6 +731,19 @@ mod tests {
             "{e}"
         );
         assert!(e.reason.contains("quadratic"), "{e}");
+        // The rate feedforward: off unless asked for, and only with the model that has a rate.
+        assert!(!ramp.rate_feedforward);
+        let ff = sitl("model = \"ramp\"\nrate_feedforward = true", 9.0)
+            .unwrap()
+            .observer
+            .unwrap();
+        assert!(ff.rate_feedforward);
+        let e = sitl("model = \"constant\"\nrate_feedforward = true", 3.0).unwrap_err();
+        assert_eq!(e.key, "disturbance");
+        assert!(
+            e.reason.contains("rate_feedforward needs model = \"ramp\""),
+            "{e}"
+        );
     }
 
     fn with(replace: &str, by: &str) -> Result<Config, ConfigError> {
