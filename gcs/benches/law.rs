@@ -135,6 +135,7 @@ fn bench_rate_step(c: &mut Criterion) {
                         rng.next(),
                     )),
                     omega_radps: Vector3::new(0.1, -0.2, 0.05),
+                    position_age_s: None,
                 })
                 .collect();
             let mut states: Vec<CtrlState> =

@@ -100,6 +100,7 @@ fn measure(b: &[Body]) -> Vec<Measurement> {
             p_m: x.p,
             q: Quat::from_nalgebra(&x.q),
             omega_radps: x.w,
+            position_age_s: None,
         })
         .collect()
 }

@@ -52,6 +52,7 @@ fn case() -> impl Strategy<Value = Case> {
             p_m: p,
             q: Quat::from_nalgebra(&UnitQuaternion::from_euler_angles(e.x, e.y, e.z)),
             omega_radps: w,
+            position_age_s: None,
         });
         (
             tree,

@@ -96,6 +96,7 @@ fn torque_mode_matches_the_independent_implementation() {
                 p_m: v3(&inp["positions"][j]),
                 q: quat(&inp["quaternions"][j]),
                 omega_radps: v3(&inp["omegas"][j]),
+                position_age_s: None,
             })
             .collect();
         let states: Vec<CtrlState> = (0..n)

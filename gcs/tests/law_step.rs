@@ -25,6 +25,7 @@ fn setup() -> (FormationLaw, Vec<Measurement>, Vec<CtrlState>) {
             p_m: V3::zeros(),
             q: gcs::law::Quat::IDENTITY,
             omega_radps: V3::zeros(),
+            position_age_s: None,
         };
         4
     ];
@@ -227,4 +228,65 @@ fn the_feedforward_takes_the_ramp_models_rate_estimate_and_not_the_innovation() 
             );
         }
     }
+}
+
+/// The ramp model compares `p̂` with the sample carried forward by `v̂` to the evaluation's
+/// instant: a sample `a` old at an evaluation enters as `p + v̂ a`. A sample without an age is
+/// taken as held from the step's start, which is the same as an age of one step at its end.
+#[test]
+fn the_ramp_model_carries_each_sample_forward_by_its_own_age() {
+    let (mut law, mut meas, mut states) = setup();
+    let observer = gcs::law::ObserverConfig {
+        bandwidth_radps: 8.0,
+        max_mps2: 5.0,
+        model: gcs::law::DisturbanceModel::Ramp,
+        rate_feedforward: false,
+    };
+    law.set_observer(Some(observer)).unwrap();
+    for (j, s) in states.iter_mut().enumerate() {
+        s.obs.p_hat = meas[j].p_m + V3::new(0.01, -0.02, 0.005 * j as f64);
+        s.obs.v_hat = V3::new(0.4, -0.3, -0.5);
+        s.obs.s_hat = V3::new(0.1, 0.0, -0.1);
+    }
+    let [_, _, l3, _] = observer.gains();
+    let r = RefSample::default();
+    for age_s in [0.0, 0.0065, -0.004] {
+        for m in &mut meas {
+            m.position_age_s = Some(age_s);
+        }
+        law.evaluate(OutputMode::Rate, &r, &meas, &states).unwrap();
+        for (j, e) in law.evals().iter().enumerate() {
+            let s = &states[j].obs;
+            let expected = s.s_hat + (meas[j].p_m + s.v_hat * age_s - s.p_hat) * l3;
+            assert!(
+                (e.obs_dot.d_hat - expected).norm() < 1e-9,
+                "age {age_s}, vehicle {j}: {:?} against {expected:?}",
+                e.obs_dot.d_hat
+            );
+        }
+    }
+    let plan = Common(|_| RefSample::default());
+    let h = 0.01;
+    // A fresh law each time: a step remembers the thrust it sent, the observer's next input.
+    let step = |age_s: Option<f64>| {
+        let (mut law, mut meas, _) = setup();
+        law.set_observer(Some(observer)).unwrap();
+        for m in &mut meas {
+            m.position_age_s = age_s;
+        }
+        let mut s = states.clone();
+        law.step_rate(0.0, h, &plan, &meas, &mut s).unwrap();
+        s
+    };
+    let held = step(None);
+    let aged = step(Some(h));
+    for (a, b) in held.iter().zip(&aged) {
+        assert!((a.obs.d_hat - b.obs.d_hat).norm() < 1e-12);
+        assert!((a.obs.p_hat - b.obs.p_hat).norm() < 1e-12);
+    }
+    let fresh = step(Some(0.0));
+    assert!(
+        (fresh[0].obs.d_hat - held[0].obs.d_hat).norm() > 1e-6,
+        "a fresh sample must differ from one held over the step"
+    );
 }

@@ -46,6 +46,7 @@ fn rate_mode_with_an_ideal_inner_loop_converges_at_50_hz() {
             p_m: V3::zeros(),
             q: gcs::law::Quat::IDENTITY,
             omega_radps: V3::zeros(),
+            position_age_s: None,
         };
         4
     ];

@@ -105,3 +105,64 @@ fn a_two_second_stall_hands_the_vehicles_back_to_their_flight_sequence() {
         assert!(s.is_finite());
     }
 }
+
+/// `config/px4-sitl.toml` (the ramp model at 9 rad/s) on the px4-sih airframe, climbing at
+/// 0.5 m/s, the service held up for 0.4 s while the vehicles fly on; `read` says whether the
+/// service read its sockets meanwhile or finds the backlog only after the late tick. Returns
+/// how far from the reference's height the formation ends 10 s later, the worst of that on the
+/// way, and the formation error at the end.
+fn climb_through_a_hold_up(read: bool) -> (f64, f64, f64) {
+    use vehicle_sim::scenario::{hover_with, AirframeKind};
+    let cfg = gcs::service::Config::parse(include_str!("../../config/px4-sitl.toml")).unwrap();
+    let sim = SimConfig {
+        vehicles: hover_with(4, AirframeKind::Px4Sih),
+        ready_delay_s: 0.2,
+        physics_hz: 500.0,
+        ..SimConfig::default()
+    };
+    let mut f = LockstepFlight::new(cfg, sim);
+    f.engage(5.0);
+    f.run_until(20.0, |_| {});
+    let height = |f: &LockstepFlight| -f.truth().iter().map(|t| t.p_ned_m.z).sum::<f64>() / 4.0;
+    let (t0, h0) = (f.truth()[0].t_s, height(&f));
+    let off = |f: &LockstepFlight| height(f) - h0 - 0.5 * (f.truth()[0].t_s - t0);
+    for _ in 0..200 {
+        if read {
+            f.step_plant();
+        } else {
+            f.step_plant_unread();
+        }
+    }
+    f.tick(0.4);
+    f.read_backlog();
+    assert_eq!(stalls(&f), 0, "0.4 s is within stale_after_s: a late tick");
+    let mut worst_m: f64 = 0.0;
+    let t = f.t_law_s().unwrap();
+    f.run_until(t + 10.0, |f| worst_m = worst_m.max(off(f).abs()));
+    (off(&f), worst_m, f.formation_error_m())
+}
+
+/// A hiccup of the service while the vehicles fly on costs the formation no height. The late
+/// tick is sub-stepped over the pause on the newest sample, and the ramp model compares each
+/// sample at its own age (docs/disturbance.md §2), up to `MAX_CARRY_S`; older, it only
+/// predicts. Measured 10 s after a 0.4 s hold-up, from the reference's height (worst on the
+/// way), formation error:
+/// - sockets read during the pause (the late tick has a fresh sample): +0.3 mm (26 mm), 3 mm;
+///   when every sample was taken as held from each sub-step's start it ended 0.147 m low
+///   (0.193 m), and a 0.2 s pause left it 0.05 m high;
+/// - the backlog read after the late tick (a 0.4 s old sample, then a fresh one): the same;
+///   carried forward by 0.4 s, without the limit, the observer ran away: over UDP against
+///   vehicle-sim it drove `d̂` to its limit and back and the formation 2.9 m apart.
+/// The law has no absolute position to come back to, so what a transient costs stays.
+#[test]
+fn a_short_hold_up_of_the_service_in_the_climb_costs_the_formation_no_height() {
+    for read in [true, false] {
+        let (end_m, worst_m, fe_m) = climb_through_a_hold_up(read);
+        eprintln!(
+            "0.4 s hold-up in the climb, sockets read meanwhile: {read}: 10 s later {end_m:+.4} m from the reference's height, {worst_m:.4} m at worst; formation error {fe_m:.4} m"
+        );
+        assert!(end_m.abs() < 0.01, "read {read}: {end_m} m");
+        assert!(worst_m < 0.05, "read {read}: {worst_m} m");
+        assert!(fe_m < 0.01, "read {read}: {fe_m} m");
+    }
+}

@@ -32,8 +32,11 @@ use crate::report::{peak_rss_bytes, thread_cpu_s, RunReport};
 use crate::truth::{TruthLog, VehicleTruth};
 use crate::world::{Control, World};
 
-/// Largest backlog the loop catches up on before it gives the time up.
-pub const MAX_LAG_S: f64 = 0.25;
+/// Largest backlog the loop catches up on before it gives the time up. A vehicle flies on
+/// through a hold-up of its ground station, so a simulator held up with it (the same machine,
+/// the same process in the tests) catches the time up rather than let the world stand still;
+/// only a loop that cannot keep real time for good gives up (slips).
+pub const MAX_LAG_S: f64 = 1.0;
 
 /// The addresses of one vehicle's links, as bound.
 #[derive(Debug, Clone, PartialEq)]

@@ -222,13 +222,22 @@ pub fn tilt_loss_dot(tilt_loss_mps2: f64, thrust_per_mass_mps2: f64, f_att: &V3)
     (-thrust_per_mass_mps2 * f_att.z - tilt_loss_mps2) / TILT_LOSS_TAU_S
 }
 
-/// The observer's time derivative at measured position `p_m`, held for `held_s` so far in the
-/// step, under commanded acceleration `a_c`.
+/// The longest the ramp model carries a sample forward (or back), s. Carrying it by `v̂ τ`
+/// feeds `v̂` back into the innovation with gain `τ`, and past a few ticks that loop runs
+/// away: a sample 0.41 s old, compared over the sub-steps of the tick after a hold-up of the
+/// service, drove `d̂` to its limit and back and the formation 2.9 m apart (over UDP against
+/// vehicle-sim). An older sample is not compared at all: the observer predicts from its model
+/// until a fresh one comes. 50 ms is past PX4 SIH's longest gap between estimates (32 ms).
+pub const MAX_CARRY_S: f64 = 0.05;
+
+/// The observer's time derivative at measured position `p_m`, sampled `held_s` before this
+/// instant (negative for a sample taken after it), under commanded acceleration `a_c`.
 ///
-/// The ramp model compares `p̂` with the measurement carried forward by its own `v̂` over the
-/// hold: a measurement held over a step is a sawtooth against a moving `p̂`, and the ramp
+/// The ramp model compares `p̂` with the measurement carried forward by its own `v̂` to this
+/// instant: a measurement held over a step is a sawtooth against a moving `p̂`, and the ramp
 /// model's extra integration turns that sawtooth into a bias of `d̂` proportional to the speed
-/// (docs/disturbance.md §2). The constant model is left as it was validated.
+/// (docs/disturbance.md §2); beyond [`MAX_CARRY_S`] it only predicts. The constant model is
+/// left as it was validated.
 #[inline]
 pub fn state_dot(
     cfg: &ObserverConfig,
@@ -242,6 +251,7 @@ pub fn state_dot(
     // measurement as held.
     let (e, s_hat) = match cfg.model {
         DisturbanceModel::Constant => (p_m - s.p_hat, V3::zeros()),
+        DisturbanceModel::Ramp if held_s.abs() > MAX_CARRY_S => (V3::zeros(), s.s_hat),
         DisturbanceModel::Ramp => (p_m + s.v_hat * held_s - s.p_hat, s.s_hat),
     };
     ObserverState {
@@ -339,6 +349,36 @@ mod tests {
         assert!((s.normalize() - d.normalize()).norm() < 1e-12);
         let small = V3::new(0.1, 0.2, 0.3);
         assert_eq!(saturate(&small, 2.0), small);
+    }
+
+    /// A sample older (or younger) than `MAX_CARRY_S` is not compared: the ramp model only
+    /// predicts, and within the limit it compares the sample carried by `v̂` over its age.
+    #[test]
+    fn the_ramp_model_only_predicts_past_the_carry_limit() {
+        let c = ObserverConfig {
+            model: DisturbanceModel::Ramp,
+            ..cfg()
+        };
+        let s = ObserverState {
+            p_hat: V3::new(1.0, 2.0, -3.0),
+            v_hat: V3::new(0.5, 0.0, -0.5),
+            d_hat: V3::new(0.1, -0.2, 0.3),
+            s_hat: V3::new(0.01, 0.02, 0.0),
+            tilt_loss_mps2: 0.0,
+        };
+        let a_c = V3::new(0.0, 0.1, -0.2);
+        let p_m = V3::new(1.3, 1.9, -3.4);
+        for held_s in [MAX_CARRY_S * 1.01, -MAX_CARRY_S * 1.01, 0.4] {
+            let d = state_dot(&c, &s, &p_m, held_s, &a_c);
+            assert_eq!(d.p_hat, s.v_hat);
+            assert_eq!(d.v_hat, a_c + s.d_hat);
+            assert_eq!(d.d_hat, s.s_hat);
+            assert_eq!(d.s_hat, V3::zeros());
+        }
+        let [_, _, _, l4] = c.gains();
+        let held_s = 0.9 * MAX_CARRY_S;
+        let d = state_dot(&c, &s, &p_m, held_s, &a_c);
+        assert!((d.s_hat - (p_m + s.v_hat * held_s - s.p_hat) * l4).norm() < 1e-12);
     }
 
     /// `saturate_rate` is the derivative of `saturate`, checked by a central difference inside

@@ -45,6 +45,11 @@ pub struct Measurement {
     pub q: Quat,
     /// Body FRD rate, rad/s.
     pub omega_radps: V3,
+    /// How long before the end of the step (or the instant of an evaluation) the position was
+    /// sampled, s; negative for a sample taken after it (a sub-step of a late tick). `None`:
+    /// sampled at the step's start and held over it. Only the ramp model's comparison uses it
+    /// (docs/disturbance.md §2).
+    pub position_age_s: Option<f64>,
 }
 
 impl Measurement {
@@ -332,8 +337,10 @@ struct Inputs<'a> {
     refs: &'a [RefSample],
     offsets: &'a [V3],
     flown_thrust_n: &'a [f64],
-    /// How long the measurements have been held at this evaluation, s (0 at a step's start).
+    /// How far into the step this evaluation is, s (0 at a step's start).
     held_s: f64,
+    /// The step's length, s (0 for an evaluation alone).
+    step_s: f64,
 }
 
 impl FormationLaw {
@@ -504,7 +511,7 @@ impl FormationLaw {
     ) -> Result<(), LawError> {
         self.check_lengths(meas, states)?;
         self.sample_plan(plan, t_s);
-        self.evaluate_at(mode, meas, states, 0.0)?;
+        self.evaluate_at(mode, meas, states, 0.0, 0.0)?;
         self.note_flown_thrust();
         Ok(())
     }
@@ -532,6 +539,7 @@ impl FormationLaw {
         meas: &[Measurement],
         states: &[CtrlState],
         held_s: f64,
+        step_s: f64,
     ) -> Result<(), LawError> {
         if mode == OutputMode::Torque && self.observer.is_some() {
             return Err(LawError::ObserverInTorqueMode);
@@ -548,6 +556,7 @@ impl FormationLaw {
                 offsets: &self.offsets,
                 flown_thrust_n: &self.flown_thrust_n,
                 held_s,
+                step_s,
             },
             meas,
             states,
@@ -592,7 +601,7 @@ impl FormationLaw {
                 }
             }
             let stage = std::mem::take(&mut self.stage);
-            let r = self.evaluate_at(OutputMode::Rate, meas, &stage, stage_scales[s]);
+            let r = self.evaluate_at(OutputMode::Rate, meas, &stage, stage_scales[s], h);
             self.stage = stage;
             r?;
             for j in 0..n {
@@ -617,7 +626,7 @@ impl FormationLaw {
             self.next[j] = next;
         }
         let next = std::mem::take(&mut self.next);
-        let r = self.evaluate_at(OutputMode::Rate, meas, &next, h);
+        let r = self.evaluate_at(OutputMode::Rate, meas, &next, h, h);
         if r.is_ok() {
             states.copy_from_slice(&next);
             self.note_flown_thrust();
@@ -735,7 +744,12 @@ fn evaluate_into(
                     ex.thrust_n.clamp(0.0, model.thrust_max_n)
                 };
                 let a_c = disturbance::commanded_accel(g.g_mps2, thrust_n, model.mass_kg, &r_q);
-                let mut d = disturbance::state_dot(o, &s.obs, &m.p_m, inputs.held_s, &a_c);
+                // How old the sample is at this evaluation's instant.
+                let held_s = match m.position_age_s {
+                    Some(age_s) => inputs.held_s - inputs.step_s + age_s,
+                    None => inputs.held_s,
+                };
+                let mut d = disturbance::state_dot(o, &s.obs, &m.p_m, held_s, &a_c);
                 d.tilt_loss_mps2 = disturbance::tilt_loss_dot(
                     s.obs.tilt_loss_mps2,
                     ex.thrust_n / model.mass_kg,

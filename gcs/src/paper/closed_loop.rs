@@ -86,6 +86,7 @@ pub fn measure(plants: &[RigidBodyState], out: &mut [Measurement]) {
             p_m: s.p_m,
             q: Quat::from_wxyz(s.q.w / n, s.q.i / n, s.q.j / n, s.q.k / n),
             omega_radps: s.w_radps,
+            position_age_s: None,
         };
     }
 }
@@ -135,6 +136,7 @@ impl ClosedLoop {
                 p_m: V3::zeros(),
                 q: Quat::IDENTITY,
                 omega_radps: V3::zeros(),
+                position_age_s: None,
             };
             n
         ];

@@ -140,6 +140,7 @@ impl Controller {
                     p_m: V3::zeros(),
                     q: Quat::IDENTITY,
                     omega_radps: V3::zeros(),
+                    position_age_s: None,
                 };
                 n
             ],
@@ -221,6 +222,7 @@ impl Controller {
                     p_m: p + self.cfg.vehicles[j].origin_ned_m,
                     q: a.q,
                     omega_radps: a.omega_radps,
+                    position_age_s: Some(snap[j].position_age_s),
                 };
                 self.has_meas[j] = true;
             }
@@ -390,11 +392,20 @@ impl Controller {
             return true;
         }
         let (n, sub) = sub_steps(h, period);
+        // The samples' ages are to now, the end of the last sub-step; an earlier sub-step ends
+        // before now, so the sample is younger (negative: taken after it) by that much.
+        let mut before_now_s = (n - 1) as f64 * sub;
+        shift_position_ages(&mut self.meas, -before_now_s);
         for i in 0..n {
             if !self.step_once(t0 + i as f64 * sub, sub) {
                 break;
             }
+            if i + 1 < n {
+                shift_position_ages(&mut self.meas, sub);
+                before_now_s -= sub;
+            }
         }
+        shift_position_ages(&mut self.meas, before_now_s);
         false
     }
 
@@ -972,6 +983,14 @@ impl Controller {
 }
 
 /// How an interval `h` is integrated: in `n` equal steps of at most one `period`.
+fn shift_position_ages(meas: &mut [Measurement], by_s: f64) {
+    for m in meas {
+        if let Some(a) = &mut m.position_age_s {
+            *a += by_s;
+        }
+    }
+}
+
 fn sub_steps(h: f64, period: f64) -> (usize, f64) {
     let n = ((h / period) - 1e-9).ceil().max(1.0) as usize;
     (n, h / n as f64)

@@ -143,6 +143,8 @@ pub struct VehicleSnapshot {
     pub age_s: f64,
     /// Age of the attitude sample alone, s (infinite when missing).
     pub attitude_age_s: f64,
+    /// Age of the position sample alone, s (infinite when missing).
+    pub position_age_s: f64,
     pub heartbeat: Option<HeartbeatInfo>,
     pub heartbeat_age_s: f64,
     pub landed_state: Option<u8>,
@@ -291,6 +293,7 @@ impl Store {
                 attitude: v.attitude.map(|a| a.value),
                 age_s,
                 attitude_age_s: v.attitude.map_or(f64::INFINITY, |a| age(a.at)),
+                position_age_s: v.position_local_m.map_or(f64::INFINITY, |p| age(p.at)),
                 heartbeat: v.heartbeat.map(|h| h.value),
                 heartbeat_age_s: v.heartbeat.map_or(f64::INFINITY, |h| age(h.at)),
                 landed_state: v.landed_state,

@@ -51,6 +51,8 @@ pub struct LockstepFlight {
     pub velocity_fields: VelocityFieldCounts,
     raw: MAVLinkV2MessageRaw,
     seq: u8,
+    /// Datagrams the service has not read yet (its socket's backlog during a hold-up).
+    unread: Vec<(usize, Vec<u8>)>,
 }
 
 impl LockstepFlight {
@@ -97,6 +99,7 @@ impl LockstepFlight {
             uplink: VecDeque::new(),
             uplink_latency_s: 0.0,
             velocity_fields: VelocityFieldCounts::default(),
+            unread: Vec::new(),
             raw: MAVLinkV2MessageRaw::new(),
             seq: 0,
         }
@@ -118,6 +121,29 @@ impl LockstepFlight {
     /// As [`Self::step`] without the control tick: the service is held up (a stall).
     pub fn step_plant(&mut self) {
         self.sim.step();
+        self.read_datagrams();
+        self.deliver_setpoints();
+    }
+
+    /// As [`Self::step_plant`], and the service does not even read its sockets: the vehicles'
+    /// datagrams wait until [`Self::read_backlog`].
+    pub fn step_plant_unread(&mut self) {
+        self.sim.step();
+        let unread = &mut self.unread;
+        self.sim
+            .drain_outgoing(|j, bytes| unread.push((j, bytes.to_vec())));
+        self.deliver_setpoints();
+    }
+
+    /// The service reads what queued on its sockets, all of it now.
+    pub fn read_backlog(&mut self) {
+        let now = self.now();
+        for (j, bytes) in std::mem::take(&mut self.unread) {
+            self.ingest[j].datagram(&bytes, now, &self.store, &self.events, None, |_, _| {});
+        }
+    }
+
+    fn read_datagrams(&mut self) {
         let now = self.now();
         let (store, events, ingest, counts) = (
             &self.store,
@@ -138,6 +164,9 @@ impl LockstepFlight {
             });
             ingest[j].datagram(bytes, now, store, events, None, |_, _| {});
         });
+    }
+
+    fn deliver_setpoints(&mut self) {
         while self
             .uplink
             .front()
