@@ -465,11 +465,11 @@ fn with_the_estimate_wind_drag_mass_and_thrust_errors_are_rejected() {
 /// Gusts of 0.3 m/s std per axis with 2 s correlation, each vehicle its own, on equal vehicles
 /// with Table I's gains. Means over the last 30 s of the worst pair's formation error and the
 /// worst vehicle's velocity error, measured: the paper's law alone 0.83 m / 0.51 m/s, the
-/// constant model at 5 rad/s 0.36 m / 0.21 m/s, the ramp model at 8 rad/s 0.093 m / 0.105 m/s
+/// constant model at 5 rad/s 0.36 m / 0.21 m/s, the ramp model at 8 rad/s 0.092 m / 0.107 m/s
 /// (50 Hz), and at 125 Hz the ramp model at its limit of 18 rad/s 0.043 m / 0.052 m/s: the
 /// issue's 5 cm is reached there, its 5 cm/s not quite. Both are reached with `ŝ` fed forward
-/// (`rate_feedforward`), 0.028 m / 0.046 m/s, and without it with k_d = 20 and every
-/// k_jk = 10, 0.034 m / 0.047 m/s (docs/disturbance.md §5).
+/// (`rate_feedforward`), 0.027 m / 0.048 m/s, and without it with k_d = 20 and every
+/// k_jk = 10, 0.034 m / 0.048 m/s (docs/disturbance.md §5).
 #[test]
 fn gusts_are_cut_by_the_constant_model_and_cut_again_by_the_ramp_model() {
     let gusts = WindConfig {
@@ -585,9 +585,9 @@ fn gusts_are_cut_by_the_constant_model_and_cut_again_by_the_ramp_model() {
 }
 
 /// The rejection flight with the gusts on top (means over the last 30 s, measured: the
-/// constant model 0.78 m / 0.32 m/s, the ramp model 0.151 m / 0.125 m/s at 50 Hz,
-/// 0.068 m / 0.059 m/s at its limit of 18 rad/s at 125 Hz, and with `ŝ` fed forward there
-/// 0.039 m / 0.047 m/s, within the 5 cm and 5 cm/s): thrust within `T^b + m·max_mps2`,
+/// constant model 0.78 m / 0.32 m/s, the ramp model 0.150 m / 0.127 m/s at 50 Hz,
+/// 0.068 m / 0.060 m/s at its limit of 18 rad/s at 125 Hz, and with `ŝ` fed forward there
+/// 0.039 m / 0.049 m/s, within the 5 cm and 5 cm/s): thrust within `T^b + m·max_mps2`,
 /// (8) never broken, each step well ahead of the one before, and NaN velocity fields change
 /// nothing.
 #[test]
@@ -649,8 +649,9 @@ fn feedforward_config() -> Config {
 /// the worst vehicle), over five draws of the gusts, for its rejection flight (mixed vehicles,
 /// 3 m/s wind, `T_max` 10 % wrong, kθ = 1) and for equal vehicles with Table I's gains: the
 /// ramp model at 18 rad/s and 125 Hz with `ŝ` fed forward. Measured: 0.035-0.039 m and
-/// 0.043-0.047 m/s for the flight, 0.025-0.030 m and 0.044-0.046 m/s for equal vehicles;
-/// without the feedforward the flight gave 0.066-0.068 m and 0.052-0.059 m/s. The
+/// 0.045-0.049 m/s for the flight, 0.025-0.030 m and 0.045-0.048 m/s for equal vehicles;
+/// without the feedforward the flight gave 0.066-0.068 m and 0.052-0.059 m/s (at
+/// commit 952877f, before the samples' ages). The
 /// positions are exact here: white noise on them reaches `d̂` amplified by `ω²` and `ŝ` by `ω³`
 /// (docs/disturbance.md §5 has the figures: 1 mm per sample still nearly holds, 5 mm does not).
 #[test]
