@@ -13,8 +13,7 @@ mod support;
 
 use gcs::law::ObserverConfig;
 use gcs::service::Config;
-use support::lockstep::LockstepFlight;
-use vehicle_sim::scenario::{hover_with, AirframeKind};
+use support::lockstep::{px4_sih_hover, LockstepFlight};
 use vehicle_sim::SimConfig;
 
 const PX4_SITL: &str = include_str!("../../config/px4-sitl.toml");
@@ -37,12 +36,8 @@ struct Flown {
 
 fn fly(cfg: Config, seed: u64) -> Flown {
     let mut sim = SimConfig {
-        vehicles: hover_with(4, AirframeKind::Px4Sih),
-        ready_delay_s: 0.2,
         seed,
-        // The control tick (100 Hz) must divide the physics rate.
-        physics_hz: 500.0,
-        ..SimConfig::default()
+        ..px4_sih_hover(4)
     };
     sim.noise.position_drift_std_m = DRIFT_STD_M;
     sim.noise.position_drift_down_std_m = DRIFT_STD_M;

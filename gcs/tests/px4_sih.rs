@@ -9,9 +9,7 @@ mod support;
 use gcs::law::{DisturbanceModel, ObserverConfig};
 use gcs::service::Config;
 use nalgebra::Vector3;
-use support::lockstep::LockstepFlight;
-use vehicle_sim::scenario::{hover_with, AirframeKind};
-use vehicle_sim::SimConfig;
+use support::lockstep::{px4_sih_hover, LockstepFlight};
 
 type V3 = Vector3<f64>;
 
@@ -22,16 +20,7 @@ fn fly(observer: Option<ObserverConfig>) -> (f64, f64, V3) {
     let mut cfg = Config::parse(PX4_SITL).unwrap();
     cfg.observer = observer;
     cfg.check_derived().expect("a valid configuration");
-    // Every SIH instance starts on one spot; here they start there in the air (a lockstep run
-    // skips the takeoff, which the UDP flight tests cover).
-    let sim = SimConfig {
-        vehicles: hover_with(4, AirframeKind::Px4Sih),
-        ready_delay_s: 0.2,
-        // The control tick (100 Hz) must divide the physics rate.
-        physics_hz: 500.0,
-        ..SimConfig::default()
-    };
-    let mut f = LockstepFlight::new(cfg, sim);
+    let mut f = LockstepFlight::new(cfg, px4_sih_hover(4));
     f.engage(5.0);
     f.run_until(20.0, |_| {});
     let z0: f64 = f.truth().iter().map(|t| t.p_ned_m.z).sum::<f64>() / 4.0;

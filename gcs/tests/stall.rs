@@ -112,15 +112,8 @@ fn a_two_second_stall_hands_the_vehicles_back_to_their_flight_sequence() {
 /// how far from the reference's height the formation ends 10 s later, the worst of that on the
 /// way, and the formation error at the end.
 fn climb_through_a_hold_up(read: bool) -> (f64, f64, f64) {
-    use vehicle_sim::scenario::{hover_with, AirframeKind};
     let cfg = gcs::service::Config::parse(include_str!("../../config/px4-sitl.toml")).unwrap();
-    let sim = SimConfig {
-        vehicles: hover_with(4, AirframeKind::Px4Sih),
-        ready_delay_s: 0.2,
-        physics_hz: 500.0,
-        ..SimConfig::default()
-    };
-    let mut f = LockstepFlight::new(cfg, sim);
+    let mut f = LockstepFlight::new(cfg, support::lockstep::px4_sih_hover(4));
     f.engage(5.0);
     f.run_until(20.0, |_| {});
     let height = |f: &LockstepFlight| -f.truth().iter().map(|t| t.p_ned_m.z).sum::<f64>() / 4.0;

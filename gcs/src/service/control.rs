@@ -394,8 +394,11 @@ impl Controller {
         let (n, sub) = sub_steps(h, period);
         // The samples' ages are to now, the end of the last sub-step; an earlier sub-step ends
         // before now, so the sample is younger (negative: taken after it) by that much.
+        // An on-time tick is one sub-step and shifts nothing.
         let mut before_now_s = (n - 1) as f64 * sub;
-        shift_position_ages(&mut self.meas, -before_now_s);
+        if n > 1 {
+            shift_position_ages(&mut self.meas, -before_now_s);
+        }
         for i in 0..n {
             if !self.step_once(t0 + i as f64 * sub, sub) {
                 break;
@@ -405,7 +408,9 @@ impl Controller {
                 before_now_s -= sub;
             }
         }
-        shift_position_ages(&mut self.meas, before_now_s);
+        if before_now_s != 0.0 {
+            shift_position_ages(&mut self.meas, before_now_s);
+        }
         false
     }
 

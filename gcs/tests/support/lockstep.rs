@@ -34,6 +34,18 @@ pub struct VelocityFieldCounts {
     pub nan_velocity_frames: u64,
 }
 
+/// `n` vehicles of the px4-sih airframe hovering on the one spot where PX4 SIH spawns them,
+/// ready at once, at a physics rate that `config/px4-sitl.toml`'s 100 Hz tick divides (a
+/// lockstep run skips the takeoff, which the UDP flight tests cover).
+pub fn px4_sih_hover(n: usize) -> SimConfig {
+    SimConfig {
+        vehicles: vehicle_sim::scenario::hover_with(n, vehicle_sim::scenario::AirframeKind::Px4Sih),
+        ready_delay_s: 0.2,
+        physics_hz: 500.0,
+        ..SimConfig::default()
+    }
+}
+
 pub struct LockstepFlight {
     pub sim: Lockstep,
     pub controller: Controller,
