@@ -32,7 +32,10 @@ pub enum FrameError {
     BadCrc(u32),
     #[error("unknown message id {0}")]
     UnknownMessage(u32),
-    #[error("payload of message id {0} does not decode")]
+    /// The frame is intact (its CRC, which covers the message's definition, is good) but a
+    /// field holds a value the common dialect cannot represent: PX4 v1.15 numbers
+    /// CURRENT_MODE's standard modes as an older MAVLink did (its TAKEOFF is 9, unknown here).
+    #[error("payload of message id {0} holds a value the common dialect does not know")]
     BadPayload(u32),
     #[error("unsupported MAVLink 2 incompatibility flags {0:#04x}")]
     UnsupportedFlags(u8),
@@ -92,6 +95,12 @@ pub fn parse_datagram(datagram: &[u8], mut on: impl FnMut(Result<(Frame, &[u8]),
         } {
             Ok(frame) => {
                 on(Ok((frame, bytes)));
+                i = start + frame_len;
+            }
+            // An intact frame whose payload does not decode still has a trustworthy length:
+            // skip it whole rather than scan its payload for frames.
+            Err(e @ FrameError::BadPayload(_)) => {
+                on(Err(e));
                 i = start + frame_len;
             }
             Err(e) => {
@@ -171,6 +180,29 @@ pub fn encode<'a>(
     buf.raw_bytes()
 }
 
+/// CURRENT_MODE as PX4 v1.15 sends it in its Takeoff mode: a valid frame (good CRC) whose
+/// standard mode, 9, the common dialect does not know (its TAKEOFF is 8).
+#[cfg(test)]
+pub(crate) fn px4_current_mode_in_takeoff(header: MavHeader) -> Vec<u8> {
+    use mavlink::dialects::common::{MavStandardMode, CURRENT_MODE_DATA};
+    let mut b = MAVLinkV2MessageRaw::new();
+    let takeoff = MavStandardMode::MAV_STANDARD_MODE_TAKEOFF;
+    let current_mode = MavMessage::CURRENT_MODE(CURRENT_MODE_DATA {
+        custom_mode: 0x0204_0000,
+        intended_custom_mode: 0x0204_0000,
+        standard_mode: takeoff,
+    });
+    let mut frame = encode(&mut b, header, &current_mode).to_vec();
+    // standard_mode is the payload's last byte, after the two u32.
+    let at = V2_HEADER_LEN + 8;
+    assert_eq!(frame[at], takeoff as u8);
+    frame[at] = 9;
+    let payload_end = V2_HEADER_LEN + frame[1] as usize;
+    let crc = mavlink::calculate_crc(&frame[1..payload_end], MavMessage::extra_crc(436));
+    frame[payload_end..].copy_from_slice(&crc.to_le_bytes());
+    frame
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -247,6 +279,20 @@ mod tests {
         assert!(bad
             .iter()
             .any(|e| matches!(e, FrameError::Truncated { .. })));
+    }
+
+    /// CURRENT_MODE as PX4 v1.15 sends it in its Takeoff mode: standard mode 9, which the
+    /// common dialect does not know. The frame is reported once, as a payload this dialect
+    /// cannot hold, and the frame after it survives; no byte of it is taken for garbage.
+    #[test]
+    fn an_intact_frame_with_an_unknown_enum_value_is_skipped_whole() {
+        let mut b = MAVLinkV2MessageRaw::new();
+        let mut d = px4_current_mode_in_takeoff(header(1));
+        d.extend_from_slice(encode(&mut b, header(1), &heartbeat()));
+        let (ok, bad) = collect(&d);
+        assert_eq!(bad, vec![FrameError::BadPayload(436)]);
+        assert_eq!(ok.len(), 1);
+        assert_eq!(ok[0].msg, heartbeat());
     }
 
     #[test]

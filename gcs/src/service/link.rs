@@ -368,6 +368,7 @@ impl Ingest {
                     tracing::trace!("{}: dropped bytes: {e}", self.name);
                     store.count_drop(j, |d| match e {
                         FrameError::UnknownMessage(_) => d.unknown_message += 1,
+                        FrameError::BadPayload(_) => d.unknown_value += 1,
                         _ => d.undecodable += 1,
                     });
                     return;
@@ -653,6 +654,22 @@ mod tests {
         stranger.send_to(&heartbeat(9), to).await.unwrap();
         tokio::time::sleep(Duration::from_millis(50)).await;
         assert_eq!(link.peer(), Some(stranger.local_addr().unwrap()));
+
+        // PX4 v1.15's CURRENT_MODE in Takeoff, then a heartbeat, in one datagram: one frame
+        // counted as holding an unknown value, nothing as undecodable, the heartbeat read.
+        let mut d = crate::service::frame::px4_current_mode_in_takeoff(MavHeader {
+            system_id: 7,
+            component_id: 1,
+            sequence: 10,
+        });
+        d.extend_from_slice(&heartbeat(11));
+        let before = store.get(0);
+        stranger.send_to(&d, to).await.unwrap();
+        tokio::time::sleep(Duration::from_millis(50)).await;
+        let after = store.get(0);
+        assert_eq!(after.drops.unknown_value, before.drops.unknown_value + 1);
+        assert_eq!(after.drops.undecodable, before.drops.undecodable);
+        assert_eq!(after.frames_received, before.frames_received + 1);
     }
 
     #[tokio::test]

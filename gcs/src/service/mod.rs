@@ -444,11 +444,12 @@ impl std::fmt::Display for RunSummary {
         )?;
         write!(
             f,
-            "frames received {}, sent {}; dropped input: {} undecodable, {} unknown message, {} wrong system, {} other source, {} non-finite, {} non-unit, {} out of order",
+            "frames received {}, sent {}; dropped input: {} undecodable, {} unknown message, {} unknown value, {} wrong system, {} other source, {} non-finite, {} non-unit, {} out of order",
             self.frames_received,
             self.frames_sent,
             self.dropped.undecodable,
             self.dropped.unknown_message,
+            self.dropped.unknown_value,
             self.dropped.wrong_system,
             self.dropped.other_source,
             self.dropped.non_finite,

@@ -19,10 +19,13 @@ pub const QUATERNION_NORM_TOLERANCE: f64 = 1e-3;
 /// Counts of input dropped before it could reach the law, per vehicle.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, utoipa::ToSchema)]
 pub struct DropCounts {
-    /// Bytes or frames that do not decode (garbage, truncated, bad CRC, bad payload).
+    /// Bytes or frames that do not decode (garbage, truncated, bad CRC).
     pub undecodable: u64,
     /// Frames of a message id the common dialect does not know.
     pub unknown_message: u64,
+    /// Intact frames holding a value the common dialect does not know (an enum value: PX4
+    /// v1.15's CURRENT_MODE in Takeoff). None of them is a message the service reads.
+    pub unknown_value: u64,
     /// Frames from a system id other than the configured one.
     pub wrong_system: u64,
     /// Datagrams from an address other than the vehicle's while the vehicle is heard (another
@@ -40,6 +43,7 @@ impl DropCounts {
     pub fn total(&self) -> u64 {
         self.undecodable
             + self.unknown_message
+            + self.unknown_value
             + self.wrong_system
             + self.other_source
             + self.non_finite
@@ -51,6 +55,7 @@ impl DropCounts {
     pub fn add(&mut self, o: &DropCounts) {
         self.undecodable += o.undecodable;
         self.unknown_message += o.unknown_message;
+        self.unknown_value += o.unknown_value;
         self.wrong_system += o.wrong_system;
         self.other_source += o.other_source;
         self.non_finite += o.non_finite;

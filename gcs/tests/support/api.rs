@@ -399,6 +399,7 @@ pub const VEHICLE_KEYS: &[&str] = &[
 pub const DROPPED_KEYS: &[&str] = &[
     "undecodable",
     "unknown_message",
+    "unknown_value",
     "wrong_system",
     "other_source",
     "non_finite",
