@@ -7,7 +7,9 @@
 //!   ramp model at 9 rad/s, 100 Hz) cuts it against the one it replaced (6 rad/s at 50 Hz);
 //! - the climb stays within 2 cm/s of v_d: chasing the wander tilts the thrust off its target
 //!   both ways, a loss of lift the tilt-loss term `ℓ` of docs/disturbance.md §3 takes out; `ℓ`
-//!   settles on the mean of `−(T/m) f_z(q, q_d)`, which is what it is defined to follow.
+//!   settles on the mean of `−(T/m) f_z(q, q_d)`, which is what it is defined to follow;
+//! - with 30 ms more loop delay, a faster estimate (15 rad/s) loses to the shipped one as it
+//!   did on PX4, where without delay this model prefers it.
 
 mod support;
 
@@ -35,6 +37,12 @@ struct Flown {
 }
 
 fn fly(cfg: Config, seed: u64) -> Flown {
+    fly_delayed(cfg, seed, 0.0)
+}
+
+/// The same with `uplink_latency_s` between the service's setpoints and the vehicles once
+/// they fly (set after engaging: the harness arms as soon as one tick of setpoints arrived).
+fn fly_delayed(cfg: Config, seed: u64, uplink_latency_s: f64) -> Flown {
     let mut sim = SimConfig {
         seed,
         ..px4_sih_hover(4)
@@ -45,6 +53,7 @@ fn fly(cfg: Config, seed: u64) -> Flown {
     let mass_kg: Vec<f64> = cfg.vehicles.iter().map(|v| v.mass_kg).collect();
     let mut f = LockstepFlight::new(cfg, sim);
     f.engage(5.0);
+    f.uplink_latency_s = uplink_latency_s;
     f.run_until(20.0, |_| {});
     let height = |f: &LockstepFlight| -f.truth().iter().map(|t| t.p_ned_m.z).sum::<f64>() / 4.0;
     let h0 = height(&f);
@@ -147,5 +156,45 @@ fn the_shipped_rate_and_bandwidth_cut_the_measured_error_against_the_previous_on
         "{} m against {} m",
         new.measured_mean_m,
         old.measured_mean_m
+    );
+}
+
+/// PX4 SIH ranks the estimate's bandwidths the other way round from this model without delay:
+/// 15 rad/s flew 0.080 m where the shipped 9 rad/s flies 0.040-0.054 m (docs/px4.md §12.8,
+/// §12.10), while here 15 rad/s comes out best (0.053-0.057 m). With 30 ms more between the
+/// service's setpoints and the vehicles the model ranks them as PX4 did, and the shipped
+/// bandwidth is the one that holds up. The 30 ms is a fit, not a measurement: the service's
+/// own telemetry-to-setpoint latency on SIH is 5.5 ms p50, and what PX4 and SIH add was not
+/// measured; 10 ms already costs 15 rad/s more than 9, and at 20 ms they are even.
+#[test]
+fn with_30_ms_more_loop_delay_the_shipped_bandwidth_beats_15_rad_per_s_as_on_px4() {
+    let fast = || {
+        let mut c = shipped();
+        c.observer = Some(ObserverConfig {
+            bandwidth_radps: 15.0,
+            ..c.observer.unwrap()
+        });
+        c.check_derived().unwrap();
+        c
+    };
+    let mean = |cfg: &dyn Fn() -> Config, latency_s: f64| {
+        (1..=2)
+            .map(|seed| fly_delayed(cfg(), seed, latency_s).measured_mean_m)
+            .sum::<f64>()
+            / 2.0
+    };
+    let (shipped_now, fast_now) = (mean(&shipped, 0.0), mean(&fast, 0.0));
+    let (shipped_late, fast_late) = (mean(&shipped, 0.03), mean(&fast, 0.03));
+    eprintln!(
+        "measured formation error, 9 / 15 rad/s: {shipped_now:.4} / {fast_now:.4} m without delay, {shipped_late:.4} / {fast_late:.4} m with 30 ms"
+    );
+    // Measured 0.0728 / 0.0547 m and 0.0832 / 0.1107 m.
+    assert!(
+        fast_now < shipped_now,
+        "without delay the model should prefer 15 rad/s: {fast_now} m against {shipped_now} m"
+    );
+    assert!(
+        shipped_late < 0.85 * fast_late,
+        "with 30 ms: {shipped_late} m against {fast_late} m"
     );
 }
