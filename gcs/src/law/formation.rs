@@ -338,7 +338,7 @@ struct Inputs<'a> {
     offsets: &'a [V3],
     flown_thrust_n: &'a [f64],
     /// How far into the step this evaluation is, s (0 at a step's start).
-    held_s: f64,
+    elapsed_s: f64,
     /// The step's length, s (0 for an evaluation alone).
     step_s: f64,
 }
@@ -538,7 +538,7 @@ impl FormationLaw {
         mode: OutputMode,
         meas: &[Measurement],
         states: &[CtrlState],
-        held_s: f64,
+        elapsed_s: f64,
         step_s: f64,
     ) -> Result<(), LawError> {
         if mode == OutputMode::Torque && self.observer.is_some() {
@@ -555,7 +555,7 @@ impl FormationLaw {
                 refs: &self.refs,
                 offsets: &self.offsets,
                 flown_thrust_n: &self.flown_thrust_n,
-                held_s,
+                elapsed_s,
                 step_s,
             },
             meas,
@@ -746,8 +746,8 @@ fn evaluate_into(
                 let a_c = disturbance::commanded_accel(g.g_mps2, thrust_n, model.mass_kg, &r_q);
                 // How old the sample is at this evaluation's instant.
                 let held_s = match m.position_age_s {
-                    Some(age_s) => inputs.held_s - inputs.step_s + age_s,
-                    None => inputs.held_s,
+                    Some(age_s) => inputs.elapsed_s - inputs.step_s + age_s,
+                    None => inputs.elapsed_s,
                 };
                 let mut d = disturbance::state_dot(o, &s.obs, &m.p_m, held_s, &a_c);
                 d.tilt_loss_mps2 = disturbance::tilt_loss_dot(

@@ -392,24 +392,21 @@ impl Controller {
             return true;
         }
         let (n, sub) = sub_steps(h, period);
-        // The samples' ages are to now, the end of the last sub-step; an earlier sub-step ends
-        // before now, so the sample is younger (negative: taken after it) by that much.
-        // An on-time tick is one sub-step and shifts nothing.
-        let mut before_now_s = (n - 1) as f64 * sub;
-        if n > 1 {
-            shift_position_ages(&mut self.meas, -before_now_s);
-        }
         for i in 0..n {
-            if !self.step_once(t0 + i as f64 * sub, sub) {
+            // The samples' ages are to now, the end of the last sub-step; an earlier sub-step
+            // ends before now, so for it the sample is younger (negative: taken after it) by
+            // that much. The last sub-step, and so an on-time tick, shifts nothing.
+            let before_now_s = (n - 1 - i) as f64 * sub;
+            if before_now_s > 0.0 {
+                shift_position_ages(&mut self.meas, -before_now_s);
+            }
+            let stepped = self.step_once(t0 + i as f64 * sub, sub);
+            if before_now_s > 0.0 {
+                shift_position_ages(&mut self.meas, before_now_s);
+            }
+            if !stepped {
                 break;
             }
-            if i + 1 < n {
-                shift_position_ages(&mut self.meas, sub);
-                before_now_s -= sub;
-            }
-        }
-        if before_now_s != 0.0 {
-            shift_position_ages(&mut self.meas, before_now_s);
         }
         false
     }
@@ -987,7 +984,7 @@ impl Controller {
     }
 }
 
-/// How an interval `h` is integrated: in `n` equal steps of at most one `period`.
+/// Moves every sample's age by `by_s` (the instant it is measured to moves the other way).
 fn shift_position_ages(meas: &mut [Measurement], by_s: f64) {
     for m in meas {
         if let Some(a) = &mut m.position_age_s {
@@ -996,6 +993,7 @@ fn shift_position_ages(meas: &mut [Measurement], by_s: f64) {
     }
 }
 
+/// How an interval `h` is integrated: in `n` equal steps of at most one `period`.
 fn sub_steps(h: f64, period: f64) -> (usize, f64) {
     let n = ((h / period) - 1e-9).ceil().max(1.0) as usize;
     (n, h / n as f64)
