@@ -3,7 +3,8 @@
 //! Measurements".
 //!
 //! Layout:
-//! - [`law`]: the paper's control law, pure (no I/O, no clock, no MAVLink types).
+//! - [`law`]: the paper's control law, pure (no I/O, no clock, no MAVLink types): the crate
+//!   `gcs-law` (`gcs/law`), re-exported here so that the service and its tests say `gcs::law`.
 //! - [`paper`]: the paper's Section VII scenario closed offline with the vehicle model.
 //! - [`plan`]: the reference and the formation offsets over time, and the checks on changes.
 //! - [`service`]: the MAVLink ground-control service around the law (links, flight sequence,
@@ -13,7 +14,7 @@
 
 pub mod api;
 pub mod cli;
-pub mod law;
+pub use gcs_law as law;
 pub mod paper;
 pub mod plan;
 pub mod service;

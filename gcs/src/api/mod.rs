@@ -5,6 +5,7 @@
 //! - [`ws`]: the WebSocket (snapshots at `service.ws_rate_hz`, events as they happen).
 //! - [`error`]: error bodies and the JSON extractor that produces them.
 //! - [`assets`]: the dashboard's files, embedded from `web/`.
+//! - [`schema`]: OpenAPI schemas of the law's types (the law has no HTTP dependency).
 //!
 //! Security defaults: loopback only unless a token is given ([`check_exposure`]); with a token,
 //! every mutating request and the WebSocket need `Authorization: Bearer` (compared in constant
@@ -13,6 +14,7 @@
 pub mod assets;
 pub mod error;
 pub mod routes;
+pub mod schema;
 pub mod ws;
 
 use std::net::SocketAddr;

@@ -54,6 +54,7 @@ pub enum EventKind {
         text: String,
     },
     ReferenceChanged {
+        #[schema(value_type = crate::api::schema::ReferenceKind)]
         reference: crate::law::ReferenceKind,
         duration_s: f64,
     },

@@ -71,6 +71,7 @@ impl ServiceError {
 #[derive(Debug, Clone, PartialEq, Deserialize, Serialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ReferenceRequest {
+    #[schema(value_type = crate::api::schema::ReferenceKind)]
     pub reference: ReferenceKind,
     /// Blend duration, s (default: the shortest that keeps (26), at least 1 s).
     pub transition_s: Option<f64>,
@@ -79,6 +80,7 @@ pub struct ReferenceRequest {
 /// What a reference change did.
 #[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
 pub struct ReferenceAnswer {
+    #[schema(value_type = crate::api::schema::ReferenceKind)]
     pub reference: ReferenceKind,
     pub transition_s: f64,
 }
@@ -86,6 +88,7 @@ pub struct ReferenceAnswer {
 /// `GET /api/reference`.
 #[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
 pub struct ReferenceState {
+    #[schema(value_type = crate::api::schema::ReferenceKind)]
     pub reference: ReferenceKind,
     pub v_d_mps: [f64; 3],
     pub transition: Option<Transition>,
@@ -173,7 +176,9 @@ impl GainsPatch {
 /// `GET /api/gains`.
 #[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
 pub struct GainsState {
+    #[schema(value_type = crate::api::schema::Gains)]
     pub gains: Gains,
+    #[schema(value_type = crate::api::schema::GainReport)]
     pub report: GainReport,
 }
 

@@ -148,6 +148,7 @@ pub struct Snapshot {
     pub rate_hz: f64,
     pub v_d_mps: [f64; 3],
     /// The reference held or blended to.
+    #[schema(value_type = crate::api::schema::ReferenceKind)]
     pub reference: ReferenceKind,
     pub reference_transition: Option<Transition>,
     pub formation_transition: Option<Transition>,

@@ -7,7 +7,6 @@
 //! reads a clock.
 
 use nalgebra::Vector3;
-use serde::{Deserialize, Serialize};
 
 type V3 = Vector3<f64>;
 
@@ -32,8 +31,9 @@ pub struct RefSample {
 }
 
 /// A reference velocity profile.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
-#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+#[derive(Debug, Clone, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+#[cfg_attr(feature = "serde", serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields))]
 pub enum ReferenceKind {
     /// `v_d = 0`.
     Hold,
@@ -46,7 +46,7 @@ pub enum ReferenceKind {
         offset_mps: [f64; 3],
         amplitude_mps: [f64; 3],
         omega_radps: [f64; 3],
-        #[serde(default)]
+        #[cfg_attr(feature = "serde", serde(default))]
         phase_rad: [f64; 3],
     },
 }

@@ -23,14 +23,14 @@
 //! law does not feed it back.
 
 use nalgebra::{Matrix3, Vector3};
-use serde::{Deserialize, Serialize};
 
 type V3 = Vector3<f64>;
 type M3 = Matrix3<f64>;
 
 /// How the observer models the disturbance between measurements.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+#[cfg_attr(feature = "serde", serde(rename_all = "lowercase"))]
 pub enum DisturbanceModel {
     /// `ḋ = 0`: states `p̂, v̂, d̂`, triple pole.
     #[default]
@@ -68,21 +68,22 @@ impl DisturbanceModel {
 }
 
 /// The `[disturbance]` settings.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+#[cfg_attr(feature = "serde", serde(deny_unknown_fields))]
 pub struct ObserverConfig {
     /// `ω` of the observer's multiple pole, rad/s.
     pub bandwidth_radps: f64,
     /// Largest `‖sat(d̂)‖` fed to the law, m/s².
     pub max_mps2: f64,
     /// What the observer assumes of `d` between measurements.
-    #[serde(default)]
+    #[cfg_attr(feature = "serde", serde(default))]
     pub model: DisturbanceModel,
     /// Feed the ramp model's `ŝ` (its estimate of `ḋ`) forward into the rate setpoint, so that
     /// the compensation turns the vehicle without waiting for the attitude loop's feedback. It
     /// rejects real, fast disturbances (gusts) sooner, and it passes a noisy position estimate's
     /// noise to the attitude (docs/disturbance.md §3).
-    #[serde(default)]
+    #[cfg_attr(feature = "serde", serde(default))]
     pub rate_feedforward: bool,
 }
 

@@ -3,7 +3,6 @@
 
 use std::fmt;
 
-use serde::{Deserialize, Serialize};
 
 use super::translational::f_bound;
 
@@ -13,8 +12,9 @@ pub const MAX_GAIN: f64 = 1e6;
 pub const MAX_G_MPS2: f64 = 100.0;
 
 /// Gains of eqs. (13), (14), (21), (24) and (27), shared by every vehicle (as in Table I).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
-#[serde(deny_unknown_fields)]
+#[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+#[cfg_attr(feature = "serde", serde(deny_unknown_fields))]
 pub struct Gains {
     /// `λ` of (14).
     pub lambda: f64,
@@ -35,10 +35,11 @@ pub struct Gains {
     /// `k_θ2` of (13).
     pub k_theta2: f64,
     /// Gravity `g` used by the law, m/s².
-    #[serde(default = "default_g")]
+    #[cfg_attr(feature = "serde", serde(default = "default_g"))]
     pub g_mps2: f64,
 }
 
+#[cfg(feature = "serde")]
 fn default_g() -> f64 {
     9.8
 }
@@ -122,7 +123,8 @@ impl Gains {
 }
 
 /// One vehicle's thrust check (16).
-#[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize))]
 pub struct ThrustCheck {
     pub name: String,
     pub mass_kg: f64,
@@ -133,7 +135,8 @@ pub struct ThrustCheck {
 }
 
 /// What (28) says about the gains.
-#[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize))]
 pub struct Condition28 {
     /// `a = T^b/m`, m/s².
     pub a_mps2: f64,
@@ -151,7 +154,8 @@ pub struct Condition28 {
 }
 
 /// The gain checker's report: printed at start, warnings only except for (26).
-#[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize))]
 pub struct GainReport {
     /// `δ_d = sup ‖v̇_d‖` the report assumes, m/s².
     pub delta_d_mps2: f64,

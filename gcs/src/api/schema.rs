@@ -1,0 +1,148 @@
+//! OpenAPI schemas of the law's types that the API carries (`Gains`, `ReferenceKind`, the gain
+//! report). The law is a crate of its own with no HTTP documentation dependency, so its types
+//! cannot derive `utoipa::ToSchema`; these mirrors describe the same JSON, and the test below
+//! proves it: every real value written by serde reads back into its mirror with unknown keys
+//! refused and writes out to the same JSON.
+//!
+//! Fields of API types that hold a law type name their mirror with
+//! `#[schema(value_type = crate::api::schema::X)]`.
+
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
+
+/// Gains of eqs. (13), (14), (21), (24) and (27), shared by every vehicle (as in Table I).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct Gains {
+    /// `λ` of (14).
+    pub lambda: f64,
+    /// `L_p` of (21).
+    pub l_p: f64,
+    /// `L_v` of (21).
+    pub l_v: f64,
+    /// `k_d` of (13).
+    pub k_d: f64,
+    /// `k_β` of (27).
+    pub k_beta: f64,
+    /// `k_q` of (24), (27).
+    pub k_q: f64,
+    /// `k_Ω` of (24).
+    pub k_omega: f64,
+    /// `k_θ1` of (13).
+    pub k_theta1: f64,
+    /// `k_θ2` of (13).
+    pub k_theta2: f64,
+    /// Gravity `g` used by the law, m/s².
+    pub g_mps2: f64,
+}
+
+/// A reference velocity profile.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum ReferenceKind {
+    /// `v_d = 0`.
+    Hold,
+    /// A constant `v_d` (NED), m/s.
+    Constant { velocity_mps: [f64; 3] },
+    /// The paper's `v_d(t) = (sin 0.1t, 0.5 cos 0.1t, −1)`.
+    PaperSinusoid,
+    /// `v_d,i(t) = offset_i + amplitude_i sin(ω_i t + phase_i)` per NED axis.
+    Sinusoid {
+        offset_mps: [f64; 3],
+        amplitude_mps: [f64; 3],
+        omega_radps: [f64; 3],
+        /// rad; 0 when left out.
+        phase_rad: [f64; 3],
+    },
+}
+
+/// One vehicle's thrust check (16).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct ThrustCheck {
+    pub name: String,
+    pub mass_kg: f64,
+    /// `T^b` of (16), N.
+    pub thrust_bound_n: f64,
+    pub thrust_max_n: f64,
+    pub ok: bool,
+}
+
+/// What (28) says about the gains.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct Condition28 {
+    /// `a = T^b/m`, m/s².
+    pub a_mps2: f64,
+    /// `σ1` must stay below `(L_p − L_v)/a`; null if `L_p ≤ L_v`.
+    pub sigma1_sup: Option<f64>,
+    /// `σ2` must stay below `L_v³/a`.
+    pub sigma2_sup: f64,
+    /// The smallest `kβ kq` any admissible `σ1, σ2` allow.
+    pub min_kbeta_kq: Option<f64>,
+    pub kbeta_kq: f64,
+    /// `σ1, σ2` that satisfy all three, when some do.
+    pub sigmas: Option<(f64, f64)>,
+    pub ok: bool,
+}
+
+/// The gain checker's report.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct GainReport {
+    /// `δ_d = sup ‖v̇_d‖` the report assumes, m/s².
+    pub delta_d_mps2: f64,
+    /// Largest disturbance compensation `‖sat(d̂)‖` added to `F`, m/s² (0 without it).
+    pub compensation_mps2: f64,
+    /// Bound (15) on `‖F‖`, m/s².
+    pub f_bound_mps2: f64,
+    pub g_mps2: f64,
+    /// (26): `δ_d + √3 (kθ1 + kθ2) < g`.
+    pub cond26_ok: bool,
+    /// `g − (δ_d + √3 (kθ1 + kθ2))`, m/s² (negative when (26) fails).
+    pub cond26_margin_mps2: f64,
+    pub thrust: Vec<ThrustCheck>,
+    pub cond28: Condition28,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::law;
+    use serde::de::DeserializeOwned;
+
+    /// `real` as JSON reads into the mirror `M` (unknown keys refused) and writes back the same.
+    fn same_json<M: Serialize + DeserializeOwned>(real: &impl Serialize) {
+        let v = serde_json::to_value(real).unwrap();
+        let m: M = serde_json::from_value(v.clone())
+            .unwrap_or_else(|e| panic!("the mirror does not read {v}: {e}"));
+        assert_eq!(serde_json::to_value(&m).unwrap(), v);
+    }
+
+    #[test]
+    fn every_mirror_describes_the_json_the_law_writes() {
+        let g = law::Gains::paper();
+        same_json::<Gains>(&g);
+        for k in [
+            law::ReferenceKind::Hold,
+            law::ReferenceKind::Constant {
+                velocity_mps: [1.0, 0.0, -0.5],
+            },
+            law::ReferenceKind::PaperSinusoid,
+            law::ReferenceKind::Sinusoid {
+                offset_mps: [0.0; 3],
+                amplitude_mps: [1.0, 0.5, 0.0],
+                omega_radps: [0.1; 3],
+                phase_rad: [0.0, 1.0, 0.0],
+            },
+        ] {
+            same_json::<ReferenceKind>(&k);
+        }
+        let vehicles = vec![("uav1".to_string(), 3.0, 64.0), ("uav2".into(), 3.0, 10.0)];
+        let report = law::GainReport::new(&g, 0.5, &vehicles);
+        same_json::<GainReport>(&report);
+        // The branch of (28) without σ1 (L_p ≤ L_v) has nulls where the other has numbers.
+        let flat = law::Gains { l_p: 2.0, ..g };
+        same_json::<GainReport>(&law::GainReport::new(&flat, 0.5, &vehicles));
+    }
+}
