@@ -66,8 +66,7 @@ async fn every_endpoint_answers_on_a_flying_formation() {
     let api = serve_api(f.handle.clone(), None).await;
 
     // ---- health ----
-    // The snapshot (and so health) is published at the end of a tick with the phases read at
-    // its start: the engagement shows one tick later than in the fleet.
+    // Health counts from the published snapshot, which `start` waited for.
     let h = eventually(Duration::from_secs(1), "health shows 4 flying", || async {
         let h = api.get_ok("/api/health").await;
         (h["flying"] == 4).then_some(h)
@@ -126,6 +125,7 @@ async fn every_endpoint_answers_on_a_flying_formation() {
             "edges",
             "transition",
             "min_separation_m",
+            "max_transition_s",
             "presets"
         ])
     );
@@ -134,6 +134,7 @@ async fn every_endpoint_answers_on_a_flying_formation() {
     assert_eq!(fm["edges"], table1_edges());
     assert!(fm["transition"].is_null());
     assert_eq!(fm["min_separation_m"], 1.0);
+    assert_eq!(fm["max_transition_s"], 600.0);
     assert_eq!(
         fm["presets"],
         json!(["square", "line", "wedge", "circle", "grid"])
@@ -142,7 +143,14 @@ async fn every_endpoint_answers_on_a_flying_formation() {
     let rf = api.get_ok("/api/reference").await;
     assert_eq!(
         keys(&rf),
-        set(&["reference", "v_d_mps", "transition", "limit_mps2", "kinds"])
+        set(&[
+            "reference",
+            "v_d_mps",
+            "transition",
+            "limit_mps2",
+            "max_transition_s",
+            "kinds"
+        ])
     );
     assert_eq!(rf["reference"], json!({"kind": "paper_sinusoid"}));
     let v_d = numbers(&rf["v_d_mps"], 3, "v_d_mps");

@@ -81,10 +81,12 @@ fn a_stall_under_a_second_re_engages_and_the_formation_recovers() {
     assert!(f.formation_error_m() < 0.05);
 }
 
-/// Past COM_OF_LOSS_T PX4's failsafe holds the vehicles: the service takes them as lost (its own
-/// fault), so that its flight sequence brings them back to OFFBOARD by itself.
+/// Past COM_OF_LOSS_T the vehicles' offboard-loss failsafe has taken them out of OFFBOARD (PX4
+/// sets the user's intention to the failsafe's mode, so it does not return by itself): the
+/// service holds them for the operator and never switches them back on its own
+/// (docs/design.md §13.5; operator_sequences.rs resumes them).
 #[test]
-fn a_two_second_stall_hands_the_vehicles_back_to_their_flight_sequence() {
+fn a_two_second_stall_leaves_the_vehicles_their_failsafe_took_out_held_for_the_operator() {
     let mut f = converged();
     for _ in 0..(2.0 * 250.0) as usize {
         f.step_plant();
@@ -98,9 +100,16 @@ fn a_two_second_stall_hands_the_vehicles_back_to_their_flight_sequence() {
     assert!(
         phases
             .iter()
-            .all(|p| *p == gcs::service::fleet::Phase::Lost),
+            .all(|p| *p == gcs::service::fleet::Phase::Holding),
         "{phases:?}"
     );
+    for j in 0..4 {
+        assert_eq!(
+            f.controller.hold_cause(j),
+            Some(gcs::service::fleet::HoldCause::Pilot)
+        );
+        assert_ne!(f.truth()[j].main_mode, 6, "back in OFFBOARD");
+    }
     for s in f.controller.states() {
         assert!(s.is_finite());
     }

@@ -143,6 +143,12 @@ impl StreamTable {
         } else {
             f64::from(interval_us) * 1e-6
         };
+        // PX4 keeps a stream's schedule when it is asked for the rate it already has
+        // (MavlinkStream::set_interval only stores the interval; the next message still goes a
+        // period after the last one): a ground station that asks again moves nothing.
+        if interval == self.interval_s[k] {
+            return Ok(());
+        }
         self.interval_s[k] = interval;
         self.next_due_s[k] = if interval.is_finite() {
             t_s + self.phase * interval.min(0.1)
@@ -208,6 +214,18 @@ mod tests {
         t.set_interval_us(32, 33_333.0, 0.0).unwrap();
         let n = count(&mut t, Stream::LocalPositionNed, 0.004, 10.0);
         assert!((299..=301).contains(&n), "{n}");
+    }
+
+    #[test]
+    fn asking_again_for_the_rate_a_stream_has_keeps_its_schedule() {
+        let mut t = StreamTable::new(defaults(), 0.3, 0.0);
+        let before = t.next_due_s;
+        let id = Stream::from_message_id(32).map(|s| s.message_id()).unwrap();
+        let us = t.interval_us(Stream::from_message_id(32).unwrap()) as f32;
+        t.set_interval_us(id, us, 5.123).unwrap();
+        assert_eq!(t.next_due_s, before);
+        t.set_interval_us(id, us * 2.0, 5.123).unwrap();
+        assert_ne!(t.next_due_s, before, "a new rate starts a new schedule");
     }
 
     #[test]

@@ -8,6 +8,8 @@ use std::path::Path;
 use nalgebra::{Matrix3, Vector3};
 use serde::Deserialize;
 
+use super::guard::SafetyConfig;
+
 use crate::law::{
     DisturbanceModel, Edge, FormationGraph, Gains, ObserverConfig, ReferenceGenerator,
     ReferenceKind, VehicleModel,
@@ -76,6 +78,8 @@ struct RawFile {
     reference: toml::Table,
     gains: Option<Gains>,
     disturbance: Option<RawDisturbance>,
+    #[serde(default)]
+    safety: RawSafety,
     #[serde(default, rename = "vehicle")]
     vehicles: Vec<RawVehicle>,
     #[serde(default, rename = "edge")]
@@ -105,6 +109,43 @@ struct RawService {
     takeoff: bool,
     ws_rate_hz: f64,
     min_separation_m: f64,
+    max_transition_s: f64,
+}
+
+/// The `[safety]` section as written (docs/design.md §13.9): every key optional.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+struct RawSafety {
+    enabled: bool,
+    action: String,
+    max_speed_mps: f64,
+    max_tilt_deg: f64,
+    min_altitude_m: f64,
+    max_altitude_m: f64,
+    geofence_north_m: [f64; 2],
+    geofence_east_m: [f64; 2],
+    min_separation_m: f64,
+    max_law_state_m: f64,
+    persist_s: f64,
+}
+
+impl Default for RawSafety {
+    fn default() -> Self {
+        let d = SafetyConfig::default();
+        Self {
+            enabled: d.enabled,
+            action: "hold".into(),
+            max_speed_mps: d.max_speed_mps,
+            max_tilt_deg: d.max_tilt_deg,
+            min_altitude_m: d.min_altitude_m,
+            max_altitude_m: d.max_altitude_m,
+            geofence_north_m: d.north_m,
+            geofence_east_m: d.east_m,
+            min_separation_m: d.min_separation_m,
+            max_law_state_m: d.max_law_state_m,
+            persist_s: d.persist_s,
+        }
+    }
 }
 
 /// The API's default address: loopback only.
@@ -131,6 +172,7 @@ impl Default for RawService {
             takeoff: true,
             ws_rate_hz: 20.0,
             min_separation_m: 1.0,
+            max_transition_s: 600.0,
         }
     }
 }
@@ -234,6 +276,13 @@ pub struct Config {
     pub gains: Gains,
     pub reference: ReferenceKind,
     pub accel_margin: f64,
+    /// Longest formation or reference transition a request may ask for, s.
+    pub max_transition_s: f64,
+    /// How long a landing may take before it is reported as failed, s (`gcs run
+    /// --land-timeout-s`).
+    pub land_timeout_s: f64,
+    /// The safety guard's limits.
+    pub safety: SafetyConfig,
 }
 
 /// An accepted range of a number: `lo` (open or closed) to `hi` (closed).
@@ -330,6 +379,14 @@ pub mod ranges {
         crate::law::graph::MAX_OFFSET_M,
     );
     pub const EDGE_K: Range = Range::above(0.0, crate::law::graph::MAX_GAIN);
+    pub const MAX_TRANSITION_S: Range = Range::above(0.0, 86_400.0);
+    pub const SAFETY_SPEED_MPS: Range = Range::above(0.0, 200.0);
+    pub const SAFETY_TILT_DEG: Range = Range::above(0.0, 90.0);
+    pub const SAFETY_ALTITUDE_M: Range = Range::closed(-1e5, 1e5);
+    pub const SAFETY_BOX_M: Range = Range::closed(-1e7, 1e7);
+    pub const SAFETY_SEPARATION_M: Range = Range::closed(0.0, 1000.0);
+    pub const SAFETY_LAW_STATE_M: Range = Range::above(0.0, 1e6);
+    pub const SAFETY_PERSIST_S: Range = Range::closed(0.0, 10.0);
     pub const ACCEL_MARGIN: Range = Range {
         lo: 0.0,
         lo_open: false,
@@ -386,6 +443,9 @@ impl Config {
         let ws_rate_hz = WS_RATE_HZ.check("service.ws_rate_hz", s.ws_rate_hz)?;
         let min_separation_m =
             MIN_SEPARATION_M.check("service.min_separation_m", s.min_separation_m)?;
+        let max_transition_s =
+            MAX_TRANSITION_S.check("service.max_transition_s", s.max_transition_s)?;
+        let safety = parse_safety(&raw.safety)?;
         let gcs_system_id = int_in("service.gcs_system_id", s.gcs_system_id, 0, 255)?;
         if gcs_system_id == 0 {
             return Err(bad(
@@ -547,6 +607,31 @@ impl Config {
         }
         ReferenceGenerator::new(reference.clone(), limit)
             .map_err(|e| bad("reference", e.to_string()))?;
+        if safety.enabled {
+            if min_separation_m > 0.0 && safety.min_separation_m > min_separation_m {
+                return Err(bad(
+                    "safety.min_separation_m",
+                    format!(
+                        "{} m is above service.min_separation_m = {min_separation_m} m: the guard \
+                         would hold vehicles for flying a formation the service accepts",
+                        safety.min_separation_m
+                    ),
+                ));
+            }
+            let sup = super::requests::sup_speed_mps(&reference);
+            let share = super::requests::REFERENCE_SPEED_SHARE;
+            if sup > share * safety.max_speed_mps {
+                return Err(bad(
+                    "reference",
+                    format!(
+                        "the reference reaches {sup:.2} m/s, above {:.0} % of \
+                         safety.max_speed_mps = {} m/s",
+                        share * 100.0,
+                        safety.max_speed_mps
+                    ),
+                ));
+            }
+        }
 
         Ok(Config {
             rate_hz,
@@ -573,6 +658,9 @@ impl Config {
             gains,
             reference,
             accel_margin,
+            max_transition_s,
+            land_timeout_s: 180.0,
+            safety,
         })
     }
 
@@ -631,6 +719,59 @@ impl Config {
     pub fn edges(&self) -> &[Edge] {
         self.graph.edges()
     }
+}
+
+fn parse_safety(r: &RawSafety) -> Result<SafetyConfig, ConfigError> {
+    use ranges::*;
+    let land = match r.action.as_str() {
+        "hold" => false,
+        "land" => true,
+        other => {
+            return Err(bad(
+                "safety.action",
+                format!("'{other}' is not hold or land"),
+            ))
+        }
+    };
+    let pair = |key: &str, v: [f64; 2]| -> Result<[f64; 2], ConfigError> {
+        for (i, x) in v.iter().enumerate() {
+            SAFETY_BOX_M.check(&format!("{key}[{i}]"), *x)?;
+        }
+        if v[0] >= v[1] {
+            return Err(bad(
+                key,
+                format!(
+                    "[{}, {}] is empty: the first must be below the second",
+                    v[0], v[1]
+                ),
+            ));
+        }
+        Ok(v)
+    };
+    let c = SafetyConfig {
+        enabled: r.enabled,
+        land,
+        max_speed_mps: SAFETY_SPEED_MPS.check("safety.max_speed_mps", r.max_speed_mps)?,
+        max_tilt_deg: SAFETY_TILT_DEG.check("safety.max_tilt_deg", r.max_tilt_deg)?,
+        min_altitude_m: SAFETY_ALTITUDE_M.check("safety.min_altitude_m", r.min_altitude_m)?,
+        max_altitude_m: SAFETY_ALTITUDE_M.check("safety.max_altitude_m", r.max_altitude_m)?,
+        north_m: pair("safety.geofence_north_m", r.geofence_north_m)?,
+        east_m: pair("safety.geofence_east_m", r.geofence_east_m)?,
+        min_separation_m: SAFETY_SEPARATION_M
+            .check("safety.min_separation_m", r.min_separation_m)?,
+        max_law_state_m: SAFETY_LAW_STATE_M.check("safety.max_law_state_m", r.max_law_state_m)?,
+        persist_s: SAFETY_PERSIST_S.check("safety.persist_s", r.persist_s)?,
+    };
+    if c.min_altitude_m >= c.max_altitude_m {
+        return Err(bad(
+            "safety.min_altitude_m",
+            format!(
+                "{} m is not below safety.max_altitude_m = {} m",
+                c.min_altitude_m, c.max_altitude_m
+            ),
+        ));
+    }
+    Ok(c)
 }
 
 /// The `section.key` set on line `line` (1-based) of a TOML text, for errors the TOML parser

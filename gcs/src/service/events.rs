@@ -42,6 +42,15 @@ pub enum EventKind {
     GraphJoined,
     Holding {
         reason: String,
+        /// Who took it out, and so who may bring it back.
+        cause: super::machine::HoldCause,
+    },
+    /// The safety guard found a vehicle beyond a limit and took it out.
+    SafetyBreach {
+        rule: String,
+        detail: String,
+        /// `hold` or `land`.
+        action: String,
     },
     Landing,
     Landed,
@@ -94,6 +103,34 @@ pub struct Event {
     pub kind: EventKind,
 }
 
+fn log(ev: &Event) {
+    let who = ev.vehicle.as_deref().unwrap_or("formation");
+    match &ev.kind {
+        EventKind::CommandFailed { .. }
+        | EventKind::Stale { .. }
+        | EventKind::GraphSplit { .. }
+        | EventKind::LawError { .. }
+        | EventKind::Stall { .. }
+        | EventKind::SafetyBreach { .. }
+        | EventKind::ThrustClamped { .. } => {
+            tracing::warn!(target: "gcs::events", "{who}: {:?}", ev.kind)
+        }
+        EventKind::TaskFailed { .. } => {
+            tracing::error!(target: "gcs::events", "{who}: {:?}", ev.kind)
+        }
+        EventKind::StatusText { severity, text } if *severity <= 4 => {
+            tracing::warn!(target: "gcs::events", "{who} says: {text}")
+        }
+        EventKind::StatusText { text, .. } => {
+            tracing::info!(target: "gcs::events", "{who} says: {text}")
+        }
+        EventKind::CommandResult { .. } => {
+            tracing::debug!(target: "gcs::events", "{who}: {:?}", ev.kind)
+        }
+        _ => tracing::info!(target: "gcs::events", "{who}: {:?}", ev.kind),
+    }
+}
+
 /// Events kept for `GET /api/events`.
 pub const HISTORY: usize = 2000;
 
@@ -116,36 +153,18 @@ impl Events {
     }
 
     pub fn emit(&self, vehicle: Option<&str>, kind: EventKind) {
+        self.emit_at(self.start.elapsed().as_secs_f64(), vehicle, kind)
+    }
+
+    /// [`Self::emit`] stamped `t_s` after the start: the control tick's own clock, which a
+    /// lockstep test runs on simulated time.
+    pub fn emit_at(&self, t_s: f64, vehicle: Option<&str>, kind: EventKind) {
         let mut ev = Event {
             id: 0,
-            t_s: self.start.elapsed().as_secs_f64(),
+            t_s,
             vehicle: vehicle.map(str::to_string),
             kind,
         };
-        let who = ev.vehicle.as_deref().unwrap_or("formation");
-        match &ev.kind {
-            EventKind::CommandFailed { .. }
-            | EventKind::Stale { .. }
-            | EventKind::GraphSplit { .. }
-            | EventKind::LawError { .. }
-            | EventKind::Stall { .. }
-            | EventKind::ThrustClamped { .. } => {
-                tracing::warn!(target: "gcs::events", "{who}: {:?}", ev.kind)
-            }
-            EventKind::TaskFailed { .. } => {
-                tracing::error!(target: "gcs::events", "{who}: {:?}", ev.kind)
-            }
-            EventKind::StatusText { severity, text } if *severity <= 4 => {
-                tracing::warn!(target: "gcs::events", "{who} says: {text}")
-            }
-            EventKind::StatusText { text, .. } => {
-                tracing::info!(target: "gcs::events", "{who} says: {text}")
-            }
-            EventKind::CommandResult { .. } => {
-                tracing::debug!(target: "gcs::events", "{who}: {:?}", ev.kind)
-            }
-            _ => tracing::info!(target: "gcs::events", "{who}: {:?}", ev.kind),
-        }
         let mut h = self.history.lock().unwrap_or_else(|p| p.into_inner());
         h.0 += 1;
         ev.id = h.0;
@@ -155,6 +174,21 @@ impl Events {
         h.1.push_back(ev.clone());
         // Sent under the lock so that subscribers see ids in order.
         let _ = self.tx.send(ev);
+    }
+
+    /// Prints every event through `tracing` as it comes, off the emitter's thread (the
+    /// control tick must never wait for a terminal); a logger that falls behind says how many
+    /// it skipped.
+    pub async fn log_all(mut rx: broadcast::Receiver<Event>) {
+        loop {
+            match rx.recv().await {
+                Ok(ev) => log(&ev),
+                Err(broadcast::error::RecvError::Lagged(n)) => {
+                    tracing::warn!(target: "gcs::events", "{n} events not printed (the log fell behind; GET /api/events has them)")
+                }
+                Err(broadcast::error::RecvError::Closed) => return,
+            }
+        }
     }
 
     pub fn subscribe(&self) -> broadcast::Receiver<Event> {

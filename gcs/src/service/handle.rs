@@ -94,6 +94,8 @@ pub struct ReferenceState {
     pub transition: Option<Transition>,
     /// Largest `sup ‖v̇_d‖` a reference may have (condition (26) less the margins), m/s².
     pub limit_mps2: f64,
+    /// Longest transition accepted (`service.max_transition_s`), s.
+    pub max_transition_s: f64,
     pub kinds: Vec<String>,
 }
 
@@ -137,6 +139,8 @@ pub struct FormationState {
     pub edges: Vec<EdgeView>,
     pub transition: Option<Transition>,
     pub min_separation_m: f64,
+    /// Longest transition accepted (`service.max_transition_s`), s.
+    pub max_transition_s: f64,
     pub presets: Vec<Preset>,
 }
 
@@ -258,7 +262,7 @@ pub struct FormationChangeSpec {
 }
 
 pub(crate) type Reply<T> = oneshot::Sender<Result<T, ServiceError>>;
-/// The flight task's answer to a vehicle command, once its commands were acknowledged.
+/// The answer to a vehicle command, once the vehicle acknowledged what it asked.
 pub(crate) type Pending = oneshot::Receiver<CommandOutcome>;
 
 /// Requests to the control task.
@@ -293,6 +297,10 @@ pub(crate) enum Request {
     Fleet {
         action: VehicleAction,
         reply: oneshot::Sender<Vec<(usize, Result<Pending, ServiceError>)>>,
+    },
+    /// A task serving this vehicle ended (its receive loop or heartbeat).
+    TaskFailed {
+        vehicle: usize,
     },
 }
 
@@ -585,7 +593,7 @@ impl ServiceHandle {
                 phase: self.snapshot().vehicles[j].phase,
                 results: Vec::new(),
                 reason: Some(format!(
-                    "no answer from the vehicle's flight sequence within {:.0} s",
+                    "no answer from the vehicle within {:.0} s",
                     self.info.command_wait.as_secs_f64()
                 )),
             },

@@ -1,6 +1,6 @@
-//! One MAVLink link per vehicle over UDP: the socket, the GCS heartbeat, the receive loop that
-//! validates every frame before it reaches the telemetry store, and COMMAND_LONG with its
-//! COMMAND_ACK, retries and timeout.
+//! One MAVLink link per vehicle over UDP: the socket, the GCS heartbeat, and the receive loop that
+//! validates every frame before it reaches the telemetry store (acks included: the control tick
+//! sends every command and matches its COMMAND_ACK, `service/commands.rs`).
 //!
 //! `udpin` links behave like rust-mavlink's (reply to the peer heard last) with one difference
 //! that matters with an impersonator on the network: only a valid frame from the configured
@@ -12,12 +12,10 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use mavlink::dialects::common::{
-    MavAutopilot, MavCmd, MavMessage, MavModeFlag, MavResult, MavState, MavType, COMMAND_LONG_DATA,
-    HEARTBEAT_DATA,
+    MavAutopilot, MavMessage, MavModeFlag, MavState, MavType, HEARTBEAT_DATA,
 };
 use mavlink::{MAVLinkV2MessageRaw, MavHeader};
 use tokio::net::UdpSocket;
-use tokio::sync::mpsc;
 
 use super::config::{LinkAddress, VehicleConfig};
 use super::events::{EventKind, Events};
@@ -29,33 +27,6 @@ use super::telemetry::{HeartbeatInfo, Store};
 /// frame (MAVSDK's disconnect threshold): a vehicle that restarts on another port is heard again
 /// after that.
 pub const PEER_LOCK: Duration = Duration::from_secs(3);
-
-/// How a command ended when it did not end in MAV_RESULT_ACCEPTED.
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
-pub enum CommandError {
-    #[error("{command} refused by the vehicle: {result}")]
-    Refused { command: String, result: String },
-    #[error("{command}: no COMMAND_ACK after {attempts} attempts ({timeout_s} s each)")]
-    Timeout {
-        command: String,
-        attempts: u32,
-        timeout_s: f64,
-    },
-    #[error("{command}: the link has no peer yet (nothing heard from the vehicle)")]
-    NoPeer { command: String },
-}
-
-struct Pending {
-    command: u32,
-    tx: mpsc::Sender<MavResult>,
-}
-
-/// Acks buffered per waiter: a vehicle answers one attempt with at most an IN_PROGRESS or two
-/// and a final result; anything beyond is a misbehaving peer and is dropped.
-const ACK_QUEUE: usize = 4;
-/// However many IN_PROGRESS acks a vehicle sends, a command waits at most this many timeouts
-/// for its final result.
-const IN_PROGRESS_TIMEOUTS: u32 = 10;
 
 /// Per-link traffic counters.
 #[derive(Debug, Default)]
@@ -82,7 +53,6 @@ pub struct Link {
     gcs_system_id: u8,
     gcs_component_id: u8,
     recorder: Option<Arc<Recorder>>,
-    pending: Mutex<Vec<Pending>>,
     pub counters: LinkCounters,
 }
 
@@ -137,7 +107,6 @@ impl Link {
             gcs_system_id,
             gcs_component_id,
             recorder,
-            pending: Mutex::new(Vec::new()),
             counters: LinkCounters::default(),
         }))
     }
@@ -175,86 +144,6 @@ impl Link {
                 self.counters.send_failures.fetch_add(1, Ordering::Relaxed);
                 false
             }
-        }
-    }
-
-    /// Sends COMMAND_LONG and waits for its COMMAND_ACK, resending up to `attempts` times (with
-    /// `confirmation` counting up, as MAVLink asks).
-    pub async fn command(
-        &self,
-        command: MavCmd,
-        params: [f32; 7],
-        attempts: u32,
-        timeout: Duration,
-    ) -> Result<(), CommandError> {
-        let name = format!("{command:?}");
-        if self.peer().is_none() {
-            return Err(CommandError::NoPeer { command: name });
-        }
-        let attempts = attempts.max(1);
-        for attempt in 0..attempts {
-            let mut rx = self.expect_ack(command);
-            let msg = MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
-                param1: params[0],
-                param2: params[1],
-                param3: params[2],
-                param4: params[3],
-                param5: params[4],
-                param6: params[5],
-                param7: params[6],
-                command,
-                target_system: self.system_id,
-                target_component: self.component_id,
-                confirmation: attempt.min(255) as u8,
-            });
-            self.send(&msg);
-            let mut result = tokio::time::timeout(timeout, rx.recv()).await;
-            // IN_PROGRESS promises a final ack for the same command: wait for it without
-            // resending, but not forever.
-            let give_up = tokio::time::Instant::now() + timeout * IN_PROGRESS_TIMEOUTS;
-            while let Ok(Some(MavResult::MAV_RESULT_IN_PROGRESS)) = result {
-                result = tokio::time::timeout_at(give_up, rx.recv()).await;
-            }
-            drop(rx);
-            match result {
-                Ok(Some(MavResult::MAV_RESULT_ACCEPTED)) => return Ok(()),
-                Ok(Some(MavResult::MAV_RESULT_TEMPORARILY_REJECTED)) if attempt + 1 < attempts => {
-                    tokio::time::sleep(timeout / 2).await;
-                }
-                Ok(Some(other)) => {
-                    return Err(CommandError::Refused {
-                        command: name,
-                        result: format!("{other:?}"),
-                    })
-                }
-                Ok(None) | Err(_) => {}
-            }
-        }
-        Err(CommandError::Timeout {
-            command: name,
-            attempts,
-            timeout_s: timeout.as_secs_f64(),
-        })
-    }
-
-    /// Registers interest in the COMMAND_ACKs for `command` until the receiver is dropped.
-    fn expect_ack(&self, command: MavCmd) -> mpsc::Receiver<MavResult> {
-        let (tx, rx) = mpsc::channel(ACK_QUEUE);
-        let mut pending = self.pending.lock().unwrap_or_else(|p| p.into_inner());
-        pending.retain(|p| !p.tx.is_closed());
-        pending.push(Pending {
-            command: command as u32,
-            tx,
-        });
-        rx
-    }
-
-    fn resolve_ack(&self, command: u32, result: MavResult) {
-        let mut pending = self.pending.lock().unwrap_or_else(|p| p.into_inner());
-        // Waiters whose attempt timed out are gone: the ack belongs to the one still listening.
-        pending.retain(|p| !p.tx.is_closed());
-        if let Some(p) = pending.iter().find(|p| p.command == command) {
-            let _ = p.tx.try_send(result);
         }
     }
 
@@ -306,14 +195,7 @@ impl Link {
                 store.count_drop(self.index, |d| d.other_source += 1);
                 continue;
             }
-            let valid = ingest.datagram(
-                &buf[..n],
-                now,
-                &store,
-                &events,
-                self.recorder.as_deref(),
-                |command, result| self.resolve_ack(command, result),
-            );
+            let valid = ingest.datagram(&buf[..n], now, &store, &events, self.recorder.as_deref());
             if valid {
                 peer_heard = Some(now);
                 if let LinkAddress::UdpIn(_) = self.address {
@@ -347,7 +229,8 @@ impl Ingest {
         }
     }
 
-    /// Files one datagram received at `now`; `on_ack` gets each COMMAND_ACK. Returns whether
+    /// Files one datagram received at `now` (COMMAND_ACKs go to the store's mailbox for the
+    /// control tick). Returns whether
     /// it held a valid frame from the configured system (only such a frame may move an
     /// `udpin` link's reply address).
     pub fn datagram(
@@ -357,7 +240,6 @@ impl Ingest {
         store: &Store,
         events: &Events,
         recorder: Option<&Recorder>,
-        mut on_ack: impl FnMut(u32, MavResult),
     ) -> bool {
         let j = self.index;
         let mut valid = false;
@@ -415,7 +297,9 @@ impl Ingest {
                 MavMessage::EXTENDED_SYS_STATE(d) if from_autopilot => {
                     store.put_landed_state(j, d.landed_state as u8);
                 }
-                MavMessage::COMMAND_ACK(d) if from_autopilot => on_ack(d.command as u32, d.result),
+                MavMessage::COMMAND_ACK(d) if from_autopilot => {
+                    store.put_ack(j, d.command as u32, d.result)
+                }
                 MavMessage::STATUSTEXT(d) => {
                     let text = String::from_utf8_lossy(&d.text[..])
                         .trim_end_matches('\0')
@@ -442,165 +326,6 @@ mod tests {
     use mavlink::dialects::common::{MavAutopilot, MavModeFlag, MavState, MavType};
     use mavlink::dialects::common::{MavResult, COMMAND_ACK_DATA};
     use nalgebra::{Matrix3, Vector3};
-
-    /// A fake vehicle (system 7) that answers the n-th COMMAND_LONG attempt per `script`.
-    async fn fake_vehicle(
-        script: Vec<Option<Vec<MavResult>>>,
-    ) -> (std::net::SocketAddr, tokio::task::JoinHandle<u32>) {
-        let sock = UdpSocket::bind("127.0.0.1:0").await.unwrap();
-        let addr = sock.local_addr().unwrap();
-        let h = tokio::spawn(async move {
-            let mut buf = [0u8; 600];
-            let mut seen = 0u32;
-            for replies in script {
-                // Skip heartbeats until a COMMAND_LONG arrives.
-                let (from, cmd) = loop {
-                    let (n, from) = sock.recv_from(&mut buf).await.unwrap();
-                    let mut found = None;
-                    parse_datagram(&buf[..n], |r| {
-                        if let Ok((f, _)) = r {
-                            if let MavMessage::COMMAND_LONG(c) = f.msg {
-                                found = Some(c.command);
-                            }
-                        }
-                    });
-                    if let Some(c) = found {
-                        break (from, c);
-                    }
-                };
-                seen += 1;
-                for result in replies.into_iter().flatten() {
-                    let mut raw = MAVLinkV2MessageRaw::new();
-                    let ack = MavMessage::COMMAND_ACK(COMMAND_ACK_DATA {
-                        command: cmd,
-                        result,
-                    });
-                    let header = MavHeader {
-                        system_id: 7,
-                        component_id: 1,
-                        sequence: 0,
-                    };
-                    sock.send_to(encode(&mut raw, header, &ack), from)
-                        .await
-                        .unwrap();
-                }
-            }
-            seen
-        });
-        (addr, h)
-    }
-
-    async fn link_to(addr: std::net::SocketAddr) -> Arc<Link> {
-        let v = VehicleConfig {
-            name: "fake".into(),
-            address: LinkAddress::UdpOut(addr),
-            system_id: 7,
-            component_id: 1,
-            mass_kg: 1.0,
-            thrust_max_n: 20.0,
-            inertia_kgm2: Matrix3::identity(),
-            origin_ned_m: Vector3::zeros(),
-        };
-        let link = Link::open(0, &v, 255, 190, None).await.unwrap();
-        let store = Arc::new(Store::new(1));
-        let events = Arc::new(Events::new(Instant::now()));
-        tokio::spawn(link.clone().receive_loop(store, events));
-        link
-    }
-
-    #[tokio::test]
-    async fn a_lost_ack_is_retried_and_the_retry_is_matched() {
-        let (addr, fake) =
-            fake_vehicle(vec![None, Some(vec![MavResult::MAV_RESULT_ACCEPTED])]).await;
-        let link = link_to(addr).await;
-        let r = link
-            .command(
-                MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
-                [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
-                4,
-                Duration::from_millis(200),
-            )
-            .await;
-        assert_eq!(r, Ok(()));
-        assert_eq!(
-            fake.await.unwrap(),
-            2,
-            "the command must have been sent twice"
-        );
-    }
-
-    #[tokio::test]
-    async fn in_progress_waits_for_the_final_ack_without_resending() {
-        let (addr, fake) = fake_vehicle(vec![Some(vec![
-            MavResult::MAV_RESULT_IN_PROGRESS,
-            MavResult::MAV_RESULT_DENIED,
-        ])])
-        .await;
-        let link = link_to(addr).await;
-        let r = link
-            .command(
-                MavCmd::MAV_CMD_DO_SET_MODE,
-                [1.0, 6.0, 0.0, 0.0, 0.0, 0.0, 0.0],
-                4,
-                Duration::from_millis(300),
-            )
-            .await;
-        assert!(
-            matches!(r, Err(CommandError::Refused { ref result, .. }) if result.contains("DENIED")),
-            "{r:?}"
-        );
-        assert_eq!(fake.await.unwrap(), 1);
-    }
-
-    #[tokio::test]
-    async fn an_endless_in_progress_stream_ends_in_a_timeout() {
-        // A vehicle that answers IN_PROGRESS every 20 ms forever and never a final result.
-        let sock = UdpSocket::bind("127.0.0.1:0").await.unwrap();
-        let addr = sock.local_addr().unwrap();
-        tokio::spawn(async move {
-            let mut buf = [0u8; 600];
-            let from = loop {
-                let (n, from) = sock.recv_from(&mut buf).await.unwrap();
-                let mut cmd = false;
-                parse_datagram(&buf[..n], |r| {
-                    cmd |= matches!(r, Ok((f, _)) if matches!(f.msg, MavMessage::COMMAND_LONG(_)));
-                });
-                if cmd {
-                    break from;
-                }
-            };
-            loop {
-                let mut raw = MAVLinkV2MessageRaw::new();
-                let ack = MavMessage::COMMAND_ACK(COMMAND_ACK_DATA {
-                    command: MavCmd::MAV_CMD_DO_SET_MODE,
-                    result: MavResult::MAV_RESULT_IN_PROGRESS,
-                });
-                let header = MavHeader {
-                    system_id: 7,
-                    component_id: 1,
-                    sequence: 0,
-                };
-                let _ = sock.send_to(encode(&mut raw, header, &ack), from).await;
-                tokio::time::sleep(Duration::from_millis(20)).await;
-            }
-        });
-        let link = link_to(addr).await;
-        let started = Instant::now();
-        let r = link
-            .command(
-                MavCmd::MAV_CMD_DO_SET_MODE,
-                [1.0, 6.0, 0.0, 0.0, 0.0, 0.0, 0.0],
-                1,
-                Duration::from_millis(50),
-            )
-            .await;
-        let took = started.elapsed();
-        assert!(matches!(r, Err(CommandError::Timeout { .. })), "{r:?}");
-        assert!(
-            took >= Duration::from_millis(450) && took < Duration::from_secs(3),
-            "gave up after {took:?}"
-        );
-    }
 
     #[tokio::test]
     async fn a_second_source_with_the_same_system_id_is_dropped_while_the_vehicle_is_heard() {
@@ -672,21 +397,47 @@ mod tests {
         assert_eq!(after.frames_received, before.frames_received + 1);
     }
 
-    #[tokio::test]
-    async fn no_ack_at_all_is_a_timeout_naming_the_attempts() {
-        let (addr, _fake) = fake_vehicle(vec![None, None, None]).await;
-        let link = link_to(addr).await;
-        let r = link
-            .command(
-                MavCmd::MAV_CMD_NAV_LAND,
-                [0.0; 7],
-                3,
-                Duration::from_millis(100),
-            )
-            .await;
-        assert!(
-            matches!(r, Err(CommandError::Timeout { attempts: 3, .. })),
-            "{r:?}"
+    #[test]
+    fn a_command_ack_is_filed_for_the_tick_and_only_from_the_autopilot() {
+        let store = Store::new(1);
+        let events = Events::new(Instant::now());
+        let mut ingest = Ingest::new(0, "uav1", 7, 1);
+        let ack = |component_id, result| {
+            let mut raw = MAVLinkV2MessageRaw::new();
+            let msg = MavMessage::COMMAND_ACK(COMMAND_ACK_DATA {
+                command: mavlink::dialects::common::MavCmd::MAV_CMD_DO_SET_MODE,
+                result,
+            });
+            let h = MavHeader {
+                system_id: 7,
+                component_id,
+                sequence: 0,
+            };
+            encode(&mut raw, h, &msg).to_vec()
+        };
+        let now = Instant::now();
+        ingest.datagram(
+            &ack(1, MavResult::MAV_RESULT_ACCEPTED),
+            now,
+            &store,
+            &events,
+            None,
         );
+        ingest.datagram(
+            &ack(99, MavResult::MAV_RESULT_DENIED),
+            now,
+            &store,
+            &events,
+            None,
+        );
+        let mut got = Vec::new();
+        store.take_acks_into(&mut got);
+        assert_eq!(
+            got,
+            [(0, 176, MavResult::MAV_RESULT_ACCEPTED)],
+            "the camera's ack is not the autopilot's"
+        );
+        store.take_acks_into(&mut got);
+        assert!(got.is_empty(), "taken once");
     }
 }

@@ -4,11 +4,19 @@
 //! - [`config`]: the TOML configuration, validated before anything is sent.
 //! - [`frame`]: MAVLink frames in datagrams: split, check, encode.
 //! - [`link`]: one UDP link per vehicle: GCS heartbeat, receive path, commands with acks.
-//! - [`telemetry`]: the validated latest position/attitude per vehicle and drop counters.
-//! - [`fleet`]: each vehicle's phase in its flight sequence.
-//! - [`flight`]: the per-vehicle sequence (ready, offboard, arm, hold, land, disarm).
-//! - [`policy`]: who is in the law (engagement, stale, split, lone hold), pure.
-//! - [`control`]: the control tick: snapshot, rate-mode law, setpoints; requests between ticks.
+//! - [`telemetry`]: the validated latest position/attitude per vehicle, acks and drop counters.
+//! - [`machine`]: each vehicle's flight sequence as one state machine, pure: the only place a
+//!   phase changes (ready, offboard, arm, takeoff, hold, land, disarm; pilot authority).
+//! - [`membership`]: who is in the law, decided in one place, pure.
+//! - [`guard`]: the safety guard, independent of the law, pure.
+//! - [`commands`]: COMMAND_LONG with its ack, retries and timeout, driven by the tick.
+//! - [`tick`]: the control tick ([`tick::Controller`]): telemetry, sequences, membership,
+//!   guard, the rate-mode law, setpoints; no sockets, no clock.
+//! - [`requests`]: the requests of the handle, checked and applied between ticks.
+//! - [`projection`]: the snapshot, CSV rows and GET answers projected from the tick's state.
+//! - [`outbox`]: the setpoint and its SET_ATTITUDE_TARGET.
+//! - [`runner`]: the tick on its own OS thread.
+//! - [`fleet`]: the phases as the tick last published them, for everyone else.
 //! - [`handle`]: [`ServiceHandle`], the one seam the CLI, the API and the tests use.
 //! - [`snapshot`]: the published state (API, WebSocket, status lines).
 //! - [`stats`]: per-tick compute time, jitter, telemetry age and latency histograms.
@@ -16,20 +24,26 @@
 //! - [`supervisor`]: the tasks, with panics noticed and reported.
 //! - [`record`]: `--record`: the `.tlog` and the law's CSV.
 
+pub mod commands;
 pub mod config;
-pub mod control;
 pub mod events;
 pub mod fleet;
-pub mod flight;
 pub mod frame;
+pub mod guard;
 pub mod handle;
 pub mod link;
-pub mod policy;
+pub mod machine;
+pub mod membership;
+pub mod outbox;
+pub mod projection;
 pub mod record;
+pub mod requests;
+pub mod runner;
 pub mod snapshot;
 pub mod stats;
 pub mod supervisor;
 pub mod telemetry;
+pub mod tick;
 
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -40,18 +54,18 @@ use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
 
 pub use config::{Config, ConfigError, LinkAddress, VehicleConfig};
-use control::{ControlTask, Controller};
 use events::{EventKind, Events};
 use fleet::{Fleet, Phase};
-use flight::{FlightCtx, FlightParams};
+use handle::{Request, ServiceInfo, VehicleAction};
 pub use handle::{ServiceError, ServiceHandle};
-use handle::{ServiceInfo, VehicleAction};
 use link::Link;
 use record::Recorder;
+use runner::ControlTask;
 use snapshot::Publisher;
 use stats::{SharedStats, StatsSummary};
 use supervisor::Supervisor;
 use telemetry::Store;
+use tick::Controller;
 
 use crate::law::GainReport;
 
@@ -94,6 +108,7 @@ pub struct Service {
     pub shared: Shared,
     handle: ServiceHandle,
     supervisor: tokio::task::JoinHandle<()>,
+    tick_thread: Option<std::thread::JoinHandle<()>>,
     recorder: Option<(Arc<Recorder>, std::thread::JoinHandle<std::io::Result<()>>)>,
     started: Instant,
 }
@@ -101,20 +116,16 @@ pub struct Service {
 /// The gain checker's report for a configuration (printed at start): any reference the service
 /// accepts keeps `sup ‖v̇_d‖` within its limit, so the check assumes that limit.
 pub fn gain_report(cfg: &Config) -> GainReport {
-    let vehicles: Vec<(String, f64, f64)> = cfg
-        .vehicles
-        .iter()
-        .map(|v| (v.name.clone(), v.mass_kg, v.thrust_max_n))
-        .collect();
-    control::gain_report_for(&cfg.gains, cfg, &vehicles)
+    projection::gain_report_for(&cfg.gains, cfg)
 }
 
 impl Service {
     /// Binds every link and starts the tasks. Fails, before anything is sent, if a socket cannot
     /// be bound or the law refuses the configuration.
-    pub async fn start(config: Config, opts: ServiceOptions) -> anyhow::Result<Service> {
+    pub async fn start(mut config: Config, opts: ServiceOptions) -> anyhow::Result<Service> {
         let start = Instant::now();
         let n = config.vehicles.len();
+        config.land_timeout_s = opts.land_timeout_s;
         let recorder = match &opts.record_dir {
             Some(dir) => {
                 let (r, h) = Recorder::start(dir)
@@ -139,29 +150,25 @@ impl Service {
         }
         let shared = Shared {
             store: Arc::new(Store::new(n)),
-            fleet: Arc::new(Fleet::new(n, start)),
+            fleet: Arc::new(Fleet::new(n)),
             events: Arc::new(Events::new(start)),
             stats: Arc::new(SharedStats::default()),
             task_failures: Arc::new(AtomicU64::new(0)),
         };
-        let mut order_txs = Vec::with_capacity(n);
-        let mut order_rxs = Vec::with_capacity(n);
-        for _ in 0..n {
-            let (tx, rx) = mpsc::channel(4);
-            order_txs.push(tx);
-            order_rxs.push(rx);
-        }
+        let mut sup = Supervisor::default();
+        // First, so that it prints every event from the start.
+        sup.spawn("log", None, Events::log_all(shared.events.subscribe()));
         let controller = Controller::new(
             config.clone(),
+            start,
             shared.fleet.clone(),
             shared.events.clone(),
-            order_txs,
         )?;
-        let (publisher, snapshot_rx) = Publisher::new(control::initial_snapshot(&config));
+        let (publisher, snapshot_rx) = Publisher::new(projection::initial_snapshot(&config));
         let cancel = CancellationToken::new();
         let (tx, rx) = mpsc::channel(64);
         let handle = ServiceHandle {
-            requests: tx,
+            requests: tx.clone(),
             snapshot: snapshot_rx,
             events: shared.events.clone(),
             cancel: cancel.clone(),
@@ -173,28 +180,17 @@ impl Service {
                 command_wait: Duration::from_secs_f64(
                     config.setpoint_warmup_s
                         + 3.0 * (config.command_timeout_s * config.command_retries as f64 + 3.0)
-                        + 5.0,
-                ) + if config.takeoff {
-                    flight::TAKEOFF_TIMEOUT
-                } else {
-                    Duration::ZERO
-                },
+                        + 5.0
+                        + if config.takeoff {
+                            machine::TAKEOFF_TIMEOUT_S
+                        } else {
+                            0.0
+                        },
+                ),
                 auth_required: Default::default(),
             }),
         };
-        let params = FlightParams {
-            telemetry_rate_hz: config.telemetry_rate_hz,
-            warmup_s: config.setpoint_warmup_s,
-            command_timeout_s: config.command_timeout_s,
-            command_retries: config.command_retries,
-            ready_timeout_s: config.ready_timeout_s,
-            stale_after_s: config.stale_after_s,
-            land_timeout_s: opts.land_timeout_s,
-            autostart: config.autostart,
-            takeoff: config.takeoff,
-        };
-        let mut sup = Supervisor::default();
-        for (link, orders) in links.iter().zip(order_rxs) {
+        for link in &links {
             let j = link.index;
             sup.spawn(
                 "receive",
@@ -203,14 +199,6 @@ impl Service {
                     .receive_loop(shared.store.clone(), shared.events.clone()),
             );
             sup.spawn("heartbeat", Some(j), link.clone().heartbeat_loop());
-            let ctx = FlightCtx::new(
-                link.clone(),
-                shared.store.clone(),
-                shared.fleet.clone(),
-                shared.events.clone(),
-                params.clone(),
-            );
-            sup.spawn("flight", Some(j), flight::run(ctx, orders));
         }
         let task = ControlTask {
             controller,
@@ -221,7 +209,24 @@ impl Service {
             recorder: rec.clone(),
             start,
         };
-        sup.spawn("control", None, task.run(rx, cancel.clone()));
+        let tick_thread = {
+            let events = shared.events.clone();
+            let failures = shared.task_failures.clone();
+            let cancel = cancel.clone();
+            task.spawn(rx, cancel.clone(), move |reason| {
+                failures.fetch_add(1, Ordering::Relaxed);
+                events.emit(
+                    None,
+                    EventKind::TaskFailed {
+                        task: "control".into(),
+                        reason: format!("panicked: {reason}"),
+                    },
+                );
+                // Without the control tick nobody sends setpoints: PX4's offboard-loss
+                // failsafe takes over. Stop so that the operator knows at once.
+                cancel.cancel();
+            })?
+        };
         if opts.status_lines {
             sup.spawn(
                 "status",
@@ -236,7 +241,6 @@ impl Service {
         let on_failure = {
             let shared = shared.clone();
             let names: Vec<String> = config.vehicles.iter().map(|v| v.name.clone()).collect();
-            let cancel = cancel.clone();
             move |info: &supervisor::TaskInfo, reason: String| {
                 shared.task_failures.fetch_add(1, Ordering::Relaxed);
                 let who = info.vehicle.map(|j| names[j].as_str());
@@ -247,14 +251,9 @@ impl Service {
                         reason,
                     },
                 );
-                match info.vehicle {
-                    // Its flight sequence (or link) is gone: the vehicle is on its own; the
-                    // control tick takes it out of the law at its next tick.
-                    Some(j) => shared.fleet.set(j, Phase::Failed),
-                    // Without the control tick nobody sends setpoints: PX4's offboard-loss
-                    // failsafe takes over. Stop so that the operator knows at once.
-                    None if info.what == "control" => cancel.cancel(),
-                    None => {}
+                // Its link is gone: the vehicle is on its own; the tick marks it failed.
+                if let Some(j) = info.vehicle {
+                    let _ = tx.try_send(Request::TaskFailed { vehicle: j });
                 }
             }
         };
@@ -265,6 +264,7 @@ impl Service {
             shared,
             handle,
             supervisor,
+            tick_thread: Some(tick_thread),
             recorder,
             started: start,
         })
@@ -306,6 +306,9 @@ impl Service {
     pub async fn stop(mut self) {
         self.handle.shutdown();
         let _ = (&mut self.supervisor).await;
+        if let Some(t) = self.tick_thread.take() {
+            let _ = tokio::task::spawn_blocking(move || t.join()).await;
+        }
         // The writer thread ends when the last handle to the recorder goes: the links' copies
         // first, then ours.
         drop(self.links);

@@ -11,7 +11,7 @@ use std::sync::Arc;
 use serde::Serialize;
 use tokio::sync::watch;
 
-use super::fleet::Phase;
+use super::fleet::{HoldCause, Phase};
 use super::telemetry::DropCounts;
 use crate::law::ReferenceKind;
 
@@ -73,6 +73,9 @@ pub struct StatsView {
 pub struct VehicleView {
     pub name: String,
     pub phase: Phase,
+    /// Why it holds (while `phase` is `holding`): `operator`, `pilot`, `lone`, `law_error` or
+    /// `safety`; the first, second and last come back only when resumed.
+    pub hold: Option<HoldCause>,
     /// PX4's mode name from the last heartbeat.
     #[schema(value_type = Option<String>)]
     pub mode: Option<&'static str>,
@@ -102,6 +105,8 @@ pub struct VehicleView {
     pub omega_err_radps: Option<[f64; 3]>,
     /// `sat(d̂)` when the disturbance estimate is on, m/s².
     pub disturbance_mps2: Option<[f64; 3]>,
+    /// The safety guard's estimate from the vehicle's own positions, m/s (in the law only).
+    pub speed_mps: Option<f64>,
     pub frames_received: u64,
     pub dropped: DropCounts,
 }
@@ -111,6 +116,7 @@ impl VehicleView {
         Self {
             name: name.to_string(),
             phase: Phase::Connecting,
+            hold: None,
             mode: None,
             armed: false,
             link: LinkState::Waiting,
@@ -130,6 +136,7 @@ impl VehicleView {
             thrust_clamps: 0,
             omega_err_radps: None,
             disturbance_mps2: None,
+            speed_mps: None,
             frames_received: 0,
             dropped: DropCounts::default(),
         }
@@ -152,7 +159,8 @@ pub struct Snapshot {
     pub reference: ReferenceKind,
     pub reference_transition: Option<Transition>,
     pub formation_transition: Option<Transition>,
-    /// `max ‖p_j − p_k − (δ_j(t) − δ_k(t))‖` over edges between vehicles in the law, m.
+    /// `max ‖p_a − p_b − (δ_a(t) − δ_b(t))‖` over the graph's edges between airborne vehicles,
+    /// in the law or not (a vehicle held away from the formation shows in it), m.
     pub formation_error_m: Option<f64>,
     /// Mean position of the vehicles in the law, m.
     pub centroid_m: Option<[f64; 3]>,

@@ -137,7 +137,14 @@ pub struct VehicleTelemetry {
     pub landed_state: Option<u8>,
     pub frames_received: u64,
     pub drops: DropCounts,
+    /// COMMAND_ACKs not yet taken by the control tick: (command id, result).
+    pub acks: std::collections::VecDeque<(u32, mavlink::dialects::common::MavResult)>,
 }
+
+/// Acks kept per vehicle until the tick takes them: a vehicle answers a command with at most
+/// an IN_PROGRESS or two and a final result, so anything beyond is a misbehaving peer's and the
+/// oldest is dropped.
+pub const ACK_MAILBOX: usize = 16;
 
 /// What a snapshot holds for one vehicle.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -273,6 +280,28 @@ impl Store {
 
     pub fn put_landed_state(&self, j: usize, state: u8) {
         self.lock()[j].landed_state = Some(state);
+    }
+
+    /// Files a COMMAND_ACK for the tick.
+    pub fn put_ack(&self, j: usize, command: u32, result: mavlink::dialects::common::MavResult) {
+        let mut g = self.lock();
+        let acks = &mut g[j].acks;
+        if acks.len() == ACK_MAILBOX {
+            acks.pop_front();
+        }
+        acks.push_back((command, result));
+    }
+
+    /// Takes every vehicle's acks, oldest first, as (vehicle, command, result).
+    pub fn take_acks_into(
+        &self,
+        out: &mut Vec<(usize, u32, mavlink::dialects::common::MavResult)>,
+    ) {
+        out.clear();
+        let mut g = self.lock();
+        for (j, v) in g.iter_mut().enumerate() {
+            out.extend(v.acks.drain(..).map(|(c, r)| (j, c, r)));
+        }
     }
 
     pub fn count_frame(&self, j: usize) {

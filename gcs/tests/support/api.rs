@@ -150,16 +150,20 @@ impl Api {
         self.raw(Method::POST, path, None, bearer).await
     }
 
-    /// Waits until the snapshot shows every vehicle flying: it is published at the end of a
-    /// tick with the phases read at its start, so the engagement shows a tick after the fleet
-    /// has it (what `support::start` waits for).
+    /// Waits until the snapshot shows every vehicle flying and stepped once: the tick that
+    /// engages a vehicle only evaluates the law at the engagement state, so its velocity
+    /// estimate comes with the next one (docs/api.md §3).
     pub async fn until_all_flying(&self) {
         eventually(
             Duration::from_secs(2),
             "the snapshot shows every vehicle flying",
             || async {
-                let h = self.get_ok("/api/health").await;
-                (h["flying"] == h["vehicles"]).then_some(())
+                let s = self.get_ok("/api/state").await;
+                s["vehicles"]
+                    .as_array()?
+                    .iter()
+                    .all(|v| v["phase"] == "flying" && v["v_est_mps"].is_array())
+                    .then_some(())
             },
         )
         .await
@@ -373,6 +377,7 @@ pub const SNAPSHOT_KEYS: &[&str] = &[
 pub const VEHICLE_KEYS: &[&str] = &[
     "name",
     "phase",
+    "hold",
     "mode",
     "armed",
     "link",
@@ -392,6 +397,7 @@ pub const VEHICLE_KEYS: &[&str] = &[
     "thrust_clamps",
     "omega_err_radps",
     "disturbance_mps2",
+    "speed_mps",
     "frames_received",
     "dropped",
 ];
@@ -413,6 +419,14 @@ pub fn assert_flying_vehicle(v: &Value, name: &str) {
     assert_eq!(keys(v), set(VEHICLE_KEYS), "vehicle keys: {v}");
     assert_eq!(v["name"], name);
     assert_eq!(v["phase"], "flying", "{v}");
+    assert!(
+        v["hold"].is_null(),
+        "a flying vehicle has no hold cause: {v}"
+    );
+    assert!(
+        v["speed_mps"].is_null() || number(&v["speed_mps"], "speed_mps") >= 0.0,
+        "{v}"
+    );
     assert_eq!(v["mode"], "OFFBOARD", "{v}");
     assert_eq!(v["armed"], true, "{v}");
     assert_eq!(v["link"], "ok", "{v}");

@@ -2,23 +2,25 @@
 //! simulator's datagrams go through the service's own [`Ingest`] into its telemetry store, the
 //! [`Controller`] ticks every `1/rate_hz` of simulated time on that store's snapshot, and its
 //! setpoints are encoded as on the wire and delivered back, optionally after a fixed latency.
-//! Only the sockets, the clock and the flight sequence's command handshake are left out (the
-//! vehicles are put in OFFBOARD directly), so two runs with the same inputs are bit-identical
-//! and a 60 s flight takes well under a second per vehicle.
+//! The whole flight sequence runs as in the service (streams asked for, commands sent to the
+//! simulator and acknowledged by it); only the sockets and the clock are left out, and
+//! [`LockstepFlight::engage`] arms the vehicles in OFFBOARD directly, so two runs with the same
+//! inputs are bit-identical and a 60 s flight takes well under a second per vehicle.
 
 use std::collections::VecDeque;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use gcs::service::control::{setpoint_message, Controller};
 use gcs::service::events::Events;
 use gcs::service::fleet::{Fleet, Phase};
 use gcs::service::frame::{encode, parse_datagram};
+use gcs::service::handle::VehicleAction;
 use gcs::service::link::Ingest;
 use gcs::service::snapshot::{Snapshot, StatsView};
 use gcs::service::telemetry::{Store, VehicleSnapshot};
+use gcs::service::tick::{Controller, Wire};
 use gcs::service::Config;
-use mavlink::dialects::common::MavMessage;
+use mavlink::dialects::common::{MavMessage, MavResult};
 use mavlink::{MAVLinkV2MessageRaw, MavHeader};
 use nalgebra::Vector3;
 use vehicle_sim::lockstep::Lockstep;
@@ -65,6 +67,20 @@ pub struct LockstepFlight {
     seq: u8,
     /// Datagrams the service has not read yet (its socket's backlog during a hold-up).
     unread: Vec<(usize, Vec<u8>)>,
+    /// Simulated time of the last control tick.
+    last_tick_s: f64,
+    /// Faults the harness applies to the vehicles' datagrams on their way to the service.
+    pub downlink: DownlinkFaults,
+}
+
+/// What the harness does to a vehicle's datagrams before the service reads them (faults the
+/// simulator does not model itself).
+#[derive(Debug, Clone, Default)]
+pub struct DownlinkFaults {
+    /// Added to each vehicle's LOCAL_POSITION_NED (an estimator's jump), m.
+    pub position_jump_m: Vec<V3>,
+    /// ATTITUDE_QUATERNION of these vehicles is scaled to a non-unit quaternion until then, s.
+    pub non_unit_until_s: Vec<f64>,
 }
 
 impl LockstepFlight {
@@ -86,10 +102,9 @@ impl LockstepFlight {
         );
         let t0 = Instant::now();
         let store = Arc::new(Store::new(n));
-        let fleet = Arc::new(Fleet::new(n, t0));
+        let fleet = Arc::new(Fleet::new(n));
         let events = Arc::new(Events::new(t0));
-        let controller =
-            Controller::new(cfg.clone(), fleet.clone(), events.clone(), Vec::new()).unwrap();
+        let controller = Controller::new(cfg.clone(), t0, fleet.clone(), events.clone()).unwrap();
         let sim = Lockstep::new(sim_cfg).unwrap();
         let ingest = cfg
             .vehicles
@@ -114,6 +129,11 @@ impl LockstepFlight {
             unread: Vec::new(),
             raw: MAVLinkV2MessageRaw::new(),
             seq: 0,
+            last_tick_s: 0.0,
+            downlink: DownlinkFaults {
+                position_jump_m: vec![V3::zeros(); n],
+                non_unit_until_s: vec![f64::NEG_INFINITY; n],
+            },
         }
     }
 
@@ -151,19 +171,23 @@ impl LockstepFlight {
     pub fn read_backlog(&mut self) {
         let now = self.now();
         for (j, bytes) in std::mem::take(&mut self.unread) {
-            self.ingest[j].datagram(&bytes, now, &self.store, &self.events, None, |_, _| {});
+            self.ingest[j].datagram(&bytes, now, &self.store, &self.events, None);
         }
     }
 
     fn read_datagrams(&mut self) {
         let now = self.now();
-        let (store, events, ingest, counts) = (
+        let t_s = self.sim.t_s();
+        let (store, events, ingest, counts, faults) = (
             &self.store,
             &self.events,
             &mut self.ingest,
             &mut self.velocity_fields,
+            &self.downlink,
         );
         self.sim.drain_outgoing(|j, bytes| {
+            let altered = faults.apply(j, t_s, bytes);
+            let bytes = altered.as_deref().unwrap_or(bytes);
             parse_datagram(bytes, |r| {
                 if let Ok((f, _)) = r {
                     if let MavMessage::LOCAL_POSITION_NED(d) = f.msg {
@@ -174,7 +198,7 @@ impl LockstepFlight {
                     }
                 }
             });
-            ingest[j].datagram(bytes, now, store, events, None, |_, _| {});
+            ingest[j].datagram(bytes, now, store, events, None);
         });
     }
 
@@ -191,43 +215,38 @@ impl LockstepFlight {
 
     /// One control tick now, `dt_s` after the previous one (as the service's loop would run it).
     pub fn tick(&mut self, dt_s: f64) {
+        self.last_tick_s = self.sim.t_s();
         let now = self.now();
         self.store.snapshot_into(now, &mut self.snap);
-        self.controller.tick(now, dt_s, &self.snap);
-        let boot_ms = (self.sim.t_s() * 1e3) as u32;
-        for j in 0..self.cfg.vehicles.len() {
-            if let Some(sp) = self.controller.outbox()[j] {
-                let msg = setpoint_message(&self.cfg.vehicles[j], &sp, boot_ms);
-                let header = MavHeader {
-                    system_id: self.cfg.gcs_system_id as u32,
-                    component_id: self.cfg.gcs_component_id,
-                    sequence: self.seq,
-                };
-                self.seq = self.seq.wrapping_add(1);
-                let bytes = encode(&mut self.raw, header, &msg).to_vec();
-                self.uplink
-                    .push_back((self.sim.t_s() + self.uplink_latency_s, j, bytes));
-            }
-        }
+        let mut acks: Vec<(usize, u32, MavResult)> = Vec::new();
+        self.store.take_acks_into(&mut acks);
+        let mut wire = Uplink {
+            queue: &mut self.uplink,
+            raw: &mut self.raw,
+            seq: &mut self.seq,
+            due_s: self.sim.t_s() + self.uplink_latency_s,
+            system_id: self.cfg.gcs_system_id,
+            component_id: self.cfg.gcs_component_id,
+        };
+        self.controller
+            .tick(now, dt_s, &self.snap, &acks, &mut wire);
     }
 
-    /// Brings every vehicle into the law as the flight sequence would: waits for its
-    /// telemetry, streams hover setpoints, puts it in OFFBOARD armed, and lets the policy engage
-    /// it at the next tick. Panics after `timeout_s` of simulated time.
+    /// Brings every vehicle into the law as the service would, with the arming done by hand:
+    /// the sequence asks for the streams and warms up with hover setpoints; the vehicles are
+    /// then put in OFFBOARD armed directly (skipping the offboard switch's command round trip),
+    /// the sequence sees it in their heartbeats and the membership engages them together.
+    /// Panics after `timeout_s` of simulated time.
     pub fn engage(&mut self, timeout_s: f64) {
         let n = self.cfg.vehicles.len();
         let until = self.sim.t_s() + timeout_s;
-        let fresh = |s: &Self| {
-            let mut snap = Vec::new();
-            s.store.snapshot_into(s.now(), &mut snap);
-            snap.iter().all(|v| v.age_s < 0.1)
-        };
-        while !fresh(self) {
-            assert!(self.sim.t_s() < until, "no telemetry from every vehicle");
+        while !(0..n).all(|j| self.controller.phase(j) == Phase::Warmup) {
+            assert!(
+                self.sim.t_s() < until,
+                "not every vehicle warmed up: {:?}",
+                self.controller.phases()
+            );
             self.step();
-        }
-        for j in 0..n {
-            self.fleet.set(j, Phase::Warmup);
         }
         // A tick's worth of hover setpoints reaches the vehicles, then they go to OFFBOARD.
         for _ in 0..2 * self.steps_per_tick {
@@ -238,24 +257,78 @@ impl LockstepFlight {
                 .arm_offboard(j)
                 .expect("a setpoint arrived: OFFBOARD is available");
         }
-        // As the flight sequence does: Ready once the heartbeat shows OFFBOARD.
-        let offboard = |s: &Self| {
-            (0..n).all(|j| {
-                s.store
-                    .get(j)
-                    .heartbeat
-                    .is_some_and(|h| h.value.px4_main_mode() == 6 && h.value.armed())
-            })
-        };
-        while !offboard(self) {
-            assert!(self.sim.t_s() < until, "no heartbeat showed OFFBOARD");
+        while !self.controller.phases().iter().all(|p| *p == Phase::Flying) {
+            assert!(
+                self.sim.t_s() < until,
+                "not every vehicle engaged: {:?}",
+                self.controller.phases()
+            );
             self.step();
         }
-        for j in 0..n {
-            self.fleet.set(j, Phase::Ready);
+    }
+
+    /// The service is held up for `seconds` (a stopped process): the vehicles fly on, nothing
+    /// is read or sent; then the backlog is read and the late tick runs.
+    pub fn stall(&mut self, seconds: f64) {
+        let steps = (seconds * self.sim.config().physics_hz).round() as u64;
+        for _ in 0..steps {
+            self.step_plant_unread();
         }
-        while !self.fleet.phases().iter().all(|p| *p == Phase::Flying) {
-            assert!(self.sim.t_s() < until, "not every vehicle engaged");
+        while self.sim.steps() % self.steps_per_tick != 0 {
+            self.step_plant_unread();
+        }
+        self.read_backlog();
+        let dt = self.sim.t_s() - self.last_tick_s;
+        self.tick(dt);
+    }
+
+    /// An operator's command to vehicle `j`, as the API would send it; the refusal if any.
+    pub fn command(&mut self, j: usize, action: VehicleAction) -> Result<(), String> {
+        self.controller
+            .vehicle_command(j, action)
+            .map(|_| ())
+            .map_err(|e| e.reason)
+    }
+
+    /// The same to every vehicle at once, as the API's fleet command; the refusals by vehicle.
+    pub fn fleet(&mut self, action: VehicleAction) -> Vec<(usize, String)> {
+        self.controller
+            .fleet_command(action)
+            .into_iter()
+            .filter_map(|(j, r)| r.err().map(|e| (j, e.reason)))
+            .collect()
+    }
+
+    /// Someone other than the service (a pilot's RC, another ground station) switches vehicle
+    /// `j` to PX4 mode (main, sub): a DO_SET_MODE from system 200.
+    pub fn pilot_mode(&mut self, j: usize, main: u8, sub: u8) {
+        let v = &self.cfg.vehicles[j];
+        let msg = MavMessage::COMMAND_LONG(mavlink::dialects::common::COMMAND_LONG_DATA {
+            param1: 1.0,
+            param2: main as f32,
+            param3: sub as f32,
+            param4: 0.0,
+            param5: 0.0,
+            param6: 0.0,
+            param7: 0.0,
+            command: mavlink::dialects::common::MavCmd::MAV_CMD_DO_SET_MODE,
+            target_system: v.system_id,
+            target_component: v.component_id,
+            confirmation: 0,
+        });
+        let header = MavHeader {
+            system_id: 200,
+            component_id: 190,
+            sequence: 0,
+        };
+        let bytes = encode(&mut self.raw, header, &msg).to_vec();
+        let _ = self.sim.deliver(j, &bytes);
+    }
+
+    /// Steps for `seconds` of simulated time.
+    pub fn run_for(&mut self, seconds: f64) {
+        let steps = (seconds * self.sim.config().physics_hz).round() as u64;
+        for _ in 0..steps {
             self.step();
         }
     }
@@ -266,8 +339,19 @@ impl LockstepFlight {
     }
 
     /// Steps until the law has run `t_law_s`, calling `each_tick` after every control tick.
+    /// Panics when law time stands still for a minute of simulated time (nobody in the law).
     pub fn run_until(&mut self, t_law_s: f64, mut each_tick: impl FnMut(&Self)) {
+        let mut moved = (self.t_law_s(), self.sim.t_s());
         while self.t_law_s().unwrap_or(0.0) < t_law_s - 1e-9 {
+            if self.t_law_s() != moved.0 {
+                moved = (self.t_law_s(), self.sim.t_s());
+            }
+            assert!(
+                self.sim.t_s() - moved.1 < 60.0,
+                "law time stands still at {:?}: phases {:?}",
+                self.t_law_s(),
+                self.controller.phases()
+            );
             self.step();
             if self.sim.steps() % self.steps_per_tick == 0 {
                 each_tick(self);
@@ -286,7 +370,7 @@ impl LockstepFlight {
         let mut snap = Vec::new();
         self.store.snapshot_into(self.now(), &mut snap);
         self.controller
-            .fill_snapshot(&mut s, &snap, self.sim.t_s(), StatsView::default());
+            .fill_snapshot(&mut s, self.sim.t_s(), StatsView::default());
         s
     }
 
@@ -344,5 +428,64 @@ impl LockstepFlight {
             .zip(&r)
             .map(|(t, v)| (t.v_ned_mps - v).norm())
             .fold(0.0, f64::max)
+    }
+}
+
+impl DownlinkFaults {
+    /// The datagram as the service receives it, when a fault changes it.
+    fn apply(&self, j: usize, t_s: f64, bytes: &[u8]) -> Option<Vec<u8>> {
+        let jump = self.position_jump_m[j];
+        let non_unit = t_s < self.non_unit_until_s[j];
+        if jump == V3::zeros() && !non_unit {
+            return None;
+        }
+        let mut out = Vec::with_capacity(bytes.len());
+        let mut raw = MAVLinkV2MessageRaw::new();
+        parse_datagram(bytes, |r| {
+            let Ok((mut f, original)) = r else { return };
+            match &mut f.msg {
+                MavMessage::LOCAL_POSITION_NED(d) if jump != V3::zeros() => {
+                    d.x += jump.x as f32;
+                    d.y += jump.y as f32;
+                    d.z += jump.z as f32;
+                }
+                MavMessage::ATTITUDE_QUATERNION(d) if non_unit => {
+                    d.q1 *= 1.5;
+                    d.q2 *= 1.5;
+                    d.q3 *= 1.5;
+                    d.q4 *= 1.5;
+                }
+                _ => {
+                    out.extend_from_slice(original);
+                    return;
+                }
+            }
+            out.extend_from_slice(encode(&mut raw, f.header, &f.msg));
+        });
+        Some(out)
+    }
+}
+
+/// The harness's wire: frames encoded as on the link and queued for the simulator.
+struct Uplink<'a> {
+    queue: &'a mut VecDeque<(f64, usize, Vec<u8>)>,
+    raw: &'a mut MAVLinkV2MessageRaw,
+    seq: &'a mut u8,
+    due_s: f64,
+    system_id: u8,
+    component_id: u8,
+}
+
+impl Wire for Uplink<'_> {
+    fn send(&mut self, j: usize, msg: &MavMessage) -> bool {
+        let header = MavHeader {
+            system_id: self.system_id as u32,
+            component_id: self.component_id,
+            sequence: *self.seq,
+        };
+        *self.seq = self.seq.wrapping_add(1);
+        let bytes = encode(self.raw, header, msg).to_vec();
+        self.queue.push_back((self.due_s, j, bytes));
+        true
     }
 }

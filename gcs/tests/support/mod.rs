@@ -42,7 +42,7 @@ pub struct Flight {
 }
 
 /// Starts the service on `config`, then the paper scenario's simulator sending to the service's
-/// ports, and waits until every vehicle flies in the law.
+/// ports, and waits until every vehicle flies in the law and has been stepped once.
 pub async fn start(config: Config, sim_cfg: impl FnOnce(&mut SimConfig)) -> Flight {
     let n = config.vehicles.len();
     let mut cfg = SimConfig::paper(n).expect("paper scenario");
@@ -72,7 +72,11 @@ pub async fn start_with(config: Config, mut cfg: SimConfig, engage_within: Durat
     let sim = Simulator::spawn(cfg).expect("simulator starts");
     let until = Instant::now() + engage_within;
     loop {
-        if service.phases().iter().all(|p| *p == Phase::Flying) {
+        // Flying, and stepped once since the engagement (the snapshot then has every figure).
+        let snap = service.handle().snapshot();
+        if service.phases().iter().all(|p| *p == Phase::Flying)
+            && snap.vehicles.iter().all(|v| v.v_est_mps.is_some())
+        {
             break;
         }
         assert!(

@@ -1,0 +1,873 @@
+//! The control tick: at the configured rate, one consistent snapshot of every vehicle's
+//! telemetry; each vehicle's flight sequence advanced ([`super::machine`]) on it, on the acks of
+//! its commands ([`super::commands`]) and on the safety guard's findings ([`super::guard`]); who
+//! is in the law decided in one place ([`super::membership`]) after every change; the
+//! rate-mode law stepped over the measured interval with the plan's reference and offsets; and
+//! a setpoint (body rates + normalised thrust) per vehicle.
+//!
+//! [`Controller`] does all of it without sockets or a clock: the caller passes `now`, the
+//! telemetry, the acks and a [`Wire`] that puts frames on the links, so that a test can drive
+//! the whole service in lockstep with a simulator. The thread around it is
+//! [`super::runner`]; requests are applied between ticks by [`super::requests`]; what the tick
+//! publishes is projected by [`super::projection`].
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use mavlink::dialects::common::{MavMessage, MavResult};
+use nalgebra::Vector3;
+use tokio::sync::oneshot;
+
+use super::commands::{command_message, CommandQueue};
+use super::config::Config;
+use super::events::{EventKind, Events};
+use super::fleet::Fleet;
+use super::guard::{Breach, Guard, GuardInput};
+use super::handle::{CommandOutcome, CommandResult, ErrorKind, ServiceError, VehicleAction};
+use super::machine::{
+    self, Action, Command, Heartbeat, Landed, Machine, Mode, Outcome, Phase, Seen, Timing,
+};
+use super::membership::{Decision, Member, Membership};
+use super::outbox::Setpoint;
+use super::telemetry::VehicleSnapshot;
+use crate::law::{CtrlState, FormationLaw, LawError, Measurement, OutputMode, Quat};
+use crate::plan::FlightPlan;
+
+type V3 = Vector3<f64>;
+
+/// Where the tick's frames go: the links in the service, a simulator in a lockstep test.
+pub trait Wire {
+    /// Sends `msg` to vehicle `j`; false when there is nobody to send to yet.
+    fn send(&mut self, j: usize, msg: &MavMessage) -> bool;
+}
+
+/// An operator's order waiting for its answer.
+struct Order {
+    action: VehicleAction,
+    reply: Option<oneshot::Sender<CommandOutcome>>,
+    results: Vec<CommandResult>,
+}
+
+/// The law, the plan, the flight sequences and their membership, driven one tick at a time.
+pub struct Controller {
+    pub(crate) cfg: Arc<Config>,
+    t0: Instant,
+    pub(crate) fleet: Arc<Fleet>,
+    pub(crate) events: Arc<Events>,
+    pub(crate) law: FormationLaw,
+    pub(crate) plan: FlightPlan,
+    pub(crate) machines: Vec<Machine>,
+    membership: Membership,
+    guard: Guard,
+    commands: Vec<CommandQueue>,
+    orders: Vec<Option<Order>>,
+    pub(crate) states: Vec<CtrlState>,
+    pub(crate) meas: Vec<Measurement>,
+    pub(crate) has_meas: Vec<bool>,
+    /// The telemetry of the last tick (the projection reads it).
+    pub(crate) snap: Vec<VehicleSnapshot>,
+    pub(crate) outbox: Vec<Option<Setpoint>>,
+    pub(crate) clamp_count: Vec<u64>,
+    pub(crate) t_law_s: f64,
+    pub(crate) engaged: bool,
+    was_blending: (bool, bool),
+    pub(crate) graph_version: u64,
+    /// Ever flew in the law, per vehicle (for the benchmarks' self-check).
+    flew: Vec<bool>,
+    /// Ticks run so far (the snapshot's `seq`).
+    pub(crate) ticks: u64,
+    /// The law's velocity estimate per vehicle (see [`Self::estimate_velocities`]).
+    pub(crate) v_est: Vec<Option<V3>>,
+    xi_hat_before: Vec<V3>,
+    pub(crate) in_law: Vec<bool>,
+    now_s: f64,
+    /// The formation engaged since the last step: the next tick only evaluates the law.
+    just_started: bool,
+    // Scratch space, reused every tick.
+    actions: Vec<Action>,
+    decisions: Vec<Decision>,
+    members: Vec<Member>,
+    breaches: Vec<Breach>,
+    done: Vec<(Command, Outcome)>,
+    seen: Vec<Seen>,
+}
+
+/// A tick's verdict on whether the law ran, for the statistics.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct TickReport {
+    pub in_law: usize,
+    pub stalled: bool,
+}
+
+impl Controller {
+    /// A controller for `cfg`, its clock starting at `t0`.
+    pub fn new(
+        cfg: Config,
+        t0: Instant,
+        fleet: Arc<Fleet>,
+        events: Arc<Events>,
+    ) -> anyhow::Result<Self> {
+        let n = cfg.vehicles.len();
+        let mut law = FormationLaw::new(cfg.graph.clone(), cfg.gains, cfg.models())?;
+        law.set_observer(cfg.observer)?;
+        for j in 0..n {
+            law.set_active(j, false);
+        }
+        let plan = FlightPlan::new(
+            cfg.reference.clone(),
+            cfg.accel_limit_mps2(),
+            cfg.graph.names().to_vec(),
+            cfg.graph.offsets().to_vec(),
+        )?;
+        let timing = Timing {
+            telemetry_rate_hz: cfg.telemetry_rate_hz,
+            warmup_s: cfg.setpoint_warmup_s,
+            ready_timeout_s: cfg.ready_timeout_s,
+            stale_after_s: cfg.stale_after_s,
+            land_timeout_s: cfg.land_timeout_s,
+            autostart: cfg.autostart,
+            takeoff: cfg.takeoff,
+        };
+        Ok(Self {
+            t0,
+            fleet,
+            events,
+            law,
+            plan,
+            machines: vec![Machine::new(timing); n],
+            membership: Membership::new(n),
+            guard: Guard::new(cfg.safety, n),
+            commands: vec![CommandQueue::new(cfg.command_timeout_s, cfg.command_retries); n],
+            orders: (0..n).map(|_| None).collect(),
+            states: vec![CtrlState::default(); n],
+            meas: vec![
+                Measurement {
+                    p_m: V3::zeros(),
+                    q: Quat::IDENTITY,
+                    omega_radps: V3::zeros(),
+                    position_age_s: None,
+                };
+                n
+            ],
+            has_meas: vec![false; n],
+            snap: Vec::with_capacity(n),
+            outbox: vec![None; n],
+            clamp_count: vec![0; n],
+            t_law_s: 0.0,
+            engaged: false,
+            was_blending: (false, false),
+            graph_version: 0,
+            flew: vec![false; n],
+            ticks: 0,
+            v_est: vec![None; n],
+            xi_hat_before: vec![V3::zeros(); n],
+            in_law: vec![false; n],
+            now_s: 0.0,
+            just_started: false,
+            actions: Vec::new(),
+            decisions: Vec::with_capacity(4 * n),
+            members: Vec::with_capacity(n),
+            breaches: Vec::new(),
+            done: Vec::new(),
+            seen: Vec::with_capacity(n),
+            cfg: Arc::new(cfg),
+        })
+    }
+
+    /// The configuration as it was loaded: vehicles, links, timing. The live gains and graph are
+    /// the law's ([`Self::law`]), the live reference and offsets the plan's ([`Self::plan`]).
+    pub fn config(&self) -> &Config {
+        &self.cfg
+    }
+
+    /// The setpoints of the last tick (`None`: nothing sent to that vehicle).
+    pub fn outbox(&self) -> &[Option<Setpoint>] {
+        &self.outbox
+    }
+
+    /// Who is in the law after the last tick.
+    pub fn in_law(&self) -> &[bool] {
+        &self.in_law
+    }
+
+    pub fn law(&self) -> &FormationLaw {
+        &self.law
+    }
+
+    pub fn plan(&self) -> &FlightPlan {
+        &self.plan
+    }
+
+    pub fn states(&self) -> &[CtrlState] {
+        &self.states
+    }
+
+    pub fn phase(&self, j: usize) -> Phase {
+        self.machines[j].phase()
+    }
+
+    pub fn phases(&self) -> Vec<Phase> {
+        self.machines.iter().map(Machine::phase).collect()
+    }
+
+    pub fn hold_cause(&self, j: usize) -> Option<machine::HoldCause> {
+        self.machines[j].hold_cause()
+    }
+
+    /// Law time since the formation engaged (`None` before).
+    pub fn t_law_s(&self) -> Option<f64> {
+        self.engaged.then_some(self.t_law_s)
+    }
+
+    /// Vehicles that ever flew in the law.
+    pub fn flew(&self) -> &[bool] {
+        &self.flew
+    }
+
+    /// The safety guard's speed estimate of vehicle `j`, m/s.
+    pub fn guard_speed_mps(&self, j: usize) -> Option<f64> {
+        self.guard.speed_mps(j)
+    }
+
+    /// Seconds since `t0` at `now`.
+    pub fn seconds(&self, now: Instant) -> f64 {
+        now.saturating_duration_since(self.t0).as_secs_f64()
+    }
+
+    pub(crate) fn name(&self, j: usize) -> &str {
+        &self.cfg.vehicles[j].name
+    }
+
+    pub(crate) fn emit(&self, j: Option<usize>, kind: EventKind) {
+        self.events
+            .emit_at(self.now_s, j.map(|j| self.name(j)), kind);
+    }
+
+    /// Whether vehicle `j`'s last heartbeat shows OFFBOARD (a hold must then be commanded).
+    fn offboard(&self, j: usize) -> bool {
+        self.snap.get(j).is_some_and(|s| {
+            s.heartbeat_age_s < machine::HEARTBEAT_TRUSTED_S
+                && s.heartbeat
+                    .is_some_and(|h| Mode::Offboard.is(h.px4_main_mode(), h.px4_sub_mode()))
+        })
+    }
+
+    /// One control tick at `now`, `dt_s` after the previous one, on telemetry `snap` and the
+    /// command acks `acks` (vehicle, command id, result) that arrived since the last tick.
+    pub fn tick(
+        &mut self,
+        now: Instant,
+        dt_s: f64,
+        snap: &[VehicleSnapshot],
+        acks: &[(usize, u32, MavResult)],
+        wire: &mut dyn Wire,
+    ) -> TickReport {
+        self.ticks += 1;
+        self.now_s = self.seconds(now);
+        let now_s = self.now_s;
+        let stalled = dt_s > self.cfg.stale_after_s;
+        if stalled {
+            // Whoever is still in the law re-engages in step_law; the vehicles' own failsafe
+            // may have taken them out of OFFBOARD meanwhile, which their heartbeats will show.
+            self.emit(None, EventKind::Stall { interval_s: dt_s });
+        }
+        self.snap.clear();
+        self.snap.extend_from_slice(snap);
+        let n = self.cfg.vehicles.len();
+        for j in 0..n {
+            if let (Some(p), Some(a)) = (snap[j].position_local_m, snap[j].attitude) {
+                self.meas[j] = Measurement {
+                    p_m: p + self.cfg.vehicles[j].origin_ned_m,
+                    q: a.q,
+                    omega_radps: a.omega_radps,
+                    position_age_s: Some(snap[j].position_age_s),
+                };
+                self.has_meas[j] = true;
+            }
+        }
+
+        // The commands' acks and timeouts, then each sequence's own time-driven moves.
+        for &(j, command, result) in acks {
+            let mut done = std::mem::take(&mut self.done);
+            self.commands[j].on_ack(now_s, command, result, &mut done);
+            self.finish_commands(j, &mut done);
+            self.done = done;
+        }
+        self.poll_commands(wire);
+        self.seen.clear();
+        for j in 0..n {
+            let s = &snap[j];
+            self.seen.push(Seen {
+                now_s,
+                heartbeat: s.heartbeat.map(|h| Heartbeat {
+                    main_mode: h.px4_main_mode(),
+                    sub_mode: h.px4_sub_mode(),
+                    armed: h.armed(),
+                    age_s: s.heartbeat_age_s,
+                    mode_name: h.mode_name(),
+                }),
+                telemetry_age_s: s.age_s,
+                position_seen: s.position_local_m.is_some(),
+                attitude_seen: s.attitude.is_some(),
+                landed: s.landed_state.map(Landed::from_mav),
+                altitude_m: s.position_local_m.map(|p| -p.z),
+            });
+        }
+        for j in 0..n {
+            let mut actions = std::mem::take(&mut self.actions);
+            let seen = self.seen[j];
+            self.machines[j].on_tick(&seen, &mut actions);
+            self.apply(j, &mut actions);
+            self.actions = actions;
+        }
+        self.settle_membership();
+
+        // The safety guard, on what is measured, independently of the law.
+        self.check_guard();
+
+        if self.in_law.iter().any(|&x| x) {
+            let t0 = self.t_law_s;
+            // The first tick of the formation only evaluates: its state is the engagement state.
+            let h = if std::mem::take(&mut self.just_started) {
+                0.0
+            } else {
+                dt_s
+            };
+            for (prev, s) in self.xi_hat_before.iter_mut().zip(&self.states) {
+                *prev = s.xi_hat;
+            }
+            let re_engaged = self.step_law(t0, h, stalled);
+            // A re-engagement resets ξ̂: its increment over this tick is not a velocity.
+            self.estimate_velocities(if re_engaged { 0.0 } else { h });
+            self.t_law_s = t0 + h;
+            self.note_transitions_done();
+            self.plan.prune(self.t_law_s);
+        }
+        self.fill_outbox();
+        for j in 0..n {
+            if let Some(sp) = self.outbox[j] {
+                let msg = super::outbox::setpoint_message(
+                    &self.cfg.vehicles[j],
+                    &sp,
+                    (now_s * 1e3) as u32,
+                );
+                wire.send(j, &msg);
+            }
+        }
+        // Commands queued by this tick's moves go out now rather than a tick later.
+        self.poll_commands(wire);
+        self.publish_phases();
+        TickReport {
+            in_law: self.in_law.iter().filter(|&&x| x).count(),
+            stalled,
+        }
+    }
+
+    /// Sends what the command queues have due and hands the ended commands to the sequences.
+    fn poll_commands(&mut self, wire: &mut dyn Wire) {
+        let now_s = self.now_s;
+        for j in 0..self.commands.len() {
+            let v = &self.cfg.vehicles[j];
+            let (sys, comp) = (v.system_id, v.component_id);
+            let mut done = std::mem::take(&mut self.done);
+            self.commands[j].poll(
+                now_s,
+                |c, confirmation| wire.send(j, &command_message(c, sys, comp, confirmation)),
+                &mut done,
+            );
+            self.finish_commands(j, &mut done);
+            self.done = done;
+        }
+    }
+
+    fn finish_commands(&mut self, j: usize, done: &mut Vec<(Command, Outcome)>) {
+        for (cmd, outcome) in done.drain(..) {
+            let result = outcome.text();
+            self.emit(
+                Some(j),
+                EventKind::CommandResult {
+                    command: cmd.name().into(),
+                    result: result.clone(),
+                },
+            );
+            if outcome != Outcome::Accepted {
+                self.emit(
+                    Some(j),
+                    EventKind::CommandFailed {
+                        command: cmd.name().into(),
+                        reason: format!("{}: {result}", cmd.name()),
+                    },
+                );
+            }
+            if let Some(o) = &mut self.orders[j] {
+                o.results.push(CommandResult {
+                    command: cmd.name().into(),
+                    result,
+                });
+            }
+            let mut actions = std::mem::take(&mut self.actions);
+            self.machines[j].on_done(self.now_s, cmd, &outcome, &mut actions);
+            self.apply(j, &mut actions);
+            self.actions = actions;
+        }
+    }
+
+    /// Carries out a sequence's actions.
+    pub(crate) fn apply(&mut self, j: usize, actions: &mut Vec<Action>) {
+        for a in actions.drain(..) {
+            match a {
+                Action::Send(c) => self.commands[j].push(c),
+                Action::Emit(kind) => self.emit(Some(j), kind),
+                Action::Answer { ok, reason } => self.answer(j, ok, reason),
+            }
+        }
+    }
+
+    fn answer(&mut self, j: usize, ok: bool, reason: Option<String>) {
+        let Some(mut o) = self.orders[j].take() else {
+            return;
+        };
+        if let Some(reply) = o.reply.take() {
+            let _ = reply.send(CommandOutcome {
+                vehicle: self.name(j).to_string(),
+                action: o.action,
+                ok,
+                phase: self.machines[j].phase(),
+                results: std::mem::take(&mut o.results),
+                reason,
+            });
+        }
+    }
+
+    /// An operator's command to vehicle `j`, applied now: refused with the reason when it does
+    /// not apply to the vehicle's phase; otherwise the receiver gets the answer once the
+    /// vehicle acknowledged it.
+    pub fn operator(
+        &mut self,
+        j: usize,
+        action: VehicleAction,
+    ) -> Result<oneshot::Receiver<CommandOutcome>, String> {
+        let offboard = self.offboard(j);
+        let mut actions = std::mem::take(&mut self.actions);
+        let r = self.machines[j].on_operator(self.now_s, action, offboard, &mut actions);
+        let (tx, rx) = oneshot::channel();
+        if r.is_ok() {
+            // An answer in `actions` for the order it supersedes goes to that order first.
+            let supersedes = actions
+                .iter()
+                .position(|a| matches!(a, Action::Answer { .. }));
+            if let Some(k) = supersedes.filter(|_| self.orders[j].is_some()) {
+                let a = actions.remove(k);
+                let mut one = vec![a];
+                self.apply(j, &mut one);
+            }
+            self.orders[j] = Some(Order {
+                action,
+                reply: Some(tx),
+                results: Vec::new(),
+            });
+        }
+        self.apply(j, &mut actions);
+        self.actions = actions;
+        r.map_err(|why| format!("{} {why}", self.name(j)))?;
+        Ok(rx)
+    }
+
+    /// The operator's command to one vehicle, with the membership decided after it.
+    pub fn vehicle_command(
+        &mut self,
+        j: usize,
+        action: VehicleAction,
+    ) -> Result<oneshot::Receiver<CommandOutcome>, ServiceError> {
+        let r = self.operator(j, action);
+        self.settle_membership();
+        self.publish_phases();
+        r.map_err(|why| ServiceError::new(ErrorKind::Conflict, "action", why))
+    }
+
+    /// The same command to every vehicle at once, and only then the membership: a fleet hold
+    /// takes everyone out together instead of leaving the last ones alone one after the other,
+    /// and a fleet resume brings them back as one batch.
+    pub fn fleet_command(
+        &mut self,
+        action: VehicleAction,
+    ) -> Vec<(
+        usize,
+        Result<oneshot::Receiver<CommandOutcome>, ServiceError>,
+    )> {
+        let out = (0..self.machines.len())
+            .map(|j| {
+                let r = self
+                    .operator(j, action)
+                    .map_err(|why| ServiceError::new(ErrorKind::Conflict, "action", why));
+                (j, r)
+            })
+            .collect();
+        self.settle_membership();
+        self.publish_phases();
+        out
+    }
+
+    /// A task serving vehicle `j` is gone (its receive loop or heartbeat): it is failed.
+    pub fn task_failed(&mut self, j: usize) {
+        let mut actions = std::mem::take(&mut self.actions);
+        self.machines[j].on_task_failed(self.now_s, &mut actions);
+        self.apply(j, &mut actions);
+        self.actions = actions;
+        self.settle_membership();
+        self.publish_phases();
+    }
+
+    /// Decides who is in the law from every vehicle's phase, hands each vehicle the decision,
+    /// and brings the law's active set in line (engaging those that join). The one place where
+    /// membership changes; called after every batch of phase changes and after an edge
+    /// change.
+    pub(crate) fn settle_membership(&mut self) {
+        for _ in 0..3 {
+            self.members.clear();
+            for j in 0..self.machines.len() {
+                let m = &self.machines[j];
+                self.members.push(Member {
+                    phase: m.phase(),
+                    hold: m.hold_cause(),
+                    fresh: self
+                        .snap
+                        .get(j)
+                        .is_some_and(|s| s.age_s <= self.cfg.stale_after_s),
+                    landing: m.landing(),
+                });
+            }
+            let mut decisions = std::mem::take(&mut self.decisions);
+            let members = std::mem::take(&mut self.members);
+            self.membership
+                .decide(self.now_s, &members, self.law.graph(), &mut decisions);
+            self.members = members;
+            let changed = !decisions.is_empty();
+            for d in &decisions {
+                let (j, m) = match *d {
+                    Decision::FormationStart => {
+                        self.engaged = true;
+                        self.t_law_s = 0.0;
+                        self.just_started = true;
+                        continue;
+                    }
+                    Decision::Split { ref components } => {
+                        let text = self.law.graph().describe_components(components);
+                        self.emit(None, EventKind::GraphSplit { components: text });
+                        continue;
+                    }
+                    Decision::Joined => {
+                        self.emit(None, EventKind::GraphJoined);
+                        continue;
+                    }
+                    Decision::Engage(j) => (j, machine::Membership::Engage),
+                    Decision::Lone(j) => (j, machine::Membership::Lone),
+                    Decision::Rejoin(j) => (j, machine::Membership::Rejoin),
+                };
+                let offboard = self.offboard(j);
+                let mut actions = std::mem::take(&mut self.actions);
+                self.machines[j].on_membership(self.now_s, m, offboard, &mut actions);
+                self.apply(j, &mut actions);
+                self.actions = actions;
+            }
+            self.decisions = decisions;
+            self.sync_law();
+            // An engagement can leave someone else alone (and a hold can free a rejoin): decide
+            // again until nothing changes; two rounds settle every case, the third is a bound.
+            if !changed {
+                break;
+            }
+        }
+    }
+
+    /// The law's active set follows the sequences: a vehicle entering Flying is engaged afresh
+    /// from where it is (docs/design.md §8).
+    fn sync_law(&mut self) {
+        for j in 0..self.machines.len() {
+            let flying = self.machines[j].in_law();
+            if flying && !self.in_law[j] {
+                let p = self.meas[j].p_m;
+                let mut s = CtrlState::engage(&p);
+                s.obs.v_hat = self.plan.vehicle_reference(j, self.t_law_s).v;
+                self.states[j] = s;
+                self.flew[j] = true;
+            }
+            if flying != self.in_law[j] {
+                self.law.set_active(j, flying);
+                self.in_law[j] = flying;
+                if !flying {
+                    self.v_est[j] = None;
+                }
+            }
+        }
+    }
+
+    fn check_guard(&mut self) {
+        let n = self.machines.len();
+        let mut inputs = Vec::with_capacity(n);
+        for j in 0..n {
+            let m = &self.machines[j];
+            let fresh = self.snap[j].age_s <= self.cfg.stale_after_s;
+            inputs.push(GuardInput {
+                in_law: self.in_law[j],
+                airborne: m.flown() && fresh && airborne_phase(m.phase()),
+                p_m: (self.has_meas[j] && fresh).then_some(&self.meas[j].p_m),
+                q: (self.has_meas[j] && fresh).then_some(&self.meas[j].q),
+                state: self.in_law[j].then_some(&self.states[j]),
+            });
+        }
+        let mut breaches = std::mem::take(&mut self.breaches);
+        self.guard.check(self.now_s, &inputs, &mut breaches);
+        drop(inputs);
+        if breaches.is_empty() {
+            self.breaches = breaches;
+            return;
+        }
+        let land = self.cfg.safety.land;
+        for b in breaches.drain(..) {
+            let offboard = self.offboard(b.vehicle);
+            let mut actions = std::mem::take(&mut self.actions);
+            self.machines[b.vehicle].on_breach(
+                self.now_s,
+                b.rule,
+                b.detail,
+                land,
+                offboard,
+                &mut actions,
+            );
+            self.apply(b.vehicle, &mut actions);
+            self.actions = actions;
+        }
+        self.breaches = breaches;
+        self.settle_membership();
+    }
+
+    fn law_error(&mut self, j: usize, reason: String) {
+        let offboard = self.offboard(j);
+        let mut actions = std::mem::take(&mut self.actions);
+        self.machines[j].on_law_error(self.now_s, reason, offboard, &mut actions);
+        self.apply(j, &mut actions);
+        self.actions = actions;
+        self.sync_law();
+    }
+
+    /// The law's own velocity estimate, from its states only (never a velocity field): the
+    /// step's increment of `ξ̂` (which follows `ξ = p − θ`) plus `θ̇`. The increment averages
+    /// `ξ̂̇` over the step; `ẑ = ξ̂̇` read at the step's end is biased by `L_p` times the
+    /// measurement's age times the speed (7 % at 0.5 m/s, measured), and `u` by `L_p d/L_v²`
+    /// under an unmodelled acceleration `d`.
+    fn estimate_velocities(&mut self, h: f64) {
+        for j in 0..self.states.len() {
+            if !self.in_law[j] {
+                self.v_est[j] = None;
+            } else if h > 0.0 {
+                let s = &self.states[j];
+                self.v_est[j] = Some((s.xi_hat - self.xi_hat_before[j]) / h + s.theta_dot);
+            }
+        }
+    }
+
+    /// Integrates the law over `h`: in sub-steps of at most one period, since a late tick
+    /// must not become one long RK4 step; after a stall longer than `stale_after_s` the held
+    /// measurements say nothing about the interval, so the vehicles re-engage from where they
+    /// are instead. Returns whether the vehicles were re-engaged.
+    fn step_law(&mut self, t0: f64, h: f64, stalled: bool) -> bool {
+        let period = 1.0 / self.cfg.rate_hz;
+        if stalled && h > 0.0 {
+            for j in 0..self.states.len() {
+                if self.in_law[j] {
+                    let mut s = CtrlState::engage(&self.meas[j].p_m);
+                    s.obs.v_hat = self.plan.vehicle_reference(j, t0 + h).v;
+                    self.states[j] = s;
+                }
+            }
+            self.step_once(t0 + h, 0.0);
+            return true;
+        }
+        let (n, sub) = sub_steps(h, period);
+        for i in 0..n {
+            // The samples' ages are to now, the end of the last sub-step; an earlier sub-step
+            // ends before now, so for it the sample is younger (negative: taken after it) by
+            // that much. The last sub-step, and so an on-time tick, shifts nothing.
+            let before_now_s = (n - 1 - i) as f64 * sub;
+            if before_now_s > 0.0 {
+                shift_position_ages(&mut self.meas, -before_now_s);
+            }
+            let stepped = self.step_once(t0 + i as f64 * sub, sub);
+            if before_now_s > 0.0 {
+                shift_position_ages(&mut self.meas, before_now_s);
+            }
+            if !stepped {
+                break;
+            }
+        }
+        false
+    }
+
+    /// One atomic law step (or evaluation when `h` is 0); a vehicle whose law fails is taken out
+    /// and held, and the step is retried for the others from the same states. False when nobody
+    /// is left.
+    fn step_once(&mut self, t0: f64, h: f64) -> bool {
+        for _ in 0..=self.states.len() {
+            let r = if h > 0.0 {
+                self.law
+                    .step_rate(t0, h, &self.plan, &self.meas, &mut self.states)
+            } else {
+                self.law
+                    .evaluate_plan(OutputMode::Rate, t0, &self.plan, &self.meas, &self.states)
+            };
+            match r {
+                Ok(()) => return true,
+                Err(e @ (LawError::Extraction { .. } | LawError::NonFinite { .. })) => {
+                    let (LawError::Extraction { vehicle, .. } | LawError::NonFinite { vehicle }) =
+                        e
+                    else {
+                        unreachable!()
+                    };
+                    self.law_error(vehicle, e.to_string());
+                    self.settle_membership();
+                    if !self.in_law.iter().any(|&x| x) {
+                        return false;
+                    }
+                }
+                Err(e) => {
+                    // Not a vehicle's fault (lengths, gains): nothing flies on a broken law.
+                    for j in 0..self.states.len() {
+                        if self.in_law[j] {
+                            self.law_error(j, e.to_string());
+                        }
+                    }
+                    self.settle_membership();
+                    return false;
+                }
+            }
+        }
+        false
+    }
+
+    fn note_transitions_done(&mut self) {
+        let t = self.t_law_s;
+        let now = (
+            self.plan.reference.is_blending(t),
+            self.plan.offsets.is_moving(t),
+        );
+        if self.was_blending.0 && !now.0 {
+            self.emit(
+                None,
+                EventKind::TransitionDone {
+                    what: "reference".into(),
+                },
+            );
+        }
+        if self.was_blending.1 && !now.1 {
+            self.emit(
+                None,
+                EventKind::TransitionDone {
+                    what: "formation".into(),
+                },
+            );
+        }
+        self.was_blending = now;
+    }
+
+    fn fill_outbox(&mut self) {
+        let n = self.cfg.vehicles.len();
+        let g = self.law.gains().g_mps2;
+        for j in 0..n {
+            let v = &self.cfg.vehicles[j];
+            let in_law = self.in_law[j];
+            let (thrust_n, rates) = if in_law {
+                let e = &self.law.evals()[j];
+                (e.thrust_n, e.rate_sp)
+            } else if self.machines[j].phase().streams_hover() {
+                (v.mass_kg * g, V3::zeros())
+            } else {
+                self.outbox[j] = None;
+                continue;
+            };
+            if !(thrust_n.is_finite() && rates.iter().all(|x| x.is_finite())) {
+                // `NaN > max` is false: a non-finite setpoint would pass every clamp below.
+                self.outbox[j] = None;
+                self.law_error(
+                    j,
+                    format!(
+                        "vehicle {j}: the setpoint is not finite (thrust {thrust_n} N, rates {:?} rad/s)",
+                        rates.as_slice()
+                    ),
+                );
+                self.settle_membership();
+                continue;
+            }
+            let norm = thrust_n / v.thrust_max_n;
+            let clamped = !(0.0..=1.0).contains(&norm);
+            let was_clamped = self.outbox[j].is_some_and(|s| s.clamped);
+            if clamped {
+                self.clamp_count[j] += 1;
+                if !was_clamped {
+                    self.emit(
+                        Some(j),
+                        EventKind::ThrustClamped {
+                            thrust_n,
+                            thrust_max_n: v.thrust_max_n,
+                        },
+                    );
+                }
+            }
+            let rate_norm = rates.norm();
+            let rates = if rate_norm > self.cfg.max_rate_radps {
+                rates * (self.cfg.max_rate_radps / rate_norm)
+            } else {
+                rates
+            };
+            self.outbox[j] = Some(Setpoint {
+                thrust_norm: norm.clamp(0.0, 1.0),
+                rates_radps: rates,
+                clamped,
+                from_law: in_law,
+            });
+        }
+    }
+
+    /// The published mirror of every vehicle's phase (the CLI and the handle read it).
+    fn publish_phases(&self) {
+        self.fleet.publish(&self.machines);
+    }
+}
+
+/// Phases in which a vehicle that has flown is in the air near the formation.
+pub fn airborne_phase(p: Phase) -> bool {
+    matches!(
+        p,
+        Phase::Flying | Phase::Ready | Phase::Holding | Phase::Warmup | Phase::Arming
+    )
+}
+
+/// Moves every sample's age by `by_s` (the instant it is measured to moves the other way).
+fn shift_position_ages(meas: &mut [Measurement], by_s: f64) {
+    for m in meas {
+        if let Some(a) = &mut m.position_age_s {
+            *a += by_s;
+        }
+    }
+}
+
+/// How an interval `h` is integrated: in `n` equal steps of at most one `period`.
+fn sub_steps(h: f64, period: f64) -> (usize, f64) {
+    let n = ((h / period) - 1e-9).ceil().max(1.0) as usize;
+    (n, h / n as f64)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_late_interval_is_cut_into_steps_of_at_most_one_period() {
+        assert_eq!(sub_steps(0.02, 0.02), (1, 0.02));
+        assert_eq!(sub_steps(0.021, 0.02).0, 2);
+        let (n, h) = sub_steps(0.3, 0.02);
+        assert_eq!(n, 15);
+        assert!((h - 0.02).abs() < 1e-15);
+        assert_eq!(sub_steps(0.0001, 0.02), (1, 0.0001));
+    }
+}
