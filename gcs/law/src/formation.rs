@@ -452,6 +452,20 @@ impl FormationLaw {
         &self.active
     }
 
+    /// The thrust each vehicle flies until the next setpoint, as the disturbance estimate takes
+    /// it (NaN before a first evaluation), N.
+    pub fn flown_thrust_n(&self) -> &[f64] {
+        &self.flown_thrust_n
+    }
+
+    /// Sets the thrust vehicle `vehicle` flies until the next setpoint. The law remembers it from
+    /// its last step; a caller that replays the loop from states of its own (a linearisation,
+    /// which steps from many perturbed states in turn) must hand it over with the state, or each
+    /// step would see the thrust the previous, unrelated one sent.
+    pub fn set_flown_thrust_n(&mut self, vehicle: usize, thrust_n: f64) {
+        self.flown_thrust_n[vehicle] = thrust_n;
+    }
+
     /// The last evaluation of every vehicle (entries of inactive vehicles are stale; after a
     /// failed call every entry is).
     pub fn evals(&self) -> &[Eval] {

@@ -10,6 +10,7 @@
 //! - [`graph`]: the validated formation graph (`kjk`, `δ_j`).
 //! - [`gains`]: the gains and the checker of (26), (16), (28).
 //! - [`reference`]: `v_d` and its derivatives, with C³ blends that keep (26).
+//! - [`stability`]: whether the closed loop is stable at the control rate, per gain and edge.
 
 pub mod attitude;
 pub mod disturbance;
@@ -19,6 +20,7 @@ pub mod gains;
 pub mod graph;
 pub mod quat;
 pub mod reference;
+pub mod stability;
 pub mod translational;
 
 pub use disturbance::{DisturbanceModel, ObserverConfig, ObserverState};
@@ -29,3 +31,4 @@ pub use gains::{GainReport, Gains};
 pub use graph::{Edge, FormationGraph, GraphError};
 pub use quat::Quat;
 pub use reference::{RefSample, ReferenceError, ReferenceGenerator, ReferenceKind};
+pub use stability::{Bound, Parameter, PlantModel, Reason, StabilityError, StabilityReport};
