@@ -41,10 +41,18 @@ pub const SLOWEST_OWN_MODE_S: f64 = 60.0;
 /// error (finite differences and eigenvalues agree to about 1e-9 between step sizes).
 pub const RADIUS_TOL: f64 = 1e-7;
 
-/// Smallest coupling of the grid, /s². Below it a formation mode is a small perturbation of the
-/// translation at `z = 1`, which the coupling moves inwards at about `μ / (2 (λ + k_d))` per
-/// second, while the other modes stay near the uncoupled loop's, which has its margin.
+/// Smallest coupling of the grid, /s², at the least (see [`mu_grid_floor`]). Below it a formation
+/// mode is a small perturbation of a translation at `z = 1`, which the coupling moves inwards
+/// (at least at `μ / (2 (λ + k_d))` per second in the ideal loop), while the other modes stay
+/// near the uncoupled loop's, which has its margin.
 pub const MU_GRID_MIN: f64 = 0.01;
+
+/// The grid's smallest coupling for these gains at this rate: [`MU_GRID_MIN`], or higher where
+/// a formation mode that weakly coupled would sit within 200 [`RADIUS_TOL`] of the unit circle
+/// per tick and so be too close to 1 to tell from it.
+pub fn mu_grid_floor(gains: &Gains, rate_hz: f64) -> f64 {
+    MU_GRID_MIN.max(200.0 * RADIUS_TOL * 2.0 * (gains.lambda + gains.k_d) * rate_hz)
+}
 
 /// Ratio between neighbouring couplings of the grid: the unstable bands measured are wider than
 /// a factor of 1.4 in `μ` (docs/stability.md §3).
@@ -168,7 +176,7 @@ pub enum Parameter {
     /// A field of [`Gains`] (not `g_mps2`).
     Gain(&'static str),
     /// The weight `k_jk` of the edge between two vehicles, by name.
-    Edge { a: String, b: String },
+    Edge { a: Box<str>, b: Box<str> },
     /// Every edge's weight at once, in proportion; its value is the heaviest edge's.
     AllEdges,
     /// The disturbance estimate's `bandwidth_radps`.
@@ -210,8 +218,8 @@ impl Parameter {
             let old = edge_weight(before.1, a, b);
             if old != Some(e.k) {
                 out.push(Parameter::Edge {
-                    a: a.clone(),
-                    b: b.clone(),
+                    a: a.as_str().into(),
+                    b: b.as_str().into(),
                 });
             }
         }
@@ -326,9 +334,12 @@ pub struct StabilityError {
     pub value: f64,
     pub rate_hz: f64,
     pub reason: Reason,
-    /// The nearest value of this parameter alone that passes at this rate; `None` when no value
-    /// of it alone does (or it was not looked for).
+    /// The nearest value of this parameter that passes at this rate, the rest held; `None` when
+    /// no value of it does.
     pub bound: Option<Bound>,
+    /// Whether `bound` passes the whole check; if not (no single value passed), it clears this
+    /// reason and the loop fails further on, so something else must change too.
+    pub alone: bool,
 }
 
 impl fmt::Display for StabilityError {
@@ -341,16 +352,21 @@ impl fmt::Display for StabilityError {
             "{} = {} is refused at {} Hz: {}; ",
             self.parameter, self.value, self.rate_hz, self.reason
         )?;
+        let what = if self.alone {
+            "passes"
+        } else {
+            "clears this (something else must change too)"
+        };
         match self.bound {
             Some(Bound::AtMost(v)) => write!(
                 f,
-                "the largest value of it that passes at {} Hz is {}",
+                "the largest value of it that {what} at {} Hz is {}",
                 self.rate_hz,
                 four_figures(v, false)
             ),
             Some(Bound::AtLeast(v)) => write!(
                 f,
-                "the smallest value of it that passes at {} Hz is {}",
+                "the smallest value of it that {what} at {} Hz is {}",
                 self.rate_hz,
                 four_figures(v, true)
             ),
@@ -454,20 +470,14 @@ fn anderson_morley(graph: &FormationGraph) -> f64 {
 }
 
 /// The couplings the check linearises for a graph whose largest eigenvalue is `mu_max`:
-/// `mu_max` and down from it by [`MU_GRID_RATIO`] to [`MU_GRID_MIN`], ascending.
-pub fn coupling_grid(mu_max: f64) -> Vec<f64> {
-    let top = mu_max;
+/// `mu_max` and down from it by [`MU_GRID_RATIO`] while at least `floor`, ascending (none if
+/// `mu_max` is below the floor).
+pub fn coupling_grid(mu_max: f64, floor: f64) -> Vec<f64> {
     let mut out = Vec::new();
-    if top <= 0.0 {
-        return out;
-    }
-    let mut mu = top;
-    loop {
+    let mut mu = mu_max;
+    while mu >= floor && mu > 0.0 {
         out.push(mu);
         mu /= MU_GRID_RATIO;
-        if mu < MU_GRID_MIN {
-            break;
-        }
     }
     out.reverse();
     out
@@ -1253,7 +1263,7 @@ fn verdict(s: &Setup<'_>) -> Result<StabilityReport, Reason> {
         });
     }
     let grid = if s.graph.len() > 1 {
-        coupling_grid(spec.mu_max)
+        coupling_grid(spec.mu_max, mu_grid_floor(s.gains, s.rate_hz))
     } else {
         Vec::new()
     };
@@ -1352,25 +1362,42 @@ pub fn check_setup(
         rate_hz: setup.rate_hz,
         reason: reason.clone(),
         bound,
+        alone: true,
     };
     if matches!(reason, Reason::Invalid(_) | Reason::NoHover { .. }) {
         return Err(fail(Parameter::Setup, f64::NAN, None));
     }
-    let mut best: Option<(f64, StabilityError)> = None;
-    for c in candidates {
-        let Some(value) = parameter_value(setup, c) else {
-            continue;
-        };
-        let bound = nearest_passing(setup, c, value);
-        let distance = match bound {
-            Some(Bound::AtMost(v) | Bound::AtLeast(v)) => (value / v).ln().abs(),
-            None => f64::INFINITY,
-        };
-        if best.as_ref().is_none_or(|(d, _)| distance < *d) {
-            best = Some((distance, fail(c.clone(), value, bound)));
+    // The parameter whose smallest change passes; failing that, the one whose smallest change
+    // clears this reason (the loop then fails further on, so more than one value must change).
+    let here = stage(&Err(reason.clone()));
+    for (past, alone) in [(3, true), (here, false)] {
+        let mut best: Option<(f64, StabilityError)> = None;
+        for c in candidates {
+            let Some(value) = parameter_value(setup, c) else {
+                continue;
+            };
+            let Some(bound) = nearest_passing(setup, c, value, past) else {
+                continue;
+            };
+            let (Bound::AtMost(v) | Bound::AtLeast(v)) = bound;
+            let distance = (value / v).ln().abs();
+            if best.as_ref().is_none_or(|(d, _)| distance < *d) {
+                let mut e = fail(c.clone(), value, Some(bound));
+                e.alone = alone;
+                best = Some((distance, e));
+            }
+        }
+        if let Some((_, e)) = best {
+            return Err(e);
         }
     }
-    Err(best.map_or_else(|| fail(Parameter::Setup, f64::NAN, None), |(_, e)| e))
+    let first = candidates
+        .iter()
+        .find_map(|c| parameter_value(setup, c).map(|v| (c.clone(), v)));
+    Err(match first {
+        Some((c, v)) => fail(c, v, None),
+        None => fail(Parameter::Setup, f64::NAN, None),
+    })
 }
 
 /// Every gain, the bandwidth, the heaviest edge (where a graph is too strong, its heaviest edge
@@ -1385,8 +1412,8 @@ fn all_candidates(s: &Setup<'_>) -> Vec<Parameter> {
     }
     if let Some(e) = s.graph.edges().iter().max_by(|x, y| x.k.total_cmp(&y.k)) {
         out.push(Parameter::Edge {
-            a: s.graph.names()[e.a].clone(),
-            b: s.graph.names()[e.b].clone(),
+            a: s.graph.names()[e.a].as_str().into(),
+            b: s.graph.names()[e.b].as_str().into(),
         });
     }
     out
@@ -1472,69 +1499,68 @@ fn scaled_edges(graph: &FormationGraph, factor: f64) -> Option<FormationGraph> {
     FormationGraph::new(graph.names().to_vec(), graph.offsets().to_vec(), edges).ok()
 }
 
-/// Whether the loop passes with parameter `p` at `v`, the rest as in `s`.
-fn passes_with(s: &Setup<'_>, p: &Parameter, v: f64) -> bool {
-    match p {
+/// The verdict with parameter `p` at `v`, the rest as in `s` (`None` where `p` cannot take `v`).
+fn verdict_with(s: &Setup<'_>, p: &Parameter, v: f64) -> Option<Result<StabilityReport, Reason>> {
+    Some(match p {
         Parameter::Gain(n) => {
             let g = with_gain(s.gains, n, v);
-            verdict(&Setup { gains: &g, ..*s }).is_ok()
+            verdict(&Setup { gains: &g, ..*s })
         }
         Parameter::Edge { a, b } => {
             if !(v > 0.0 && v <= graph::MAX_GAIN) {
-                return false;
+                return None;
             }
-            match with_edge(s.graph, a, b, v) {
-                Some(graph) => verdict(&Setup {
-                    graph: &graph,
-                    ..*s
-                })
-                .is_ok(),
-                None => false,
-            }
+            let graph = with_edge(s.graph, a, b, v)?;
+            verdict(&Setup {
+                graph: &graph,
+                ..*s
+            })
         }
         Parameter::AllEdges => {
-            let Some(k_max) = parameter_value(s, p) else {
-                return false;
-            };
-            match scaled_edges(s.graph, v / k_max) {
-                Some(graph) => verdict(&Setup {
-                    graph: &graph,
-                    ..*s
-                })
-                .is_ok(),
-                None => false,
-            }
+            let graph = scaled_edges(s.graph, v / parameter_value(s, p)?)?;
+            verdict(&Setup {
+                graph: &graph,
+                ..*s
+            })
         }
-        Parameter::Bandwidth => match s.observer {
-            Some(o) => {
-                let o = ObserverConfig {
-                    bandwidth_radps: v,
-                    ..*o
-                };
-                verdict(&Setup {
-                    observer: Some(&o),
-                    ..*s
-                })
-                .is_ok()
-            }
-            None => false,
-        },
-        Parameter::Setup => false,
+        Parameter::Bandwidth => {
+            let o = ObserverConfig {
+                bandwidth_radps: v,
+                ..*s.observer?
+            };
+            verdict(&Setup {
+                observer: Some(&o),
+                ..*s
+            })
+        }
+        Parameter::Setup => return None,
+    })
+}
+
+/// How far through the check a verdict got: the precheck, one vehicle's loop, the couplings.
+fn stage(r: &Result<StabilityReport, Reason>) -> u8 {
+    match r {
+        Err(Reason::Invalid(_) | Reason::NoHover { .. }) => 0,
+        Err(Reason::Rk4 { .. }) => 1,
+        Err(Reason::OwnLoop { .. }) => 2,
+        Err(Reason::Coupling { .. } | Reason::Numerical { .. }) => 3,
+        Ok(_) => 4,
     }
 }
 
-/// The nearest value of `p` alone, in ratio, that passes: the first power of 2 times `value`,
-/// down or up, that passes, refined by bisection in the logarithm to 0.3 %. `None` if neither
-/// direction passes within a factor of 2^20.
-fn nearest_passing(s: &Setup<'_>, p: &Parameter, value: f64) -> Option<Bound> {
+/// The nearest value of `p` alone, in ratio, for which the verdict gets past stage `past` (see
+/// [`stage`]): the first power of 2 times `value`, down or up, that does, refined by bisection in
+/// the logarithm to 0.3 %. `None` if neither direction does within a factor of 2^20.
+fn nearest_passing(s: &Setup<'_>, p: &Parameter, value: f64, past: u8) -> Option<Bound> {
     if !(value.is_finite() && value > 0.0) {
         return None;
     }
+    let ok = |v: f64| verdict_with(s, p, v).is_some_and(|r| stage(&r) > past);
     let refine = |pass: f64, fail: f64| {
         let (mut lo, mut hi) = (pass.ln(), fail.ln());
         for _ in 0..8 {
             let mid = 0.5 * (lo + hi);
-            if passes_with(s, p, mid.exp()) {
+            if ok(mid.exp()) {
                 lo = mid;
             } else {
                 hi = mid;
@@ -1545,10 +1571,8 @@ fn nearest_passing(s: &Setup<'_>, p: &Parameter, value: f64) -> Option<Bound> {
     for k in 1..=20 {
         let f = 2f64.powi(k);
         let (down, up) = (value / f, value * f);
-        let down_ok = passes_with(s, p, down);
-        let up_ok = passes_with(s, p, up);
-        let at_most = down_ok.then(|| refine(down, 2.0 * down));
-        let at_least = up_ok.then(|| refine(up, 0.5 * up));
+        let at_most = ok(down).then(|| refine(down, 2.0 * down));
+        let at_least = ok(up).then(|| refine(up, 0.5 * up));
         match (at_most, at_least) {
             (Some(a), Some(b)) => {
                 return Some(if (value / a).ln() <= (b / value).ln() {
@@ -1761,7 +1785,7 @@ mod tests {
                 rate_hz: 50.0,
                 plant: &plant,
             };
-            let grid = coupling_grid(12.0);
+            let grid = coupling_grid(12.0, MU_GRID_MIN);
             let c = CoupledLoop::new(&s, plant, &grid).unwrap();
             assert!(
                 c.at_nodes.is_some(),
@@ -1977,6 +2001,39 @@ mod tests {
             "{e}"
         );
         assert!(e.to_string().contains("gain k_d = 0.2"), "{e}");
+    }
+
+    /// Two problems at once (at 25 Hz Table I's `k_β` and a ramp model at twice its bandwidth
+    /// limit there): no single value passes, so the refusal names the change that clears the
+    /// first problem and says that something else must change too.
+    #[test]
+    fn with_two_problems_the_refusal_names_the_first_and_says_so() {
+        let ramp = observers()[2];
+        let e = check_t1(&Gains::paper(), 3.0, ramp.as_ref(), 25.0).unwrap_err();
+        assert!(!e.alone, "{e}");
+        assert_eq!(e.parameter, Parameter::Gain("k_beta"), "{e}");
+        assert!(matches!(e.reason, Reason::OwnLoop { .. }), "{e}");
+        let Some(Bound::AtMost(b)) = e.bound else {
+            panic!("{e}")
+        };
+        let g = Gains {
+            k_beta: b,
+            ..Gains::paper()
+        };
+        let after = check_t1(&g, 3.0, ramp.as_ref(), 25.0).unwrap_err();
+        assert!(matches!(after.reason, Reason::Coupling { .. }), "{after}");
+        assert!(
+            e.to_string().contains("something else must change too"),
+            "{e}"
+        );
+    }
+
+    /// Edges far too weak to matter have no coupling on the grid: their formation modes are
+    /// translations moved inwards by too little to tell from 1, not instabilities.
+    #[test]
+    fn a_very_weak_graph_is_not_mistaken_for_an_unstable_one() {
+        assert!(coupling_grid(1e-4, mu_grid_floor(&Gains::paper(), 100.0)).is_empty());
+        check_t1(&Gains::paper(), 1e-5, None, 100.0).unwrap();
     }
 
     #[test]
