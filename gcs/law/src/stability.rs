@@ -7,10 +7,11 @@
 //! For vehicles of one loop the formation's linearisation splits by the eigenvalues `μ` of the
 //! weighted Laplacian (in rate mode the vehicles are coupled only through `Σ k_jk (ξ_j − ξ_k)` in
 //! (13)): each `μ` is one vehicle's loop with that coupling. The check therefore linearises one
-//! vehicle's loop for `μ = 0` and for a grid of couplings up to a margin above the graph's largest
-//! `μ`, numerically, through [`FormationLaw::step_rate`] itself so that it can never disagree with
-//! the law the service flies. A cheap first stage, [`precheck`], asks only whether RK4 can
-//! integrate the law's own state at the tick.
+//! vehicle's loop for `μ = 0` and for a grid of couplings up to the graph's largest `μ`, for a
+//! vehicle [`MARGIN`] times slower than its [`PlantModel`], numerically, through
+//! [`FormationLaw::step_rate`] itself so that it can never disagree with the law the service
+//! flies. A cheap first stage, [`precheck`], asks only whether RK4 can integrate the law's own
+//! state at the tick.
 
 use std::fmt;
 
@@ -34,7 +35,7 @@ pub const MARGIN: f64 = 1.25;
 
 /// Longest time constant accepted for a mode of one vehicle's own loop (no coupling), s: beyond,
 /// the loop is stable on paper but its estimate or its velocity would take minutes to settle.
-/// The shipped configurations' slowest is 1.1-1.4 s.
+/// Table I's slowest is 4.1 s at 50 Hz and 2.5 s at 100 Hz (for the slowed plant).
 pub const SLOWEST_OWN_MODE_S: f64 = 60.0;
 
 /// A mode with `|z|` above `1 − RADIUS_TOL` counts as unstable: well above the linearisation's
@@ -65,9 +66,11 @@ pub const EXACT_SPECTRUM_MAX_N: usize = 64;
 /// What the check assumes of the vehicle between the service's setpoint and its motion. The
 /// service knows none of it; the defaults are PX4 v1.15 SIH's default quadrotor flown by PX4's
 /// default rate gains (vehicle-sim's `px4-sih` airframe, `vehicle-sim/src/px4_sih.rs`), the
-/// slowest of the plants the project flies, with nothing that would help: no drag, and a whole
-/// tick from a measurement to the vehicle flying the setpoint made from it. Each of those makes
-/// the check stricter than a faster vehicle needs (docs/stability.md §4 compares it with flights).
+/// slowest of the plants the project flies (its yaw rate loop above all), without what would
+/// help: no linear drag (the paper airframe has none, and it damps), and a whole tick from a
+/// measurement to the vehicle flying the setpoint made from it, none of which the law is told
+/// about. Each makes the check stricter than a faster vehicle needs; the check then runs on this
+/// plant slowed by [`MARGIN`] (docs/stability.md §4 compares it with flights).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PlantModel {
     /// The rate loop per body axis (roll, pitch, yaw) in angular-acceleration units,
