@@ -1,5 +1,6 @@
-//! The formation offsets `δ_j(t)` as a program in law time: fixed, or blended from the old
-//! offsets to new ones along the septic smoothstep, with every derivative the law needs.
+//! The formation offsets `δ_j(t)` as a program in law time: fixed, blended from the old
+//! offsets to new ones along the septic smoothstep, or, for a cancel, blended from the sampled
+//! state of a blend under way, with every derivative the law needs.
 //!
 //! Feeding a blend forward keeps the paper's law exact: in the coordinates `p_j − δ_j(t)` the
 //! closed loop is the paper's with fixed offsets, which amounts to flying vehicle `j` with its own
@@ -8,7 +9,9 @@
 
 use nalgebra::Vector3;
 
-use crate::law::reference::{smoothstep7, smoothstep7_d4, SMOOTHSTEP7_PEAK_CURVATURE};
+use crate::law::reference::{
+    residual_lives, smoothstep7, smoothstep7_d4, Residual, SMOOTHSTEP7_PEAK_CURVATURE,
+};
 use crate::law::ReferenceGenerator;
 
 type V3 = Vector3<f64>;
@@ -23,13 +26,151 @@ pub struct OffsetSample {
     pub d4: V3,
 }
 
-/// The offsets over law time.
+/// One piece of the offsets' program, in effect from its start time on.
+#[derive(Debug, Clone, PartialEq)]
+enum Segment {
+    /// `δ_j = from_j + s(x) (to_j − from_j)`, `x = (t − t0)/D`: fixed when `D = 0`.
+    Smooth {
+        from: Vec<V3>,
+        to: Vec<V3>,
+        t0_s: f64,
+        duration_s: f64,
+    },
+    /// A cancel: `δ_j = from_j + s(x) (to_j − from_j) + h_j(t − t0)`, `from` the target of the
+    /// blend it replaced and `h_j` the residual (δ_j − from_j) sampled at `t0` with three
+    /// derivatives, dying out within `D`. `held` is what was held before the transition began.
+    Replan {
+        from: Vec<V3>,
+        to: Vec<V3>,
+        residual: Vec<Residual>,
+        held: Vec<V3>,
+        t0_s: f64,
+        duration_s: f64,
+    },
+}
+
+impl Segment {
+    fn to(&self) -> &[V3] {
+        match self {
+            Segment::Smooth { to, .. } | Segment::Replan { to, .. } => to,
+        }
+    }
+
+    fn t0_s(&self) -> f64 {
+        match self {
+            Segment::Smooth { t0_s, .. } | Segment::Replan { t0_s, .. } => *t0_s,
+        }
+    }
+
+    fn duration_s(&self) -> f64 {
+        match self {
+            Segment::Smooth { duration_s, .. } | Segment::Replan { duration_s, .. } => *duration_s,
+        }
+    }
+
+    fn moving(&self, t_s: f64) -> bool {
+        self.duration_s() > 0.0 && t_s < self.t0_s() + self.duration_s()
+    }
+
+    /// The shorter windows a check must resolve as finely as the blend: each order's life.
+    fn lives_s(&self) -> Vec<f64> {
+        let mut out = Vec::new();
+        if let Segment::Replan {
+            residual,
+            duration_s,
+            ..
+        } = self
+        {
+            if let Some(r) = residual.first() {
+                for l in r.life_s() {
+                    if l < *duration_s && !out.contains(&l) {
+                        out.push(l);
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    #[inline]
+    fn sample(&self, j: usize, t_s: f64) -> OffsetSample {
+        let (from, to, t0, dur) = match self {
+            Segment::Smooth {
+                from,
+                to,
+                t0_s,
+                duration_s,
+            }
+            | Segment::Replan {
+                from,
+                to,
+                t0_s,
+                duration_s,
+                ..
+            } => (from, to, *t0_s, *duration_s),
+        };
+        if !self.moving(t_s) {
+            return OffsetSample {
+                d: to[j],
+                ..OffsetSample::default()
+            };
+        }
+        let mut out = if t_s <= t0 {
+            OffsetSample {
+                d: from[j],
+                ..OffsetSample::default()
+            }
+        } else {
+            let [s, s1, s2, s3, s4] = smoothstep7_d4((t_s - t0) / dur);
+            let delta = to[j] - from[j];
+            OffsetSample {
+                d: from[j] + delta * s,
+                d1: delta * (s1 / dur),
+                d2: delta * (s2 / (dur * dur)),
+                d3: delta * (s3 / (dur * dur * dur)),
+                d4: delta * (s4 / (dur * dur * dur * dur)),
+            }
+        };
+        if let Segment::Replan { residual, .. } = self {
+            let h = residual[j].at(t_s - t0);
+            out.d += h[0];
+            out.d1 += h[1];
+            out.d2 += h[2];
+            out.d3 += h[3];
+            out.d4 += h[4];
+        }
+        out
+    }
+
+    /// `δ̈_j(t)` alone, the part of the (26) check.
+    fn accel(&self, j: usize, t_s: f64) -> V3 {
+        match self {
+            Segment::Smooth { .. } => self.sample(j, t_s).d2,
+            Segment::Replan {
+                from,
+                to,
+                residual,
+                t0_s,
+                duration_s,
+                ..
+            } => {
+                if !self.moving(t_s) {
+                    return V3::zeros();
+                }
+                let x = ((t_s - t0_s) / duration_s).max(0.0);
+                (to[j] - from[j]) * (smoothstep7(x)[2] / (duration_s * duration_s))
+                    + residual[j].derivative(2, t_s - t0_s)
+            }
+        }
+    }
+}
+
+/// The offsets over law time: one segment, and the one it replaced only until the newer starts
+/// (a change committed a little before its start time).
 #[derive(Debug, Clone, PartialEq)]
 pub struct OffsetProgram {
-    from: Vec<V3>,
-    to: Vec<V3>,
-    t0_s: f64,
-    duration_s: f64,
+    segment: Segment,
+    prior: Option<Segment>,
 }
 
 /// The closest two vehicles come during a blend.
@@ -38,74 +179,93 @@ pub struct ClosestApproach {
     pub a: usize,
     pub b: usize,
     pub distance_m: f64,
-    /// Fraction of the blend's duration at which it happens, in [0, 1].
+    /// Where along the blend it happens, in [0, 1]: for [`closest_approach`] the progress `s`
+    /// of the straight segments (the time follows from [`fraction_of_progress`]), for
+    /// [`closest_approach_sampled`] the fraction of the duration.
     pub at_fraction: f64,
 }
 
-/// Samples per blend window when measuring `sup ‖v̇_d + δ̈_j‖`.
+/// Samples per blend window when measuring `sup ‖v̇_d + δ̈_j‖` or a sampled closest approach.
 const WINDOW_SAMPLES: usize = 1024;
-/// The longest blend searched for.
+/// The longest blend searched for when no smaller maximum is configured.
 pub const LONGEST_TRANSITION_S: f64 = 3600.0;
 
 impl OffsetProgram {
     pub fn fixed(offsets: Vec<V3>) -> Self {
         Self {
-            from: offsets.clone(),
-            to: offsets,
-            t0_s: 0.0,
-            duration_s: 0.0,
+            segment: Segment::Smooth {
+                from: offsets.clone(),
+                to: offsets,
+                t0_s: 0.0,
+                duration_s: 0.0,
+            },
+            prior: None,
         }
     }
 
     pub fn len(&self) -> usize {
-        self.to.len()
+        self.segment.to().len()
     }
 
     pub fn is_empty(&self) -> bool {
-        self.to.is_empty()
+        self.segment.to().is_empty()
     }
 
     /// The offsets held once any blend has ended.
     pub fn target(&self) -> &[V3] {
-        &self.to
+        self.segment.to()
+    }
+
+    /// What a `Revert` goes back to: the offsets held before the transition under way began.
+    pub fn held_before(&self) -> &[V3] {
+        match &self.segment {
+            Segment::Smooth { from, .. } => from,
+            Segment::Replan { held, .. } => held,
+        }
+    }
+
+    /// The segment that gives the offsets at `t_s`.
+    fn segment_at(&self, t_s: f64) -> &Segment {
+        match &self.prior {
+            Some(p) if t_s < self.segment.t0_s() => p,
+            _ => &self.segment,
+        }
     }
 
     /// True while a blend is under way at `t_s`.
     pub fn is_moving(&self, t_s: f64) -> bool {
-        self.duration_s > 0.0 && t_s < self.t0_s + self.duration_s
+        self.segment_at(t_s).moving(t_s)
     }
 
-    /// `(start, duration)` of the blend, if one is under way at `t_s`.
+    /// The offsets at `t_s` when they are not moving then.
+    pub fn fixed_at(&self, t_s: f64) -> Option<&[V3]> {
+        let s = self.segment_at(t_s);
+        (!s.moving(t_s)).then(|| s.to())
+    }
+
+    /// `(start, duration)` of the newest blend under way (or committed and about to start) at
+    /// `t_s`, if any.
     pub fn transition(&self, t_s: f64) -> Option<(f64, f64)> {
-        self.is_moving(t_s).then_some((self.t0_s, self.duration_s))
+        let s = &self.segment;
+        if s.moving(t_s) {
+            return Some((s.t0_s(), s.duration_s()));
+        }
+        match &self.prior {
+            Some(p) if t_s < s.t0_s() && p.moving(t_s) => Some((p.t0_s(), p.duration_s())),
+            _ => None,
+        }
+    }
+
+    /// The start of the newest segment when it is still to come at `t_s`: nothing may be
+    /// planned or committed before it.
+    pub fn pending_at(&self, t_s: f64) -> Option<f64> {
+        (self.prior.is_some() && t_s < self.segment.t0_s()).then(|| self.segment.t0_s())
     }
 
     /// `δ_j(t)` and its derivatives.
     #[inline]
     pub fn sample(&self, j: usize, t_s: f64) -> OffsetSample {
-        let held = if !self.is_moving(t_s) {
-            Some(self.to[j])
-        } else if t_s <= self.t0_s {
-            Some(self.from[j])
-        } else {
-            None
-        };
-        if let Some(d) = held {
-            return OffsetSample {
-                d,
-                ..OffsetSample::default()
-            };
-        }
-        let dur = self.duration_s;
-        let [s, s1, s2, s3, s4] = smoothstep7_d4((t_s - self.t0_s) / dur);
-        let delta = self.to[j] - self.from[j];
-        OffsetSample {
-            d: self.from[j] + delta * s,
-            d1: delta * (s1 / dur),
-            d2: delta * (s2 / (dur * dur)),
-            d3: delta * (s3 / (dur * dur * dur)),
-            d4: delta * (s4 / (dur * dur * dur * dur)),
-        }
+        self.segment_at(t_s).sample(j, t_s)
     }
 
     /// Every `δ_j(t)`.
@@ -123,19 +283,69 @@ impl OffsetProgram {
 
     /// Starts a blend at `t0_s` from the current offsets to `to` over `duration_s` (0 = a step).
     pub fn start(&mut self, t0_s: f64, to: Vec<V3>, duration_s: f64) {
-        let from = self.current(t0_s);
-        *self = Self {
-            from,
-            to,
-            t0_s,
-            duration_s,
-        };
+        let next = self.planned_smooth(t0_s, to, duration_s);
+        self.commit(t0_s, next);
     }
 
-    /// Forgets a blend that ended before `t_s`.
+    /// The blend from the offsets at `t0_s` to `to` over `duration_s` (0 = a step), as a
+    /// program of its own from `t0_s` on (for the checks, then [`Self::commit`]).
+    pub fn planned_smooth(&self, t0_s: f64, to: Vec<V3>, duration_s: f64) -> OffsetProgram {
+        OffsetProgram {
+            segment: Segment::Smooth {
+                from: self.current(t0_s),
+                to,
+                t0_s,
+                duration_s,
+            },
+            prior: None,
+        }
+    }
+
+    /// The blend under way at `t0_s` replaced by one to `to` over `duration_s` from the
+    /// sampled state: the smoothstep from the blend's target plus each vehicle's residual
+    /// (δ_j − target_j) with three derivatives, whose orders live `lives_s`.
+    pub fn planned_replan(
+        &self,
+        t0_s: f64,
+        to: Vec<V3>,
+        duration_s: f64,
+        lives_s: [f64; 4],
+    ) -> OffsetProgram {
+        let from = self.segment_at(t0_s).to().to_vec();
+        let residual = (0..self.len())
+            .map(|j| {
+                let o = self.sample(j, t0_s);
+                Residual::new([o.d - from[j], o.d1, o.d2, o.d3], lives_s)
+            })
+            .collect();
+        OffsetProgram {
+            segment: Segment::Replan {
+                from,
+                to,
+                residual,
+                held: self.held_before().to_vec(),
+                t0_s,
+                duration_s,
+            },
+            prior: None,
+        }
+    }
+
+    /// Applies a program planned from this one ([`Self::planned_smooth`],
+    /// [`Self::planned_replan`]) at `t_now_s`, at or before its start; the segment it replaces
+    /// still gives the offsets until then. The caller checks that it was planned on this state.
+    pub fn commit(&mut self, t_now_s: f64, next: OffsetProgram) {
+        let old = std::mem::replace(&mut self.segment, next.segment);
+        self.prior = (self.segment.t0_s() > t_now_s).then_some(old);
+    }
+
+    /// Forgets what no sample from `t_s` on can reach.
     pub fn prune(&mut self, t_s: f64) {
-        if self.duration_s > 0.0 && !self.is_moving(t_s) {
-            *self = Self::fixed(std::mem::take(&mut self.to));
+        if t_s >= self.segment.t0_s() {
+            self.prior = None;
+        }
+        if self.segment.duration_s() > 0.0 && t_s >= self.segment.t0_s() && !self.is_moving(t_s) {
+            *self = Self::fixed(self.segment.to().to_vec());
         }
     }
 }
@@ -205,14 +415,15 @@ pub fn peak_accel(
 }
 
 /// The shortest blend from `from` to `to` starting at `t0_s` that keeps
-/// `sup ‖v̇_d + δ̈_j‖ ≤ limit_mps2` for every vehicle (to 0.1 %), or `None` when no blend shorter
-/// than [`LONGEST_TRANSITION_S`] does.
+/// `sup ‖v̇_d + δ̈_j‖ ≤ limit_mps2` for every vehicle (to 0.1 %), or `None` when no blend up to
+/// `longest_s` does.
 pub fn min_duration_s(
     reference: &ReferenceGenerator,
     t0_s: f64,
     from: &[V3],
     to: &[V3],
     limit_mps2: f64,
+    longest_s: f64,
 ) -> Option<f64> {
     let jump = from
         .iter()
@@ -230,11 +441,12 @@ pub fn min_duration_s(
     // By the triangle inequality no blend shorter than this can fit.
     let mut lo = (jump * SMOOTHSTEP7_PEAK_CURVATURE / (limit_mps2 + 1e-12)).sqrt() * 0.999;
     let mut hi = (jump * SMOOTHSTEP7_PEAK_CURVATURE / room).sqrt().max(1e-3);
+    hi = hi.min(longest_s);
     while !fits(hi) {
-        hi *= 2.0;
-        if hi > LONGEST_TRANSITION_S {
+        if hi >= longest_s {
             return None;
         }
+        hi = (hi * 2.0).min(longest_s);
     }
     lo = lo.min(hi);
     while hi - lo > 1e-3 * hi {
@@ -246,6 +458,163 @@ pub fn min_duration_s(
         }
     }
     Some(hi)
+}
+
+/// The closest approach of any two vehicles along a planned program (any segment), sampled at
+/// 1025 instants of the blend and of each shorter life of its residual, then refined per pair
+/// by golden-section search between the neighbours of its closest sample. `at_fraction` is the
+/// fraction of the duration.
+pub fn closest_approach_sampled(program: &OffsetProgram) -> Option<ClosestApproach> {
+    let seg = &program.segment;
+    let (t0, d, n) = (seg.t0_s(), seg.duration_s(), program.len());
+    if n < 2 {
+        return None;
+    }
+    if d <= 0.0 {
+        return closest_approach(seg.to(), seg.to());
+    }
+    let mut times: Vec<f64> = Vec::new();
+    for len in std::iter::once(d).chain(seg.lives_s()) {
+        times.extend((0..=WINDOW_SAMPLES).map(|i| t0 + len * i as f64 / WINDOW_SAMPLES as f64));
+    }
+    times.sort_by(f64::total_cmp);
+    times.dedup();
+    let positions: Vec<Vec<V3>> = times
+        .iter()
+        .map(|&t| (0..n).map(|j| seg.sample(j, t).d).collect())
+        .collect();
+    let mut best: Option<ClosestApproach> = None;
+    for a in 0..n {
+        for b in a + 1..n {
+            let (i, _) = positions
+                .iter()
+                .map(|p| (p[a] - p[b]).norm_squared())
+                .enumerate()
+                .fold(
+                    (0, f64::INFINITY),
+                    |m, (i, x)| if x < m.1 { (i, x) } else { m },
+                );
+            let dist = |t: f64| (seg.sample(a, t).d - seg.sample(b, t).d).norm();
+            let (mut lo, mut hi) = (
+                times[i.saturating_sub(1)],
+                times[(i + 1).min(times.len() - 1)],
+            );
+            // Golden-section search: the distance is smooth and has one minimum this close.
+            let g = 0.5 * (5f64.sqrt() - 1.0);
+            for _ in 0..40 {
+                let (x1, x2) = (hi - g * (hi - lo), lo + g * (hi - lo));
+                if dist(x1) < dist(x2) {
+                    hi = x2;
+                } else {
+                    lo = x1;
+                }
+            }
+            let (t, dm) = [
+                (times[i], dist(times[i])),
+                (0.5 * (lo + hi), dist(0.5 * (lo + hi))),
+            ]
+            .into_iter()
+            .fold((0.0, f64::INFINITY), |m, x| if x.1 < m.1 { x } else { m });
+            if best.is_none_or(|x| dm < x.distance_m) {
+                best = Some(ClosestApproach {
+                    a,
+                    b,
+                    distance_m: dm,
+                    at_fraction: ((t - t0) / d).clamp(0.0, 1.0),
+                });
+            }
+        }
+    }
+    best
+}
+
+/// `v̇_d` sampled once per window length, so that trying several residuals of one duration
+/// costs no more reference samples.
+struct ReferenceGrid<'a> {
+    reference: &'a ReferenceGenerator,
+    t0_s: f64,
+    grids: std::cell::RefCell<Vec<(f64, std::rc::Rc<Vec<V3>>)>>,
+}
+
+impl<'a> ReferenceGrid<'a> {
+    fn new(reference: &'a ReferenceGenerator, t0_s: f64) -> Self {
+        Self {
+            reference,
+            t0_s,
+            grids: std::cell::RefCell::new(Vec::new()),
+        }
+    }
+
+    fn over(&self, len: f64) -> std::rc::Rc<Vec<V3>> {
+        let mut grids = self.grids.borrow_mut();
+        if let Some((_, g)) = grids.iter().find(|(l, _)| *l == len) {
+            return g.clone();
+        }
+        let g: std::rc::Rc<Vec<V3>> = std::rc::Rc::new(
+            (0..=WINDOW_SAMPLES)
+                .map(|i| {
+                    let t = self.t0_s + len * i as f64 / WINDOW_SAMPLES as f64;
+                    self.reference.sample(t).v_dot
+                })
+                .collect(),
+        );
+        grids.push((len, g.clone()));
+        g
+    }
+
+    /// `max_j sup ‖v̇_d + δ̈_j‖` over a planned program's blend and its residual's lives.
+    fn peak_accel(&self, program: &OffsetProgram) -> f64 {
+        let seg = &program.segment;
+        let d = seg.duration_s();
+        if d <= 0.0 {
+            return 0.0;
+        }
+        let mut peak: f64 = 0.0;
+        for len in std::iter::once(d).chain(seg.lives_s()) {
+            let grid = self.over(len);
+            for (i, a) in grid.iter().enumerate() {
+                let t = self.t0_s + len * i as f64 / WINDOW_SAMPLES as f64;
+                for j in 0..program.len() {
+                    peak = peak.max((a + seg.accel(j, t)).norm());
+                }
+            }
+        }
+        peak
+    }
+}
+
+/// `max_j sup_t ‖v̇_d(t) + δ̈_j(t)‖` over a planned program (from its start), sampled.
+pub fn peak_accel_program(reference: &ReferenceGenerator, program: &OffsetProgram) -> f64 {
+    ReferenceGrid::new(reference, program.segment.t0_s()).peak_accel(program)
+}
+
+/// The state-based blend of the offsets under way at `t0_s` to `to` over `duration_s` that
+/// keeps (26) with the first residual lives that do ([`residual_lives`]: the value over
+/// `value_life_s` or the whole blend, the rates as long or shorter), or the one that peaks
+/// lowest when none does; with its peak `max_j sup ‖v̇_d + δ̈_j‖`.
+pub fn replan_candidate(
+    reference: &ReferenceGenerator,
+    program: &OffsetProgram,
+    t0_s: f64,
+    to: &[V3],
+    duration_s: f64,
+    value_life_s: f64,
+    limit_mps2: f64,
+) -> (OffsetProgram, f64) {
+    let grid = ReferenceGrid::new(reference, t0_s);
+    let mut best: Option<(OffsetProgram, f64)> = None;
+    for lives in residual_lives(value_life_s, duration_s) {
+        let p = program.planned_replan(t0_s, to.to_vec(), duration_s, lives);
+        let peak = grid.peak_accel(&p);
+        let fits = peak <= limit_mps2;
+        if fits || best.as_ref().is_none_or(|b| peak < b.1) {
+            best = Some((p, peak));
+        }
+        if fits {
+            break;
+        }
+    }
+    best.expect("at least one set of lives")
 }
 
 #[cfg(test)]
@@ -296,7 +665,7 @@ mod tests {
     #[test]
     fn the_minimum_duration_keeps_26_and_a_shorter_one_does_not() {
         let r = ReferenceGenerator::new(ReferenceKind::Hold, 2.5).unwrap();
-        let d = min_duration_s(&r, 0.0, &square(), &line(), 2.5).unwrap();
+        let d = min_duration_s(&r, 0.0, &square(), &line(), 2.5, LONGEST_TRANSITION_S).unwrap();
         // Hold: the bound is exact, D = √(max‖Δ‖ s''max / limit).
         let jump = square()
             .iter()
@@ -309,9 +678,12 @@ mod tests {
         assert!(peak_accel(&r, 0.0, &square(), &line(), 0.95 * d) > 2.5);
         // With a reference that already uses part of the budget, the blend must be longer.
         let moving = ReferenceGenerator::new(ReferenceKind::PaperSinusoid, 2.5).unwrap();
-        let d2 = min_duration_s(&moving, 0.0, &square(), &line(), 2.5).unwrap();
+        let d2 =
+            min_duration_s(&moving, 0.0, &square(), &line(), 2.5, LONGEST_TRANSITION_S).unwrap();
         assert!(d2 > d);
-        assert!(min_duration_s(&r, 0.0, &square(), &square(), 2.5) == Some(0.0));
+        assert!(
+            min_duration_s(&r, 0.0, &square(), &square(), 2.5, LONGEST_TRANSITION_S) == Some(0.0)
+        );
     }
 
     #[test]
@@ -324,5 +696,68 @@ mod tests {
         assert!((fraction_of_progress(0.5) - 0.5).abs() < 1e-9);
         let c = closest_approach(&square(), &line()).unwrap();
         assert!(c.distance_m > 1.0, "{c:?}");
+    }
+
+    #[test]
+    fn a_replan_starts_from_the_sampled_state_and_ends_on_its_target() {
+        let r = ReferenceGenerator::new(ReferenceKind::PaperSinusoid, 2.5).unwrap();
+        let mut p = OffsetProgram::fixed(square());
+        p.start(10.0, line(), 8.0);
+        let t0 = 13.0;
+        let to = square();
+        for lives in residual_lives(3.0, 6.0) {
+            let next = p.planned_replan(t0, to.clone(), 6.0, lives);
+            let mut q = p.clone();
+            q.commit(t0, next);
+            for (j, target) in to.iter().enumerate() {
+                let (a, b) = (p.sample(j, t0), q.sample(j, t0));
+                for (x, y) in [(a.d, b.d), (a.d1, b.d1), (a.d2, b.d2), (a.d3, b.d3)] {
+                    assert!((x - y).norm() < 1e-12, "join of vehicle {j} with {lives:?}");
+                }
+                assert_eq!(q.sample(j, t0 + 6.0).d, *target);
+                let e = q.sample(j, t0 + 6.0 - 1e-7);
+                assert!((e.d - target).norm() < 1e-9 && e.d1.norm() < 1e-6 && e.d3.norm() < 1e-3);
+            }
+            // Derivatives match differences, off the instants where an order dies out.
+            let h = 1e-5;
+            for t in [13.37, 15.1, 18.2] {
+                for j in 0..4 {
+                    let (a, b, c) = (q.sample(j, t + h), q.sample(j, t - h), q.sample(j, t));
+                    assert!(((a.d - b.d) / (2.0 * h) - c.d1).norm() < 1e-6);
+                    assert!(((a.d1 - b.d1) / (2.0 * h) - c.d2).norm() < 1e-6);
+                    assert!(((a.d2 - b.d2) / (2.0 * h) - c.d3).norm() < 1e-5);
+                    assert!(((a.d3 - b.d3) / (2.0 * h) - c.d4).norm() < 1e-3);
+                    assert_eq!(q.segment_at(t).accel(j, t), c.d2);
+                }
+            }
+            assert_eq!(q.target(), &to[..]);
+            assert_eq!(q.held_before(), &square()[..]);
+            assert!(peak_accel_program(&r, &q) > 0.0);
+        }
+    }
+
+    #[test]
+    fn the_sampled_closest_approach_agrees_with_the_closed_form_on_straight_blends() {
+        let mut fixed = OffsetProgram::fixed(square());
+        let planned = fixed.planned_smooth(0.0, line(), 5.0);
+        let exact = closest_approach(&square(), &line()).unwrap();
+        let sampled = closest_approach_sampled(&planned).unwrap();
+        assert_eq!((sampled.a, sampled.b), (exact.a, exact.b));
+        assert!(
+            (sampled.distance_m - exact.distance_m).abs() < 1e-9,
+            "{sampled:?} {exact:?}"
+        );
+        assert!((sampled.at_fraction - fraction_of_progress(exact.at_fraction)).abs() < 1e-6);
+        // Through each other: the sampled search finds the meeting too.
+        let from = vec![V3::new(0.0, -2.0, 0.0), V3::new(0.0, 2.0, 0.0)];
+        let to = vec![V3::new(0.0, 2.0, 0.0), V3::new(0.0, -2.0, 0.0)];
+        let swap = OffsetProgram::fixed(from).planned_smooth(0.0, to, 3.0);
+        let c = closest_approach_sampled(&swap).unwrap();
+        assert!(
+            c.distance_m < 1e-9 && (c.at_fraction - 0.5).abs() < 1e-6,
+            "{c:?}"
+        );
+        fixed.commit(0.0, planned);
+        assert!(fixed.is_moving(1.0));
     }
 }
