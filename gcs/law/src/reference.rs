@@ -437,8 +437,8 @@ impl Shape {
         }
     }
 
-    /// The windows a (26) check samples from `t_s` on: the blend, and each shorter life of
-    /// the residual, so that it is resolved as finely as the blend.
+    /// The windows a (26) check samples from `t_s` on: the blend, and each life of the residual
+    /// under half of it, so that a short life is resolved as finely as the blend.
     fn windows(&self, t_s: f64) -> Vec<(f64, f64)> {
         let from = t_s.max(self.t0_s());
         let mut ends = vec![self.end_s()];
@@ -450,7 +450,7 @@ impl Shape {
         } = self
         {
             for l in residual.life_s() {
-                if l < *duration_s && !ends.contains(&(t0_s + l)) {
+                if l < 0.5 * duration_s && !ends.contains(&(t0_s + l)) {
                     ends.push(t0_s + l);
                 }
             }
@@ -1058,11 +1058,12 @@ impl<'a> TargetPart<'a> {
         }
     }
 
-    /// Peak `‖v̇‖` of smoothstep plus `residual` over the blend and over each shorter life.
+    /// Peak `‖v̇‖` of smoothstep plus `residual` over the blend and over each life under half
+    /// of it (the windows of [`Shape::peak_accel_from`]).
     fn peak_with(&self, residual: &Residual) -> f64 {
         let mut lengths = vec![self.duration_s];
         for l in residual.life_s() {
-            if l < self.duration_s && !lengths.contains(&l) {
+            if l < 0.5 * self.duration_s && !lengths.contains(&l) {
                 lengths.push(l);
             }
         }

@@ -72,7 +72,8 @@ impl Segment {
         self.duration_s() > 0.0 && t_s < self.t0_s() + self.duration_s()
     }
 
-    /// The shorter windows a check must resolve as finely as the blend: each order's life.
+    /// The shorter windows a check must resolve as finely as the blend: each order's life under
+    /// half the blend.
     fn lives_s(&self) -> Vec<f64> {
         let mut out = Vec::new();
         if let Segment::Replan {
@@ -83,7 +84,7 @@ impl Segment {
         {
             if let Some(r) = residual.first() {
                 for l in r.life_s() {
-                    if l < *duration_s && !out.contains(&l) {
+                    if l < 0.5 * duration_s && !out.contains(&l) {
                         out.push(l);
                     }
                 }
