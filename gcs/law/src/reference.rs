@@ -285,13 +285,38 @@ fn hermite7_row(k: usize, x: f64) -> [f64; 5] {
     std::array::from_fn(|m| hermite7_derivative(k, m, x.max(0.0)))
 }
 
-/// `H_k⁽ᵐ⁾(x)` by Horner on `Σ_{i≥m} c_i i!/(i−m)! x^(i−m)`.
+/// `[m][k][p]`: the coefficient of `x^p` in `H_k⁽ᵐ⁾`, that is `c_{p+m} (p+m)!/p!`.
+const HERMITE7_DERIVATIVES: [[[f64; 8]; 4]; 5] = {
+    let mut t = [[[0.0; 8]; 4]; 5];
+    let mut m = 0;
+    while m < 5 {
+        let mut k = 0;
+        while k < 4 {
+            let mut i = m;
+            while i < 8 {
+                let mut falling = 1.0;
+                let mut f = i - m + 1;
+                while f <= i {
+                    falling *= f as f64;
+                    f += 1;
+                }
+                t[m][k][i - m] = HERMITE7[k][i] * falling;
+                i += 1;
+            }
+            k += 1;
+        }
+        m += 1;
+    }
+    t
+};
+
+/// `H_k⁽ᵐ⁾(x)` by Horner.
+#[inline]
 fn hermite7_derivative(k: usize, m: usize, x: f64) -> f64 {
-    let c = &HERMITE7[k];
-    (m..8).rev().fold(0.0, |acc, i| {
-        let falling: f64 = ((i - m + 1)..=i).map(|f| f as f64).product();
-        acc * x + c[i] * falling
-    })
+    HERMITE7_DERIVATIVES[m][k][..8 - m]
+        .iter()
+        .rev()
+        .fold(0.0, |acc, c| acc * x + c)
 }
 
 /// A C³ residual that starts at a sampled value and three derivatives `e_0..e_3` and dies out:
@@ -345,15 +370,28 @@ impl Residual {
 
     /// `h⁽ᵐ⁾(τ)` alone (`m ≤ 4`).
     pub fn derivative(&self, m: usize, tau_s: f64) -> V3 {
-        let mut out = V3::zeros();
-        for (k, (scaled, &l)) in self.scaled.iter().zip(&self.life_s).enumerate() {
-            if tau_s >= l || *scaled == V3::zeros() {
-                continue;
+        self.combine(&self.basis(m, tau_s))
+    }
+
+    /// `H_k⁽ᵐ⁾(τ/L_k) / L_k^m` for each order: what [`Self::combine`] weighs. Residuals with the
+    /// same lives share it, so a check over many vehicles computes it once per instant.
+    pub fn basis(&self, m: usize, tau_s: f64) -> [f64; 4] {
+        std::array::from_fn(|k| {
+            let l = self.life_s[k];
+            if tau_s >= l {
+                0.0
+            } else {
+                hermite7_derivative(k, m, (tau_s / l).max(0.0)) / l.powi(m as i32)
             }
-            let h = hermite7_derivative(k, m, (tau_s / l).max(0.0));
-            out += scaled * (h / l.powi(m as i32));
-        }
-        out
+        })
+    }
+
+    /// `Σ_k e_k L_k^k basis_k`.
+    pub fn combine(&self, basis: &[f64; 4]) -> V3 {
+        self.scaled
+            .iter()
+            .zip(basis)
+            .fold(V3::zeros(), |acc, (c, b)| acc + c * *b)
     }
 }
 
@@ -926,19 +964,23 @@ impl ReferenceGenerator {
             (self.program.shape.end_s() - t_s).min(d)
         };
         let tp = TargetPart::new(&self.target, to, t_s, d);
-        let mut best: Option<(Residual, f64)> = None;
+        let mut best: Option<(Residual, f64, bool)> = None;
         for lives in residual_lives(value_s, d) {
             let residual = Residual::new(e, lives);
-            let peak = tp.peak_with(&residual);
-            if best.is_none_or(|b| peak < b.1) {
-                best = Some((residual, peak));
+            // A trial stops as soon as it breaks (26): its peak is then only a lower bound.
+            let peak = tp.peak_with(&residual, self.limit_mps2);
+            let fits = peak <= self.limit_mps2;
+            if fits || best.is_none_or(|b| peak < b.1) {
+                best = Some((residual, peak, fits));
             }
-            if peak <= self.limit_mps2 {
-                best = Some((residual, peak));
+            if fits {
                 break;
             }
         }
-        let (residual, peak) = best.expect("at least one set of lives");
+        let (residual, mut peak, fits) = best.expect("at least one set of lives");
+        if !fits {
+            peak = tp.peak_with(&residual, f64::INFINITY);
+        }
         (
             Shape::Replan {
                 from: self.target.clone(),
@@ -1060,7 +1102,8 @@ impl<'a> TargetPart<'a> {
 
     /// Peak `‖v̇‖` of smoothstep plus `residual` over the blend and over each life under half
     /// of it (the windows of [`Shape::peak_accel_from`]).
-    fn peak_with(&self, residual: &Residual) -> f64 {
+    /// It stops as soon as the peak exceeds `stop_above_mps2`.
+    fn peak_with(&self, residual: &Residual, stop_above_mps2: f64) -> f64 {
         let mut lengths = vec![self.duration_s];
         for l in residual.life_s() {
             if l < 0.5 * self.duration_s && !lengths.contains(&l) {
@@ -1086,6 +1129,9 @@ impl<'a> TargetPart<'a> {
             for (i, a) in grids[i].1.iter().enumerate() {
                 let tau = len * (i as f64) / (BLEND_SAMPLES as f64);
                 peak = peak.max((a + residual.rate(tau)).norm());
+                if peak > stop_above_mps2 {
+                    return peak;
+                }
             }
         }
         peak

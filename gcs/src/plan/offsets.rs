@@ -143,26 +143,50 @@ impl Segment {
         out
     }
 
-    /// `δ̈_j(t)` alone, the part of the (26) check.
-    fn accel(&self, j: usize, t_s: f64) -> V3 {
-        match self {
-            Segment::Smooth { .. } => self.sample(j, t_s).d2,
+    /// `δ_j(t)` alone.
+    fn position(&self, j: usize, t_s: f64) -> V3 {
+        let mut one = [V3::zeros()];
+        self.positions_range_into(t_s, j..j + 1, &mut one);
+        one[0]
+    }
+
+    /// Every `δ_j(t)` into `out`, the bases computed once; returns the largest `‖δ̇_j(t)‖`.
+    fn positions_into(&self, t_s: f64, out: &mut [V3]) -> f64 {
+        self.positions_range_into(t_s, 0..out.len(), out)
+    }
+
+    /// `δ_j(t)` for `j` in `range` into `out`; returns the largest `‖δ̇_j(t)‖` among them.
+    fn positions_range_into(&self, t_s: f64, range: std::ops::Range<usize>, out: &mut [V3]) -> f64 {
+        let (from, to, residual) = match self {
+            Segment::Smooth { from, to, .. } => (from, to, None),
             Segment::Replan {
-                from,
-                to,
-                residual,
-                t0_s,
-                duration_s,
-                ..
-            } => {
-                if !self.moving(t_s) {
-                    return V3::zeros();
-                }
-                let x = ((t_s - t0_s) / duration_s).max(0.0);
-                (to[j] - from[j]) * (smoothstep7(x)[2] / (duration_s * duration_s))
-                    + residual[j].derivative(2, t_s - t0_s)
+                from, to, residual, ..
+            } => (from, to, Some(residual)),
+        };
+        if !self.moving(t_s) {
+            for (o, j) in out.iter_mut().zip(range) {
+                *o = to[j];
             }
+            return 0.0;
         }
+        let (t0, d) = (self.t0_s(), self.duration_s());
+        let x = ((t_s - t0) / d).max(0.0);
+        let [s, s1, ..] = smoothstep7(x);
+        let bases = residual
+            .and_then(|r| r.first())
+            .map(|r| (r.basis(0, t_s - t0), r.basis(1, t_s - t0)));
+        let mut max_speed: f64 = 0.0;
+        for (o, j) in out.iter_mut().zip(range) {
+            let delta = to[j] - from[j];
+            let (mut p, mut v) = (from[j] + delta * s, delta * (s1 / d));
+            if let (Some(r), Some((b0, b1))) = (residual, &bases) {
+                p += r[j].combine(b0);
+                v += r[j].combine(b1);
+            }
+            *o = p;
+            max_speed = max_speed.max(v.norm());
+        }
+        max_speed
     }
 }
 
@@ -462,9 +486,11 @@ pub fn min_duration_s(
 }
 
 /// The closest approach of any two vehicles along a planned program (any segment), sampled at
-/// 1025 instants of the blend and of each shorter life of its residual, then refined per pair
-/// by golden-section search between the neighbours of its closest sample. `at_fraction` is the
-/// fraction of the duration.
+/// 1025 instants of the blend and of each shorter life of its residual, then refined by
+/// golden-section search between the neighbours of a pair's closest sample. Pairs are refined
+/// closest first, until the next one's sampled distance, less what it can lose between samples
+/// (the largest relative speed times half the widest gap), cannot beat the best refined.
+/// `at_fraction` is the fraction of the duration.
 pub fn closest_approach_sampled(program: &OffsetProgram) -> Option<ClosestApproach> {
     let seg = &program.segment;
     let (t0, d, n) = (seg.t0_s(), seg.duration_s(), program.len());
@@ -480,14 +506,22 @@ pub fn closest_approach_sampled(program: &OffsetProgram) -> Option<ClosestApproa
     }
     times.sort_by(f64::total_cmp);
     times.dedup();
+    let mut max_speed: f64 = 0.0;
     let positions: Vec<Vec<V3>> = times
         .iter()
-        .map(|&t| (0..n).map(|j| seg.sample(j, t).d).collect())
+        .map(|&t| {
+            let mut p = vec![V3::zeros(); n];
+            max_speed = max_speed.max(seg.positions_into(t, &mut p));
+            p
+        })
         .collect();
-    let mut best: Option<ClosestApproach> = None;
+    let widest_gap = times.windows(2).map(|w| w[1] - w[0]).fold(0.0, f64::max);
+    // 10 % over the sampled speeds for what falls between samples.
+    let slack = 2.0 * 1.1 * max_speed * 0.5 * widest_gap;
+    let mut pairs: Vec<(f64, usize, usize, usize)> = Vec::with_capacity(n * (n - 1) / 2);
     for a in 0..n {
         for b in a + 1..n {
-            let (i, _) = positions
+            let (i, dd) = positions
                 .iter()
                 .map(|p| (p[a] - p[b]).norm_squared())
                 .enumerate()
@@ -495,35 +529,43 @@ pub fn closest_approach_sampled(program: &OffsetProgram) -> Option<ClosestApproa
                     (0, f64::INFINITY),
                     |m, (i, x)| if x < m.1 { (i, x) } else { m },
                 );
-            let dist = |t: f64| (seg.sample(a, t).d - seg.sample(b, t).d).norm();
-            let (mut lo, mut hi) = (
-                times[i.saturating_sub(1)],
-                times[(i + 1).min(times.len() - 1)],
-            );
-            // Golden-section search: the distance is smooth and has one minimum this close.
-            let g = 0.5 * (5f64.sqrt() - 1.0);
-            for _ in 0..40 {
-                let (x1, x2) = (hi - g * (hi - lo), lo + g * (hi - lo));
-                if dist(x1) < dist(x2) {
-                    hi = x2;
-                } else {
-                    lo = x1;
-                }
+            pairs.push((dd.sqrt(), a, b, i));
+        }
+    }
+    pairs.sort_by(|x, y| x.0.total_cmp(&y.0));
+    let mut best: Option<ClosestApproach> = None;
+    for &(sampled, a, b, i) in &pairs {
+        if best.is_some_and(|x| sampled - slack >= x.distance_m) {
+            break;
+        }
+        let dist = |t: f64| (seg.position(a, t) - seg.position(b, t)).norm();
+        let (mut lo, mut hi) = (
+            times[i.saturating_sub(1)],
+            times[(i + 1).min(times.len() - 1)],
+        );
+        // Golden-section search: the distance is smooth and has one minimum this close.
+        let g = 0.5 * (5f64.sqrt() - 1.0);
+        for _ in 0..40 {
+            let (x1, x2) = (hi - g * (hi - lo), lo + g * (hi - lo));
+            if dist(x1) < dist(x2) {
+                hi = x2;
+            } else {
+                lo = x1;
             }
-            let (t, dm) = [
-                (times[i], dist(times[i])),
-                (0.5 * (lo + hi), dist(0.5 * (lo + hi))),
-            ]
-            .into_iter()
-            .fold((0.0, f64::INFINITY), |m, x| if x.1 < m.1 { x } else { m });
-            if best.is_none_or(|x| dm < x.distance_m) {
-                best = Some(ClosestApproach {
-                    a,
-                    b,
-                    distance_m: dm,
-                    at_fraction: ((t - t0) / d).clamp(0.0, 1.0),
-                });
-            }
+        }
+        let mid = 0.5 * (lo + hi);
+        let (t, dm) = if dist(mid) < sampled {
+            (mid, dist(mid))
+        } else {
+            (times[i], sampled)
+        };
+        if best.is_none_or(|x| dm < x.distance_m) {
+            best = Some(ClosestApproach {
+                a,
+                b,
+                distance_m: dm,
+                at_fraction: ((t - t0) / d).clamp(0.0, 1.0),
+            });
         }
     }
     best
@@ -563,20 +605,37 @@ impl<'a> ReferenceGrid<'a> {
         g
     }
 
-    /// `max_j sup ‖v̇_d + δ̈_j‖` over a planned program's blend and its residual's lives.
-    fn peak_accel(&self, program: &OffsetProgram) -> f64 {
+    /// `max_j sup ‖v̇_d + δ̈_j‖` over a planned program's blend and its residual's lives,
+    /// stopping as soon as it exceeds `stop_above_mps2`. The smoothstep's and the residual's
+    /// bases are computed once per instant for every vehicle (they share the lives).
+    fn peak_accel(&self, program: &OffsetProgram, stop_above_mps2: f64) -> f64 {
         let seg = &program.segment;
         let d = seg.duration_s();
         if d <= 0.0 {
             return 0.0;
         }
+        let (from, to, residual) = match seg {
+            Segment::Smooth { from, to, .. } => (from, to, None),
+            Segment::Replan {
+                from, to, residual, ..
+            } => (from, to, Some(residual)),
+        };
         let mut peak: f64 = 0.0;
         for len in std::iter::once(d).chain(seg.lives_s()) {
             let grid = self.over(len);
             for (i, a) in grid.iter().enumerate() {
-                let t = self.t0_s + len * i as f64 / WINDOW_SAMPLES as f64;
+                let tau = len * i as f64 / WINDOW_SAMPLES as f64;
+                let curvature = smoothstep7(tau / d)[2] / (d * d);
+                let basis = residual.and_then(|r| r.first()).map(|r| r.basis(2, tau));
                 for j in 0..program.len() {
-                    peak = peak.max((a + seg.accel(j, t)).norm());
+                    let mut accel = a + (to[j] - from[j]) * curvature;
+                    if let (Some(r), Some(b)) = (residual, &basis) {
+                        accel += r[j].combine(b);
+                    }
+                    peak = peak.max(accel.norm());
+                }
+                if peak > stop_above_mps2 {
+                    return peak;
                 }
             }
         }
@@ -586,7 +645,7 @@ impl<'a> ReferenceGrid<'a> {
 
 /// `max_j sup_t ‖v̇_d(t) + δ̈_j(t)‖` over a planned program (from its start), sampled.
 pub fn peak_accel_program(reference: &ReferenceGenerator, program: &OffsetProgram) -> f64 {
-    ReferenceGrid::new(reference, program.segment.t0_s()).peak_accel(program)
+    ReferenceGrid::new(reference, program.segment.t0_s()).peak_accel(program, f64::INFINITY)
 }
 
 /// The state-based blend of the offsets under way at `t0_s` to `to` over `duration_s` that
@@ -603,19 +662,26 @@ pub fn replan_candidate(
     limit_mps2: f64,
 ) -> (OffsetProgram, f64) {
     let grid = ReferenceGrid::new(reference, t0_s);
-    let mut best: Option<(OffsetProgram, f64)> = None;
+    let mut best: Option<(OffsetProgram, f64, bool)> = None;
     for lives in residual_lives(value_life_s, duration_s) {
         let p = program.planned_replan(t0_s, to.to_vec(), duration_s, lives);
-        let peak = grid.peak_accel(&p);
+        // A trial stops as soon as it breaks (26): its peak is then only a lower bound.
+        let peak = grid.peak_accel(&p, limit_mps2);
         let fits = peak <= limit_mps2;
         if fits || best.as_ref().is_none_or(|b| peak < b.1) {
-            best = Some((p, peak));
+            best = Some((p, peak, fits));
         }
         if fits {
             break;
         }
     }
-    best.expect("at least one set of lives")
+    let (p, peak, fits) = best.expect("at least one set of lives");
+    let peak = if fits {
+        peak
+    } else {
+        grid.peak_accel(&p, f64::INFINITY)
+    };
+    (p, peak)
 }
 
 #[cfg(test)]
@@ -699,6 +765,10 @@ mod tests {
         assert!(c.distance_m > 1.0, "{c:?}");
     }
 
+    fn next_of(p: &OffsetProgram, t0: f64, to: &[V3], lives: [f64; 4]) -> OffsetProgram {
+        p.planned_replan(t0, to.to_vec(), 6.0, lives)
+    }
+
     #[test]
     fn a_replan_starts_from_the_sampled_state_and_ends_on_its_target() {
         let r = ReferenceGenerator::new(ReferenceKind::PaperSinusoid, 2.5).unwrap();
@@ -707,7 +777,7 @@ mod tests {
         let t0 = 13.0;
         let to = square();
         for lives in residual_lives(3.0, 6.0) {
-            let next = p.planned_replan(t0, to.clone(), 6.0, lives);
+            let next = next_of(&p, t0, &to, lives);
             let mut q = p.clone();
             q.commit(t0, next);
             for (j, target) in to.iter().enumerate() {
@@ -728,12 +798,21 @@ mod tests {
                     assert!(((a.d1 - b.d1) / (2.0 * h) - c.d2).norm() < 1e-6);
                     assert!(((a.d2 - b.d2) / (2.0 * h) - c.d3).norm() < 1e-5);
                     assert!(((a.d3 - b.d3) / (2.0 * h) - c.d4).norm() < 1e-3);
-                    assert_eq!(q.segment_at(t).accel(j, t), c.d2);
                 }
             }
             assert_eq!(q.target(), &to[..]);
             assert_eq!(q.held_before(), &square()[..]);
-            assert!(peak_accel_program(&r, &q) > 0.0);
+            // The check's shared bases give what sampling every vehicle gives, on its instants.
+            let mut windows = vec![6.0];
+            windows.extend(lives.iter().copied().filter(|&l| l < 3.0));
+            let brute = windows
+                .iter()
+                .flat_map(|&len| (0..=WINDOW_SAMPLES).map(move |i| t0 + len * i as f64 / 1024.0))
+                .flat_map(|t| (0..4).map(move |j| (t, j)))
+                .map(|(t, j)| (r.sample(t).v_dot + q.sample(j, t).d2).norm())
+                .fold(0.0, f64::max);
+            let fast = peak_accel_program(&r, &next_of(&p, t0, &to, lives));
+            assert!((fast - brute).abs() < 1e-9, "{fast} vs {brute}");
         }
     }
 
