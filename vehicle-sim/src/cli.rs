@@ -273,6 +273,19 @@ pub struct Cli {
     #[arg(long, value_name = "NAME=VALUE", value_parser = parse_param)]
     pub param: Vec<(String, f64)>,
 
+    /// Keep each vehicle's MAVLink 2 signing key and timestamp in DIR, as PX4 keeps them on its
+    /// SD card: read at start, written when SETUP_SIGNING sets, changes or clears a key and at
+    /// the end of the run. Created (mode 0700) if missing. Without it SETUP_SIGNING is refused
+    /// and, unless --signing-key-file is given, nothing is signed.
+    #[arg(long, value_name = "DIR")]
+    pub signing_key_dir: Option<PathBuf>,
+
+    /// Start every vehicle with this MAVLink 2 signing key (a vehicle whose record in
+    /// --signing-key-dir exists keeps that one): 64 hexadecimal digits, 32 raw bytes or PX4's
+    /// 40-byte mavlink-signing-key.bin. Refused unless only its owner may read it (chmod 600).
+    #[arg(long, value_name = "FILE")]
+    pub signing_key_file: Option<PathBuf>,
+
     /// Seed of every random draw (noise, gusts, impairments), 0..=2^64-1.
     #[arg(long, default_value_t = 1, value_parser = bounds::SEED.parser::<u64>())]
     pub seed: u64,
@@ -441,6 +454,8 @@ impl Cli {
         cfg.status_max_vehicles = self.status_max_vehicles;
         cfg.params = self.param.clone();
         cfg.seed = self.seed;
+        cfg.signing.key_dir = self.signing_key_dir.clone();
+        cfg.signing.key_file = self.signing_key_file.clone();
         for f in &cfg.faults {
             f.validate(cfg.vehicles.len()).map_err(|e| {
                 let option = match f.fault {

@@ -8,6 +8,7 @@ use std::path::PathBuf;
 use crate::bounds;
 use crate::faults::{Impairment, ScheduledFault, VelocityFields};
 use crate::scenario::{self, AirframeKind, VehicleSpec};
+use crate::signing::SigningConfig;
 use crate::wind::WindConfig;
 
 /// PX4 SITL's ports for instance `i`: sends from 14580+i to 14540+i (onboard link) and from
@@ -259,6 +260,8 @@ pub struct SimConfig {
     /// Parameter overrides applied to every vehicle at start (name, value).
     pub params: Vec<(String, f64)>,
     pub seed: u64,
+    /// MAVLink 2 signing: none by default (nothing signed, everything accepted).
+    pub signing: SigningConfig,
 }
 
 impl Default for SimConfig {
@@ -288,6 +291,7 @@ impl Default for SimConfig {
             status_max_vehicles: 16,
             params: Vec::new(),
             seed: 1,
+            signing: SigningConfig::default(),
         }
     }
 }

@@ -5,8 +5,8 @@
 //! MAVLink 2 header and checksum here, so that a frame is appended to the caller's buffer without
 //! any allocation. Decoding scans for MAVLink 1 and 2 start bytes, checks length and CRC, and
 //! hands the valid frames on; anything else is skipped byte by byte and counted, never fatal.
-//! Signed MAVLink 2 frames are accepted without checking the signature (the simulator does not
-//! sign, like PX4 SITL by default).
+//! A signed MAVLink 2 frame is handed on with its signature bytes; whether the signature counts
+//! is for `signing.rs` to say (a vehicle without a key does not look, as PX4 without a key).
 
 use mavlink::dialects::common::MavMessage;
 use mavlink::{calculate_crc, MavlinkVersion, Message, MessageData};
@@ -36,6 +36,8 @@ pub struct RawFrame<'a> {
     pub message_id: u32,
     /// As received: MAVLink 2 payloads may be truncated (trailing zeros removed).
     pub payload: &'a [u8],
+    /// The whole frame, start byte to the end of its signature if it has one.
+    pub bytes: &'a [u8],
 }
 
 /// What the decoder saw, cumulatively.
@@ -146,6 +148,7 @@ fn decode_v2(buf: &[u8], rx: &mut RxCounters, on_frame: &mut impl FnMut(RawFrame
         },
         message_id,
         payload: &buf[V2_HEADER_LEN..crc_at],
+        bytes: &buf[..frame_len],
     });
     frame_len
 }
@@ -182,6 +185,7 @@ fn decode_v1(buf: &[u8], rx: &mut RxCounters, on_frame: &mut impl FnMut(RawFrame
         },
         message_id,
         payload: &buf[V1_HEADER_LEN..crc_at],
+        bytes: &buf[..frame_len],
     });
     frame_len
 }

@@ -10,11 +10,12 @@ use crate::commander::{Commander, CommanderParams, Notice};
 use crate::config::{NoiseConfig, SimConfig};
 use crate::drift::Drift;
 use crate::faults::{Impairment, VelocityFields};
-use crate::link::{DelayQueue, Link, TxPath};
+use crate::link::{DelayQueue, Link, Sign, TxPath};
 use crate::params::{ParamId, Params};
 use crate::position_control::{PositionControl, PositionGains};
 use crate::rate_control::RateControl;
 use crate::scenario::VehicleSpec;
+use crate::signing::{SigningClock, VehicleSigning};
 use crate::takeoff::TakeoffParams;
 use crate::truth::VehicleTruth;
 use crate::vehicle::VehiclePhysics;
@@ -37,6 +38,8 @@ pub struct Env {
     pub noise: NoiseConfig,
     /// Load of the simulator loop, ‰ of its time budget (SYS_STATUS.load).
     pub load_permille: u16,
+    /// What signing timestamps are taken from.
+    pub signing_clock: SigningClock,
 }
 
 /// Global position (degE7, degE7, mm AMSL) of a common-frame NED point, flat-earth around home.
@@ -77,6 +80,8 @@ pub struct Instance {
     pub nan_attitude_from_s: f64,
     pub notices: Vec<Notice>,
     pub last_wind_mps: Vector3<f64>,
+    /// The signing key, timestamps and counters (inactive: nothing signed, nothing checked).
+    pub signing: VehicleSigning,
 }
 
 impl Instance {
@@ -160,6 +165,7 @@ impl Instance {
             nan_attitude_from_s: f64::NEG_INFINITY,
             notices: Vec::new(),
             last_wind_mps: Vector3::zeros(),
+            signing: VehicleSigning::default(),
         };
         inst.apply_params();
         inst
@@ -285,6 +291,7 @@ impl Instance {
     /// Sends `msg` on link `l`, through the downlink impairments.
     pub fn send<D: MessageData>(&mut self, l: usize, msg: &D, env: &mut Env) {
         let cut = self.link_cut(env.t_s);
+        let sign = signer(&mut self.signing, env);
         let mut tx = TxPath {
             t_s: env.t_s,
             impairment: &env.downlink,
@@ -293,6 +300,7 @@ impl Instance {
             delay: &mut env.delay,
             vehicle: self.index,
             link: l,
+            sign,
         };
         self.links[l].send(msg, &mut tx);
     }
@@ -300,6 +308,7 @@ impl Instance {
     /// Sends a COMMAND_ACK on link `l` to the commander `to` (system, component).
     pub fn send_ack(&mut self, l: usize, command: u16, result: u8, to: (u8, u8), env: &mut Env) {
         let cut = self.link_cut(env.t_s);
+        let sign = signer(&mut self.signing, env);
         let mut tx = TxPath {
             t_s: env.t_s,
             impairment: &env.downlink,
@@ -308,6 +317,7 @@ impl Instance {
             delay: &mut env.delay,
             vehicle: self.index,
             link: l,
+            sign,
         };
         self.links[l].send_command_ack(command, result, to, &mut tx);
     }
@@ -324,8 +334,21 @@ impl Instance {
                 delay: &mut env.delay,
                 vehicle: self.index,
                 link: l,
+                sign: None,
             };
             link.flush(&mut tx);
         }
     }
+}
+
+/// The signing half of a send path: only a vehicle with a key reads the signing clock.
+fn signer<'a>(signing: &'a mut VehicleSigning, env: &Env) -> Option<Sign<'a>> {
+    if !signing.is_active() {
+        return None;
+    }
+    let now = env.signing_clock.now(env.t_s);
+    Some(Sign {
+        state: signing,
+        now,
+    })
 }

@@ -70,6 +70,9 @@
 //!   [`system_id_for`], the one rule for system ids.
 //! - [`faults`]: link impairments, link cuts, NaN attitude, velocity-field modes.
 //! - [`frame`]: MAVLink 1/2 framing into reusable buffers; tolerant decoding with counters.
+//! - [`signing`]: MAVLink 2 signing as PX4 does it with a key: keys from SETUP_SIGNING or a key
+//!   file kept in a state directory, signed output, unsigned/bad/replayed input dropped and
+//!   counted per vehicle.
 //! - [`streams`]: per-link message intervals (SET_MESSAGE_INTERVAL semantics) and staggering.
 //! - [`link`]: one endpoint: its transport (UDP socket or in-memory outbox), peer tracking,
 //!   sequence numbers, impairments, delay queue.
@@ -123,6 +126,7 @@ pub mod report;
 pub mod rng;
 pub mod scenario;
 pub mod shutdown;
+pub mod signing;
 pub mod sim;
 pub mod streams;
 pub mod takeoff;
@@ -140,6 +144,7 @@ pub use faults::{Fault, Impairment, ScheduledFault, VelocityFields};
 pub use lockstep::Lockstep;
 pub use report::RunReport;
 pub use scenario::{AirframeKind, LocalOrigin, VehicleSpec};
+pub use signing::{SigningConfig, SigningCounters};
 pub use sim::{SimHandle, Simulator, VehicleEndpoints};
 pub use truth::VehicleTruth;
 pub use vehicle::Airframe;

@@ -4,8 +4,9 @@
 //! cut) applied to each datagram on its way.
 //!
 //! The peer starts as the configured destination and becomes whoever last sent a valid frame,
-//! as PX4's UDP links do. Outgoing frames are encoded into one reusable buffer; a delayed
-//! datagram borrows a buffer from a pool, so the steady state allocates nothing.
+//! as PX4's UDP links do. Outgoing frames are encoded into one reusable buffer, and signed there
+//! when the vehicle has a signing key; a delayed datagram borrows a buffer from a pool, so the
+//! steady state allocates nothing.
 
 use std::cmp::Ordering;
 use std::collections::BinaryHeap;
@@ -16,6 +17,7 @@ use mavlink::MessageData;
 
 use crate::faults::Impairment;
 use crate::frame::{self, FrameHeader, RxCounters, MAX_FRAME_LEN};
+use crate::signing::VehicleSigning;
 use crate::streams::StreamTable;
 
 /// Largest datagram built when packing several frames (stays under a typical MTU).
@@ -155,6 +157,12 @@ impl DelayQueue {
     }
 }
 
+/// The vehicle's signing state and its clock's timestamp now, for a vehicle with a key.
+pub struct Sign<'a> {
+    pub state: &'a mut VehicleSigning,
+    pub now: u64,
+}
+
 /// What an outgoing datagram goes through.
 pub struct TxPath<'a> {
     pub t_s: f64,
@@ -164,6 +172,9 @@ pub struct TxPath<'a> {
     pub delay: &'a mut DelayQueue,
     pub vehicle: usize,
     pub link: usize,
+    /// Signs every frame queued through this path (link id = the link's index, as PX4 uses its
+    /// MAVLink instance number).
+    pub sign: Option<Sign<'a>>,
 }
 
 /// Datagrams a link has sent and nobody has taken yet, in send order, in one flat buffer.
@@ -310,11 +321,21 @@ impl Link {
         }
     }
 
+    fn sign_last(&mut self, start: usize, extra_crc: u8, tx: &mut TxPath<'_>) {
+        if let Some(s) = tx.sign.as_mut() {
+            let link_id = u8::try_from(tx.link).unwrap_or(u8::MAX);
+            s.state
+                .sign(&mut self.out, start, extra_crc, link_id, s.now);
+        }
+    }
+
     /// Queues one message (sent at once unless packing).
     pub fn send<D: MessageData>(&mut self, msg: &D, tx: &mut TxPath<'_>) {
         self.make_room(tx);
         let h = self.next_header();
+        let start = self.out.len();
         frame::encode(&mut self.out, h, msg);
+        self.sign_last(start, D::EXTRA_CRC, tx);
         if !self.pack {
             self.flush(tx);
         }
@@ -330,7 +351,13 @@ impl Link {
     ) {
         self.make_room(tx);
         let h = self.next_header();
+        let start = self.out.len();
         frame::encode_command_ack(&mut self.out, h, command, result, to.0, to.1);
+        self.sign_last(
+            start,
+            mavlink::dialects::common::COMMAND_ACK_DATA::EXTRA_CRC,
+            tx,
+        );
         if !self.pack {
             self.flush(tx);
         }
@@ -462,6 +489,7 @@ mod tests {
             delay: &mut delay,
             vehicle: 0,
             link: 0,
+            sign: None,
         };
         for _ in 0..10 {
             link.send(&heartbeat(), &mut tx);
@@ -485,6 +513,7 @@ mod tests {
             delay: &mut delay,
             vehicle: 0,
             link: 0,
+            sign: None,
         };
         for _ in 0..3 {
             link.send(&heartbeat(), &mut tx);
@@ -515,6 +544,7 @@ mod tests {
             delay: &mut delay,
             vehicle: 0,
             link: 0,
+            sign: None,
         };
         for _ in 0..3 {
             link.send(&heartbeat(), &mut tx);
@@ -547,6 +577,7 @@ mod tests {
             delay: &mut delay,
             vehicle: 0,
             link: 0,
+            sign: None,
         };
         link.send(&heartbeat(), &mut tx);
         assert_eq!(delay.len(), 2, "duplicated");

@@ -36,6 +36,12 @@
 //!   starts); [`Lockstep::arm_offboard`] arms a vehicle in OFFBOARD as if the arm and mode
 //!   commands had been accepted.
 //!
+//! - Signing ([`crate::signing`], `SimConfig::signing`): as in the paced simulator, except that
+//!   the signing clock is `signing.lockstep_epoch` plus the simulated time (the wall clock is
+//!   read once, when the simulator is built, if no epoch is given), and the timestamps are not
+//!   written back to the state directory at the end (there is no end; SETUP_SIGNING writes its
+//!   record at once). [`Lockstep::signing_counters`] says what each vehicle dropped.
+//!
 //! Not here: the truth log and the status lines (read [`Lockstep::truth`]), and SYS_STATUS.load
 //! (always 0: there is no loop to measure).
 
@@ -47,6 +53,7 @@ use crate::config::SimConfig;
 use crate::faults::Fault;
 use crate::link::{Link, LinkKind, LinkStats};
 use crate::protocol::ProtocolCounters;
+use crate::signing::{wall_timestamp, SigningClock, SigningCounters};
 use crate::truth::VehicleTruth;
 use crate::world::{Control, World};
 
@@ -67,7 +74,12 @@ impl Lockstep {
             .validate_simulation()
             .map_err(|e| anyhow!("invalid configuration: {e}"))?;
         let pack = config.pack_datagrams;
-        let world = World::new(config, |plan| {
+        let epoch = match config.signing.lockstep_epoch {
+            Some(e) => e,
+            None if config.signing.is_configured() => wall_timestamp(),
+            None => 0,
+        };
+        let mut world = World::new(config, |plan| {
             Ok(vec![Link::in_memory(
                 LinkKind::Onboard,
                 GROUND_STATION_ADDR,
@@ -76,6 +88,7 @@ impl Lockstep {
                 pack,
             )])
         })?;
+        world.env.signing_clock = SigningClock::SimTime { epoch };
         Ok(Self { world })
     }
 
@@ -203,6 +216,24 @@ impl Lockstep {
     /// The counters of vehicle `vehicle`'s onboard link.
     pub fn link_stats(&self, vehicle: usize) -> Option<LinkStats> {
         self.world.vehicles.get(vehicle).map(|v| v.links[0].stats)
+    }
+
+    /// What signing dropped and accepted on vehicle `vehicle`.
+    pub fn signing_counters(&self, vehicle: usize) -> Option<SigningCounters> {
+        self.world.vehicles.get(vehicle).map(|v| v.signing.counters)
+    }
+
+    /// Whether vehicle `vehicle` has a signing key (signs what it sends, checks what it gets).
+    pub fn signing_active(&self, vehicle: usize) -> Option<bool> {
+        self.world
+            .vehicles
+            .get(vehicle)
+            .map(|v| v.signing.is_active())
+    }
+
+    /// The signing timestamp of the simulated time now.
+    pub fn signing_now(&self) -> u64 {
+        self.world.env.signing_clock.now(self.world.t_s())
     }
 
     /// What the vehicles did with what they received, summed over the fleet.

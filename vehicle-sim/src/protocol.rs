@@ -4,7 +4,10 @@
 //!
 //! Frames from the vehicle's own system and component are ignored, as are commands and
 //! setpoints addressed to another system. A frame that passes its CRC but does not decode is
-//! counted and dropped.
+//! counted and dropped. A vehicle with a signing key first drops, and counts, every frame that
+//! is unsigned, wrongly signed or replayed, except those PX4 accepts unsigned (`signing.rs`);
+//! those few do not move the link's peer, so that an unsigned HEARTBEAT cannot steer the
+//! telemetry elsewhere. SETUP_SIGNING sets, changes or clears the key.
 
 use std::net::SocketAddr;
 
@@ -19,6 +22,7 @@ use crate::commander::{CmdResult, FlightMode, Notice, Severity, Verdict};
 use crate::frame::{self, CommandFields, RawFrame, RxCounters, COMMAND_INT_ID, COMMAND_LONG_ID};
 use crate::instance::{Env, Instance};
 use crate::params::{ParamId, Params, PARAMS};
+use crate::signing::Admission;
 use crate::streams::{IntervalError, Stream};
 use crate::telemetry;
 
@@ -62,7 +66,17 @@ pub fn handle_datagram(
     let mut rx = RxCounters::default();
     let mut undecodable = 0;
     frame::for_each_frame(bytes, &mut rx, |f| {
-        if !handle_frame(inst, l, &f, from, env, counters) {
+        let admission = if inst.signing.is_active() {
+            let now = env.signing_clock.now(env.t_s);
+            inst.signing.admit(&f, now)
+        } else {
+            Admission::Verified
+        };
+        if admission == Admission::Dropped {
+            return;
+        }
+        let peer = (admission == Admission::Verified).then_some(from);
+        if !handle_frame(inst, l, &f, peer, env, counters) {
             undecodable += 1;
         }
     });
@@ -70,19 +84,22 @@ pub fn handle_datagram(
     inst.links[l].stats.rx.add(&rx);
 }
 
-/// Returns false if the frame's payload did not decode.
+/// Returns false if the frame's payload did not decode. `peer` is where the frame came from, if
+/// it may become the link's peer.
 fn handle_frame(
     inst: &mut Instance,
     l: usize,
     f: &RawFrame<'_>,
-    from: SocketAddr,
+    peer: Option<SocketAddr>,
     env: &mut Env,
     counters: &mut ProtocolCounters,
 ) -> bool {
     if f.header.system_id == inst.system_id && f.header.component_id == 1 {
         return true;
     }
-    inst.links[l].peer = from;
+    if let Some(from) = peer {
+        inst.links[l].peer = from;
+    }
     let sender = (f.header.system_id, f.header.component_id);
     if f.message_id == COMMAND_LONG_ID || f.message_id == COMMAND_INT_ID {
         let Some(c) = frame::command_fields(f) else {
@@ -179,6 +196,16 @@ fn handle_message(
                 ts1: d.ts1,
             };
             inst.send(l, &reply, env);
+        }
+        MavMessage::SETUP_SIGNING(d) => {
+            if !addressed_to(inst, d.target_system, d.target_component) {
+                counters.not_for_us += 1;
+                return;
+            }
+            let armed = inst.autopilot.commander.armed();
+            let now = env.signing_clock.now(env.t_s);
+            inst.signing
+                .setup(d.secret_key, d.initial_timestamp, armed, now);
         }
         // No missions: clients that ask get an empty list and finish connecting.
         MavMessage::MISSION_REQUEST_LIST(d)

@@ -7,6 +7,7 @@ use std::fmt;
 use crate::frame::RxCounters;
 use crate::link::LinkStats;
 use crate::protocol::ProtocolCounters;
+use crate::signing::SigningCounters;
 
 /// CPU seconds (user + system) used by the calling thread (Linux) or process (elsewhere).
 pub fn thread_cpu_s() -> f64 {
@@ -80,6 +81,10 @@ pub struct RunReport {
     pub airborne_at_end: usize,
     /// Peak resident memory of the process (`getrusage` ru_maxrss), bytes.
     pub peak_rss_bytes: u64,
+    /// What signing dropped and accepted, per vehicle (in vehicle order).
+    pub signing: Vec<SigningCounters>,
+    /// Vehicles with a signing key when the run ended.
+    pub signing_active_at_end: usize,
 }
 
 impl RunReport {
@@ -167,7 +172,47 @@ impl fmt::Display for RunReport {
             self.protocol.setpoints,
             self.protocol.setpoints_ignored,
             self.protocol.not_for_us
-        )
+        )?;
+        self.fmt_signing(f)
+    }
+}
+
+/// Vehicles named one by one in the signing lines, then a total.
+const SIGNING_LINES_MAX: usize = 16;
+
+impl RunReport {
+    /// The signing lines: only for a run where signing did something.
+    fn fmt_signing(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let mut total = SigningCounters::default();
+        for c in &self.signing {
+            total.add(c);
+        }
+        if self.signing_active_at_end == 0 && total == SigningCounters::default() {
+            return Ok(());
+        }
+        let line = |c: &SigningCounters| {
+            format!(
+                "dropped {} unsigned, {} bad signature, {} replayed; {} accepted unsigned; \
+                 SETUP_SIGNING {} accepted, {} refused",
+                c.unsigned,
+                c.bad_signature,
+                c.replayed,
+                c.accepted_unsigned,
+                c.setup_accepted,
+                c.setup_refused
+            )
+        };
+        write!(
+            f,
+            "\nsigning             {} of {} vehicles with a key; {}",
+            self.signing_active_at_end,
+            self.vehicles,
+            line(&total)
+        )?;
+        for (i, c) in self.signing.iter().enumerate().take(SIGNING_LINES_MAX) {
+            write!(f, "\n  vehicle {i:<10} {}", line(c))?;
+        }
+        Ok(())
     }
 }
 
@@ -186,6 +231,36 @@ mod tests {
         assert!(
             after >= before.max(touched_bytes as u64),
             "peak {after} B after touching {touched_bytes} B (was {before} B)"
+        );
+    }
+
+    #[test]
+    fn signing_lines_appear_only_when_signing_did_something_and_name_each_vehicle() {
+        let quiet = RunReport {
+            vehicles: 2,
+            signing: vec![SigningCounters::default(); 2],
+            ..RunReport::default()
+        };
+        assert!(!quiet.to_string().contains("signing"), "{quiet}");
+        let r = RunReport {
+            vehicles: 2,
+            signing_active_at_end: 2,
+            signing: vec![
+                SigningCounters::default(),
+                SigningCounters {
+                    unsigned: 3,
+                    bad_signature: 2,
+                    replayed: 1,
+                    ..SigningCounters::default()
+                },
+            ],
+            ..RunReport::default()
+        };
+        let text = r.to_string();
+        assert!(text.contains("2 of 2 vehicles with a key"), "{text}");
+        assert!(
+            text.contains("vehicle 1          dropped 3 unsigned, 2 bad signature, 1 replayed"),
+            "{text}"
         );
     }
 

@@ -438,6 +438,11 @@ impl Paced {
             }
         }
         report.protocol = self.world.counters;
+        report.signing = self.world.signing_counters();
+        report.signing_active_at_end = self.world.signing_active();
+        self.world
+            .persist_signing()
+            .map_err(|e| format!("signing state: {e:#}"))?;
         (report.armed_at_end, report.airborne_at_end) = self.world.armed_and_airborne();
         report.peak_rss_bytes = peak_rss_bytes();
         Ok(report)

@@ -11,13 +11,14 @@
 
 use std::net::SocketAddr;
 
-use anyhow::Result;
+use anyhow::{anyhow, Result};
 
 use crate::config::SimConfig;
 use crate::faults::{Fault, ScheduledFault};
 use crate::instance::{Env, Instance};
 use crate::link::{DelayQueue, Direction, Link};
 use crate::protocol::{self, ProtocolCounters};
+use crate::signing::{self, SigningClock, SigningCounters, VehicleSigning};
 use crate::streams::{interval_for_hz, stagger_phase, StreamTable, STREAM_COUNT};
 use crate::telemetry;
 use crate::truth::VehicleTruth;
@@ -88,6 +89,13 @@ impl World {
         mut make_links: impl FnMut(LinkPlan) -> Result<Vec<Link>>,
     ) -> Result<Self> {
         let (onboard_defaults, gcs_defaults) = stream_defaults(&cfg);
+        if let Some(dir) = &cfg.signing.key_dir {
+            signing::prepare_key_dir(dir).map_err(|e| anyhow!("--signing-key-dir: {e}"))?;
+        }
+        let key_file = match &cfg.signing.key_file {
+            Some(path) => Some(signing::load_key_file(path).map_err(|e| anyhow!(e))?),
+            None => None,
+        };
         let mut vehicles = Vec::with_capacity(cfg.vehicles.len());
         for (i, spec) in cfg.vehicles.iter().enumerate() {
             let phase = stagger_phase(i);
@@ -97,7 +105,10 @@ impl World {
                 onboard_streams: StreamTable::new(onboard_defaults, phase, 0.0),
                 gcs_streams: StreamTable::new(gcs_defaults, (phase + 0.5).fract(), 0.0),
             })?;
-            vehicles.push(Instance::new(i, spec, &cfg, links));
+            let mut inst = Instance::new(i, spec, &cfg, links);
+            inst.signing = VehicleSigning::start(&cfg.signing, i, key_file.as_ref())
+                .map_err(|e| anyhow!("vehicle {i}: {e}"))?;
+            vehicles.push(inst);
         }
         let mut faults = cfg.faults.clone();
         faults.sort_by(|a, b| a.at_s.total_cmp(&b.at_s));
@@ -110,6 +121,7 @@ impl World {
             velocity_fields: cfg.velocity_fields,
             noise: cfg.noise,
             load_permille: 0,
+            signing_clock: SigningClock::Wall,
         };
         Ok(Self {
             wind_calm: cfg.wind.is_calm(),
@@ -300,6 +312,29 @@ impl World {
             }
             self.env.delay.recycle(d);
         }
+    }
+
+    /// Every vehicle's signing counters, in vehicle order.
+    pub fn signing_counters(&self) -> Vec<SigningCounters> {
+        self.vehicles.iter().map(|v| v.signing.counters).collect()
+    }
+
+    /// How many vehicles have a signing key now.
+    pub fn signing_active(&self) -> usize {
+        self.vehicles
+            .iter()
+            .filter(|v| v.signing.is_active())
+            .count()
+    }
+
+    /// Writes every vehicle's key and last timestamp back to the state directory.
+    pub fn persist_signing(&self) -> Result<()> {
+        for v in &self.vehicles {
+            v.signing
+                .persist()
+                .map_err(|e| anyhow!("vehicle {}: {e}", v.index))?;
+        }
+        Ok(())
     }
 
     /// How many vehicles are armed, and how many of those are flying (off the ground), now.

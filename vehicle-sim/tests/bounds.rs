@@ -134,6 +134,8 @@ const OTHER_VALUED_OPTIONS: &[&str] = &[
     "local-origin",
     "velocity-fields",
     "truth-log",
+    "signing-key-dir",
+    "signing-key-file",
 ];
 
 /// `--param NAME=VALUE` is numeric too, once per parameter (see the test below).

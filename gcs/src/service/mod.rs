@@ -26,6 +26,7 @@ pub mod handle;
 pub mod link;
 pub mod policy;
 pub mod record;
+pub mod signing;
 pub mod snapshot;
 pub mod stats;
 pub mod supervisor;
