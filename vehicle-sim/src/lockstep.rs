@@ -35,7 +35,6 @@
 //!   [`crate::SimHandle`], but applied at once (at the current time, which is when the next step
 //!   starts); [`Lockstep::arm_offboard`] arms a vehicle in OFFBOARD as if the arm and mode
 //!   commands had been accepted.
-//!
 //! - Signing ([`crate::signing`], `SimConfig::signing`): as in the paced simulator, except that
 //!   the signing clock is `signing.lockstep_epoch` plus the simulated time (the wall clock is
 //!   read once, when the simulator is built, if no epoch is given), and the timestamps are not
