@@ -23,6 +23,7 @@
 //! - [`events`]: flight events, logged, kept and broadcast.
 //! - [`supervisor`]: the tasks, with panics noticed and reported.
 //! - [`record`]: `--record`: the `.tlog` and the law's CSV.
+//! - [`signing`]: MAVLink 2 message signing: keys, signer, verifier (docs/signing.md).
 
 pub mod commands;
 pub mod config;
@@ -39,6 +40,7 @@ pub mod projection;
 pub mod record;
 pub mod requests;
 pub mod runner;
+pub mod signing;
 pub mod snapshot;
 pub mod stats;
 pub mod supervisor;
