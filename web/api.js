@@ -33,6 +33,7 @@ export class GcsClient extends EventTarget {
     this._watchdog = null;
     this._pollTimer = null;
     this.polling = false; // true while snapshots come from GET /api/state instead of the socket
+    this.refused = false; // the last request was refused for want of the token: stop polling until a new one
   }
 
   // ---- token -----------------------------------------------------------------------------
@@ -42,6 +43,7 @@ export class GcsClient extends EventTarget {
   set token(value) {
     if (value) sessionStorage.setItem(TOKEN_KEY, value);
     else sessionStorage.removeItem(TOKEN_KEY);
+    this.refused = false;
     // A new token should be tried at once, not after the current back-off.
     this.reconnectNow();
   }
@@ -52,7 +54,7 @@ export class GcsClient extends EventTarget {
   async request(method, path, body = undefined) {
     const headers = { Accept: 'application/json' };
     if (body !== undefined) headers['Content-Type'] = 'application/json';
-    // Only PUT/POST need the token, but sending it on GETs too is harmless and keeps one path.
+    // With a token configured every API route but /api/health needs it (docs/api.md §2).
     if (this.token) headers.Authorization = `Bearer ${this.token}`;
     let resp;
     try {
@@ -65,7 +67,10 @@ export class GcsClient extends EventTarget {
     const text = await resp.text();
     let json = null;
     try { json = text ? JSON.parse(text) : null; } catch { /* not JSON: reported below */ }
-    if (resp.status === 401) this.dispatchEvent(new CustomEvent('auth-required'));
+    if (resp.status === 401) {
+      this.refused = true;
+      this.dispatchEvent(new CustomEvent('auth-required'));
+    }
     if (!resp.ok) {
       const err = json && json.error;
       throw new ApiError(
@@ -116,7 +121,8 @@ export class GcsClient extends EventTarget {
     clearTimeout(this._retryTimer);
     const url = new URL('api/ws', this.base);
     url.protocol = url.protocol === 'https:' ? 'wss:' : 'ws:';
-    // Browsers cannot set headers on a WebSocket: the contract accepts ?token= for that.
+    // Browsers cannot set headers on a WebSocket: the contract accepts ?token= for that,
+    // percent-encoded (URLSearchParams turns `+ / =` into %2B %2F %3D; the service decodes it).
     if (this.token) url.searchParams.set('token', this.token);
     this._setState('connecting');
     let ws;
@@ -151,6 +157,8 @@ export class GcsClient extends EventTarget {
       if (msg.type === 'snapshot') this.dispatchEvent(new CustomEvent('snapshot', { detail: msg.data }));
       else if (msg.type === 'event') this._deliverEvent(msg.data);
       else if (msg.type === 'hello') this.dispatchEvent(new CustomEvent('hello', { detail: msg.data }));
+      // The socket fell behind the service's events; the missed ones follow from its history.
+      else if (msg.type === 'lagged') this.dispatchEvent(new CustomEvent('lagged', { detail: msg.data }));
     };
     ws.onclose = () => {
       if (this.ws !== ws) return; // an old socket closing after reconnectNow()
@@ -191,8 +199,9 @@ export class GcsClient extends EventTarget {
     this._retryTimer = setTimeout(() => this.connect(), delay * 1000);
   }
 
-  /** While the socket is down, GET /api/state once a second: GETs need no token, so a viewer
-   *  without one (or behind a proxy that drops WebSockets) still sees the fleet, read-only. */
+  /** While the socket is down, GET /api/state once a second, so that a viewer behind a proxy
+   *  that drops WebSockets still sees the fleet. Not while the token is missing or wrong: every
+   *  poll would be refused (and would count against the service's rate limit). */
   _pollWhileDown(state) {
     if (state === 'open') {
       clearInterval(this._pollTimer);
@@ -202,7 +211,7 @@ export class GcsClient extends EventTarget {
     }
     if (this._pollTimer) return;
     this._pollTimer = setInterval(async () => {
-      if (this.state === 'open') return;
+      if (this.state === 'open' || this.refused) return;
       try {
         const snap = await this.get('api/state');
         this.polling = true;

@@ -165,6 +165,17 @@ $('token-form').addEventListener('submit', (ev) => {
   $('token-input').value = '';
   $('token-form').hidden = true;
   $('token-button').classList.toggle('set', !!client.token);
+  // Refused without the token, the first snapshot and the forms were never loaded; their
+  // "refused 401" notes are out of date.
+  for (const el of document.querySelectorAll('[data-state=refused][data-status="401"]')) {
+    el.replaceChildren();
+    el.classList.remove('refused');
+    el.dataset.state = '';
+    delete el.dataset.status;
+    delete el.dataset.field;
+  }
+  client.get('api/state').then(onSnapshot).catch(() => { /* the socket's state says why */ });
+  loadForms();
 });
 $('token-clear').addEventListener('click', () => { client.token = ''; $('token-button').classList.remove('set'); });
 $('token-close').addEventListener('click', () => { $('token-form').hidden = true; });
@@ -191,7 +202,7 @@ for (const tab of document.querySelectorAll('[data-tab]')) {
 // ---- start -----------------------------------------------------------------------------------
 
 // One snapshot and the forms over HTTP first, so the page shows the fleet before the socket is
-// up (and, GETs needing no token, also when the socket is refused for want of one).
+// up (a service with a token refuses them until one is given: the token form then opens).
 client.get('api/state').then(onSnapshot).catch(() => { /* the socket's state says why */ });
 loadForms();
 client.connect();

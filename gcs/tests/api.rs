@@ -1001,7 +1001,7 @@ async fn beyond_loopback_the_api_needs_a_token_and_refuses_before_binding() {
         gcs::api::ApiOptions {
             addr,
             token: None,
-            cors_origin: None,
+            ..gcs::api::ApiOptions::default()
         },
     )
     .await
@@ -1023,7 +1023,7 @@ async fn beyond_loopback_the_api_needs_a_token_and_refuses_before_binding() {
         gcs::api::ApiOptions {
             addr: "127.0.0.1:0".parse().unwrap(),
             token: Some(String::new()),
-            cors_origin: None,
+            ..gcs::api::ApiOptions::default()
         },
     )
     .await
@@ -1046,7 +1046,8 @@ async fn with_a_token_every_mutation_and_the_websocket_need_it() {
 
     let h = api.get_ok("/api/health").await;
     assert_eq!(h["auth_required"], true);
-    // Reading needs no token.
+    // Reading needs it too (docs/api.md §2), with the health and the dashboard's files as the
+    // only exceptions.
     for p in [
         "/api/state",
         "/api/vehicles",
@@ -1057,8 +1058,22 @@ async fn with_a_token_every_mutation_and_the_websocket_need_it() {
         "/api/events?tail=3",
         "/api/openapi.json",
     ] {
-        api.get_ok(p).await;
+        let r = api.get(p).await;
+        let (field, _) = assert_error(&r, 401, &format!("GET {p} without the token"));
+        assert_eq!(field, "authorization");
+        let r = api.raw(Method::GET, p, None, Some("s3cret")).await;
+        assert_eq!(
+            r.status,
+            StatusCode::OK,
+            "GET {p} with the token: {:?}",
+            r.body
+        );
     }
+    for p in ["/", "/app.js", "/api.js", "/style.css"] {
+        assert_eq!(api.get(p).await.status, StatusCode::OK, "GET {p}");
+    }
+    // From here on, reads carry the token.
+    api.token = Some("s3cret".into());
     let before = api.settings().await;
 
     // Without the token, or with a wrong one: 401, nothing changed.

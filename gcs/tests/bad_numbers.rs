@@ -226,10 +226,21 @@ fn every_numeric_cli_option_refuses_bad_numbers_by_name() {
     let cases: [(&str, &[&str], &[&str]); 3] = [
         (
             "run",
-            &["config", "record", "stats-json", "api", "api-token"],
+            &[
+                "config",
+                "record",
+                "stats-json",
+                "api",
+                "api-token",
+                "api-allow-host",
+            ],
             &["--config", "x.toml"],
         ),
-        ("demo", &["scenario", "record", "api", "api-token"], &[]),
+        (
+            "demo",
+            &["scenario", "record", "api", "api-token", "api-allow-host"],
+            &[],
+        ),
         ("paper", &["out"], &[]),
     ];
     let mut tried = 0;

@@ -97,52 +97,86 @@ def _interrupt(proc: subprocess.Popen) -> None:
 
 
 @pytest.fixture
-def dashboard_url(request, processes, free_ports):
-    """The dashboard's URL: `gcs demo --api 127.0.0.1:PORT` started for this test (stopped after
-    it), or DASHBOARD_URL when set."""
-    if os.environ.get("DASHBOARD_URL"):
-        yield os.environ["DASHBOARD_URL"].rstrip("/") + "/"
-        return
-    gcs = request.getfixturevalue("gcs_bin")  # GCS_BIN or target/release/gcs; fails if missing
-    help_text = subprocess.run([gcs, "demo", "--help"], capture_output=True, text=True, timeout=10).stdout
-    for option in ("--api", "--port-offset"):
-        if option not in help_text:
-            pytest.fail(f"{gcs} demo has no {option} option: the binary predates the HTTP API (rebuild it)")
-    addr = f"127.0.0.1:{free_ports(1)}"
-    proc = processes.start(
-        [gcs, "demo", "--port-offset", demo_port_offset(free_ports), "--api", addr], name="gcs-demo", stop_timeout_s=5.0
-    )
-    base = f"http://{addr}/"
-    deadline = time.monotonic() + 30.0
-    while True:
-        if proc.poll() is not None:
-            pytest.fail(f"gcs demo exited with {proc.returncode} before its API answered:\n{processes.output(proc)[-3000:]}")
-        try:
-            if _get_json(base + "api/health").get("status") == "ok":
-                break
-        except (urllib.error.URLError, OSError, ValueError):
-            pass
-        if time.monotonic() > deadline:
-            pytest.fail(f"no answer from {base}api/health within 30 s:\n{processes.output(proc)[-3000:]}")
-        time.sleep(0.2)
+def start_dashboard(request, processes, free_ports):
+    """`start_dashboard(*extra_args)`: `gcs demo --api 127.0.0.1:PORT EXTRA_ARGS` started (and
+    stopped after the test), once its API answers; returns the dashboard's URL."""
+    started = []
+
+    def start(*extra_args) -> str:
+        gcs = request.getfixturevalue("gcs_bin")  # GCS_BIN or target/release/gcs; fails if missing
+        help_text = subprocess.run([gcs, "demo", "--help"], capture_output=True, text=True, timeout=10).stdout
+        for option in ("--api", "--port-offset"):
+            if option not in help_text:
+                pytest.fail(f"{gcs} demo has no {option} option: the binary predates the HTTP API (rebuild it)")
+        addr = f"127.0.0.1:{free_ports(1)}"
+        proc = processes.start(
+            [gcs, "demo", "--port-offset", demo_port_offset(free_ports), "--api", addr, *extra_args],
+            name="gcs-demo", stop_timeout_s=5.0,
+        )
+        started.append(proc)
+        base = f"http://{addr}/"
+        deadline = time.monotonic() + 30.0
+        while True:
+            if proc.poll() is not None:
+                pytest.fail(f"gcs demo exited with {proc.returncode} before its API answered:\n{processes.output(proc)[-3000:]}")
+            try:
+                if _get_json(base + "api/health").get("status") == "ok":
+                    return base
+            except (urllib.error.URLError, OSError, ValueError):
+                pass
+            if time.monotonic() > deadline:
+                pytest.fail(f"no answer from {base}api/health within 30 s:\n{processes.output(proc)[-3000:]}")
+            time.sleep(0.2)
+
     try:
-        yield base
+        yield start
     finally:
-        _interrupt(proc)
+        for proc in started:
+            _interrupt(proc)
 
 
 @pytest.fixture
-def dashboard_page(dashboard_url):
-    """A chromium page on the dashboard; page errors are collected in `page.errors`."""
+def dashboard_url(start_dashboard):
+    """The dashboard's URL: `gcs demo --api 127.0.0.1:PORT` started for this test (stopped after
+    it), or DASHBOARD_URL when set."""
+    if os.environ.get("DASHBOARD_URL"):
+        return os.environ["DASHBOARD_URL"].rstrip("/") + "/"
+    return start_dashboard()
+
+
+@pytest.fixture
+def launch_browser():
+    """`launch_browser(*extra_args)`: Debian's chromium through Playwright, headless, with the
+    suite's arguments and these; closed after the test."""
     from playwright.sync_api import sync_playwright
 
-    with sync_playwright() as pw:
-        browser = pw.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=LAUNCH_ARGS)
-        try:
-            page = browser.new_page(viewport=VIEWPORT)
-            page.errors = []
-            page.on("pageerror", lambda e: page.errors.append(str(e)))
-            page.goto(dashboard_url)
-            yield page
-        finally:
-            browser.close()
+    pw = sync_playwright().start()
+    launched = []
+
+    def launch(*extra_args):
+        b = pw.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=[*LAUNCH_ARGS, *extra_args])
+        launched.append(b)
+        return b
+
+    try:
+        yield launch
+    finally:
+        for b in launched:
+            b.close()
+        pw.stop()
+
+
+@pytest.fixture
+def browser(launch_browser):
+    """Chromium as `launch_browser()` starts it."""
+    return launch_browser()
+
+
+@pytest.fixture
+def dashboard_page(dashboard_url, browser):
+    """A chromium page on the dashboard; page errors are collected in `page.errors`."""
+    page = browser.new_page(viewport=VIEWPORT)
+    page.errors = []
+    page.on("pageerror", lambda e: page.errors.append(str(e)))
+    page.goto(dashboard_url)
+    yield page

@@ -3,16 +3,19 @@
 //! Layout:
 //! - [`routes`]: the JSON endpoints, each a thin call on the [`ServiceHandle`].
 //! - [`ws`]: the WebSocket (snapshots at `service.ws_rate_hz`, events as they happen).
+//! - [`guard`]: the checks in front of every route (Host, Origin, rate limit, token, JSON).
 //! - [`error`]: error bodies and the JSON extractor that produces them.
 //! - [`assets`]: the dashboard's files, embedded from `web/`.
 //! - [`schema`]: OpenAPI schemas of the law's types (the law has no HTTP dependency).
 //!
-//! Security defaults: loopback only unless a token is given ([`check_exposure`]); with a token,
-//! every mutating request and the WebSocket need `Authorization: Bearer` (compared in constant
-//! time); no CORS unless `service.api_cors_origin` is set; bodies limited to [`BODY_LIMIT`].
+//! Security (docs/api.md §2): loopback only unless a token is given ([`check_exposure`]); a
+//! `Host` that is not this service and a foreign `Origin` are refused with or without a token;
+//! with a token every `/api/` route but `/api/health` needs it; no CORS unless
+//! `service.api_cors_origin` is set; bodies limited to [`BODY_LIMIT`] and JSON only.
 
 pub mod assets;
 pub mod error;
+pub mod guard;
 pub mod routes;
 pub mod schema;
 pub mod ws;
@@ -20,16 +23,16 @@ pub mod ws;
 use std::net::SocketAddr;
 use std::sync::Arc;
 
-use axum::extract::{DefaultBodyLimit, Request, State};
+use axum::extract::DefaultBodyLimit;
 use axum::http::{header, HeaderValue, Method, StatusCode};
-use axum::middleware::{self, Next};
-use axum::response::{IntoResponse, Response};
+use axum::middleware;
 use axum::routing::{get, post};
-use axum::{Json, Router};
+use axum::{Extension, Json, Router};
 use utoipa::OpenApi;
 
 use crate::service::ServiceHandle;
 use error::ApiError;
+pub use guard::RateLimit;
 
 /// Largest request body accepted, bytes.
 pub const BODY_LIMIT: usize = 64 * 1024;
@@ -40,6 +43,32 @@ pub struct ApiOptions {
     pub addr: SocketAddr,
     pub token: Option<String>,
     pub cors_origin: Option<String>,
+    /// Names (`gcs.lan`: any port; `gcs.lan:8443`: that port) accepted in `Host` and `Origin`
+    /// beyond the bound address (and `localhost` on a loopback or wildcard bind).
+    pub allowed_hosts: Vec<String>,
+    /// WebSocket clients served at once; the next is refused with 503.
+    pub ws_max_clients: usize,
+    /// Per client address, on mutating requests, WebSocket upgrades and wrong tokens; `None`:
+    /// no limit.
+    pub rate_limit: Option<RateLimit>,
+}
+
+/// [`ApiOptions::ws_max_clients`] unless configured.
+pub const WS_MAX_CLIENTS: usize = 32;
+
+impl Default for ApiOptions {
+    /// The documented defaults: 127.0.0.1:8080, no token, no CORS, no other host name, 32
+    /// WebSocket clients, 20 mutating requests a second with bursts of 40 per client.
+    fn default() -> Self {
+        Self {
+            addr: SocketAddr::from(([127, 0, 0, 1], 8080)),
+            token: None,
+            cors_origin: None,
+            allowed_hosts: Vec::new(),
+            ws_max_clients: WS_MAX_CLIENTS,
+            rate_limit: Some(RateLimit::default()),
+        }
+    }
 }
 
 /// Refuses to expose the API beyond loopback without a token, before anything starts.
@@ -84,61 +113,6 @@ async fn openapi_json() -> Json<utoipa::openapi::OpenApi> {
     Json(ApiDoc::openapi())
 }
 
-/// The token, if one is required.
-#[derive(Clone)]
-struct Auth(Option<Arc<[u8]>>);
-
-/// Equal without an early exit, so the time taken says nothing about how much of the token was
-/// right (the length of the token is not a secret worth hiding).
-fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
-    if a.len() != b.len() {
-        return false;
-    }
-    let mut diff = 0u8;
-    for (x, y) in a.iter().zip(b) {
-        diff |= x ^ y;
-    }
-    std::hint::black_box(diff) == 0
-}
-
-async fn require_token(State(auth): State<Auth>, req: Request, next: Next) -> Response {
-    let Some(token) = &auth.0 else {
-        return next.run(req).await;
-    };
-    let mutating = !matches!(*req.method(), Method::GET | Method::HEAD | Method::OPTIONS);
-    let ws = req.uri().path() == "/api/ws";
-    if !(mutating || ws) {
-        return next.run(req).await;
-    }
-    let bearer = req
-        .headers()
-        .get(header::AUTHORIZATION)
-        .and_then(|v| v.to_str().ok())
-        .and_then(|v| v.strip_prefix("Bearer "))
-        .map(str::as_bytes);
-    // Browsers cannot set headers on a WebSocket: the token may come as ?token=.
-    let query = ws
-        .then(|| {
-            req.uri().query().and_then(|q| {
-                q.split('&')
-                    .find_map(|kv| kv.strip_prefix("token="))
-                    .map(str::as_bytes)
-            })
-        })
-        .flatten();
-    let given = bearer.or(query);
-    if given.is_some_and(|g| constant_time_eq(g, token)) {
-        next.run(req).await
-    } else {
-        ApiError::new(
-            StatusCode::UNAUTHORIZED,
-            "authorization",
-            "this request needs Authorization: Bearer TOKEN",
-        )
-        .into_response()
-    }
-}
-
 async fn api_not_found() -> ApiError {
     ApiError::new(StatusCode::NOT_FOUND, "path", "no such API route")
 }
@@ -151,8 +125,21 @@ async fn method_not_allowed(method: Method) -> ApiError {
     )
 }
 
-/// The whole application: API routes, the WebSocket, the dashboard.
-pub fn router(handle: ServiceHandle, opts: &ApiOptions) -> Router {
+/// The whole application: API routes, the WebSocket, the dashboard, behind the guards, for
+/// the API bound at `bound`.
+pub fn router(
+    handle: ServiceHandle,
+    opts: &ApiOptions,
+    bound: SocketAddr,
+) -> anyhow::Result<Router> {
+    let hosts = guard::Hosts::new(bound, &opts.allowed_hosts)?;
+    let guard = Arc::new(guard::Guard::new(
+        hosts,
+        opts.cors_origin.clone(),
+        opts.token.as_deref(),
+        opts.rate_limit,
+    ));
+    let hub = Arc::new(ws::Hub::new(opts.ws_max_clients));
     let api = Router::new()
         .route("/api/health", get(routes::health))
         .route("/api/state", get(routes::state))
@@ -179,12 +166,10 @@ pub fn router(handle: ServiceHandle, opts: &ApiOptions) -> Router {
         .fallback(get(assets::serve))
         .method_not_allowed_fallback(method_not_allowed)
         .with_state(handle)
+        .layer(Extension(hub))
         .layer(DefaultBodyLimit::max(BODY_LIMIT))
-        .layer(middleware::from_fn_with_state(
-            Auth(opts.token.as_ref().map(|t| Arc::from(t.as_bytes()))),
-            require_token,
-        ));
-    match &opts.cors_origin {
+        .layer(middleware::from_fn_with_state(guard, guard::check));
+    Ok(match &opts.cors_origin {
         Some(origin) => match HeaderValue::from_str(origin) {
             Ok(v) => api.layer(
                 tower_http::cors::CorsLayer::new()
@@ -195,7 +180,7 @@ pub fn router(handle: ServiceHandle, opts: &ApiOptions) -> Router {
             Err(_) => api,
         },
         None => api,
-    }
+    })
 }
 
 /// Binds and serves until the service shuts down; returns the bound address (which differs
@@ -205,6 +190,15 @@ pub async fn serve(handle: ServiceHandle, opts: ApiOptions) -> anyhow::Result<So
     if let Some(t) = &opts.token {
         anyhow::ensure!(!t.is_empty(), "the API token is empty");
     }
+    anyhow::ensure!(
+        opts.ws_max_clients >= 1,
+        "api ws_max_clients: must be at least 1"
+    );
+    if let Some(l) = &opts.rate_limit {
+        l.check()?;
+    }
+    // The names are checked before binding, like everything else that can be wrong.
+    guard::Hosts::new(opts.addr, &opts.allowed_hosts)?;
     let listener = tokio::net::TcpListener::bind(opts.addr)
         .await
         .map_err(|e| anyhow::anyhow!("the API cannot listen on {}: {e}", opts.addr))?;
@@ -213,12 +207,15 @@ pub async fn serve(handle: ServiceHandle, opts: ApiOptions) -> anyhow::Result<So
         .info()
         .auth_required
         .store(opts.token.is_some(), std::sync::atomic::Ordering::Relaxed);
-    let app = router(handle.clone(), &opts);
+    let app = router(handle.clone(), &opts, bound)?;
     tokio::spawn(async move {
         let stop = handle.clone();
-        if let Err(e) = axum::serve(listener, app)
-            .with_graceful_shutdown(async move { stop.shut_down().await })
-            .await
+        if let Err(e) = axum::serve(
+            listener,
+            app.into_make_service_with_connect_info::<SocketAddr>(),
+        )
+        .with_graceful_shutdown(async move { stop.shut_down().await })
+        .await
         {
             tracing::error!("API server: {e}");
         }
@@ -231,10 +228,7 @@ mod tests {
     use super::*;
 
     #[test]
-    fn tokens_compare_in_full_and_exposure_needs_one() {
-        assert!(constant_time_eq(b"secret", b"secret"));
-        assert!(!constant_time_eq(b"secret", b"secreT"));
-        assert!(!constant_time_eq(b"secret", b"secret2"));
+    fn exposure_beyond_loopback_needs_a_token() {
         assert!(check_exposure(Some("127.0.0.1:8080".parse().unwrap()), false).is_ok());
         assert!(check_exposure(Some("[::1]:8080".parse().unwrap()), false).is_ok());
         let e = check_exposure(Some("0.0.0.0:8080".parse().unwrap()), false).unwrap_err();

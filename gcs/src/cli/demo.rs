@@ -65,6 +65,7 @@ impl DemoArgs {
             self.port_offset as f64,
             Range::closed(0.0, MAX_PORT_OFFSET as f64),
         )?;
+        self.api.validate()?;
         Ok(())
     }
 }

@@ -117,10 +117,47 @@ pub struct ApiArgs {
     /// No API and no dashboard.
     #[arg(long, conflicts_with = "api")]
     pub no_api: bool,
-    /// Require `Authorization: Bearer TOKEN` on every mutating request and the WebSocket
-    /// (overrides `service.api_token_file`).
+    /// Require `Authorization: Bearer TOKEN` on every API route but /api/health, the
+    /// WebSocket included (overrides `service.api_token_file`).
     #[arg(long, value_name = "TOKEN")]
     pub api_token: Option<String>,
+    /// Another name this service is reached by (`gcs.lan`: any port; `gcs.lan:8443`: that
+    /// port), accepted in Host and Origin beyond the bound address; repeatable.
+    #[arg(long, value_name = "NAME")]
+    pub api_allow_host: Vec<String>,
+    /// WebSocket clients served at once; the next is refused with 503.
+    #[arg(long, value_name = "N", default_value_t = crate::api::WS_MAX_CLIENTS)]
+    pub api_ws_max_clients: usize,
+    /// Mutating requests (and WebSocket upgrades) a second per client address, on average.
+    #[arg(long, value_name = "PER_S", default_value_t = crate::api::RateLimit::default().per_s)]
+    pub api_rate_limit: f64,
+    /// Mutating requests a client address may send at once before the rate applies.
+    #[arg(long, value_name = "N", default_value_t = crate::api::RateLimit::default().burst)]
+    pub api_rate_burst: u32,
+}
+
+/// Accepted `--api-ws-max-clients`.
+pub const API_WS_MAX_CLIENTS: Range = Range::closed(1.0, 100_000.0);
+/// Accepted `--api-rate-limit`, requests a second.
+pub const API_RATE_LIMIT: Range = Range::above(0.0, 1e6);
+/// Accepted `--api-rate-burst`.
+pub const API_RATE_BURST: Range = Range::closed(1.0, 1e6);
+
+impl ApiArgs {
+    pub fn validate(&self) -> anyhow::Result<()> {
+        check(
+            "--api-ws-max-clients",
+            self.api_ws_max_clients as f64,
+            API_WS_MAX_CLIENTS,
+        )?;
+        check("--api-rate-limit", self.api_rate_limit, API_RATE_LIMIT)?;
+        check(
+            "--api-rate-burst",
+            f64::from(self.api_rate_burst),
+            API_RATE_BURST,
+        )?;
+        Ok(())
+    }
 }
 
 /// Starts the API as the options and the configuration say; returns where it listens.
@@ -145,6 +182,12 @@ pub async fn start_api(service: &Service, args: &ApiArgs) -> anyhow::Result<Opti
         addr,
         token,
         cors_origin: cfg.api_cors_origin.clone(),
+        allowed_hosts: args.api_allow_host.clone(),
+        ws_max_clients: args.api_ws_max_clients,
+        rate_limit: Some(crate::api::RateLimit {
+            per_s: args.api_rate_limit,
+            burst: args.api_rate_burst,
+        }),
     };
     let bound = crate::api::serve(service.handle(), opts).await?;
     Ok(Some(bound))

@@ -60,6 +60,7 @@ impl RunArgs {
             check("--duration-s", d, DURATION)?;
         }
         check("--land-timeout-s", self.land_timeout_s, LAND_TIMEOUT)?;
+        self.api.validate()?;
         Ok(())
     }
 }

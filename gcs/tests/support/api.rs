@@ -21,7 +21,8 @@ pub struct Api {
     pub addr: SocketAddr,
     pub base: String,
     pub client: reqwest::Client,
-    /// Sent as `Authorization: Bearer` by [`Api::put`] and [`Api::post`] when set.
+    /// Sent as `Authorization: Bearer` by [`Api::get`], [`Api::put`] and [`Api::post`] when
+    /// set.
     pub token: Option<String>,
 }
 
@@ -33,7 +34,7 @@ pub struct Resp {
     pub body: Value,
 }
 
-/// Serves the API of `handle` on 127.0.0.1:0.
+/// Serves the API of `handle` on 127.0.0.1:0, without the rate limit.
 pub async fn serve_api(handle: ServiceHandle, token: Option<&str>) -> Api {
     serve_api_with(handle, token, None).await
 }
@@ -43,16 +44,27 @@ pub async fn serve_api_with(
     token: Option<&str>,
     cors_origin: Option<&str>,
 ) -> Api {
-    let addr = serve(
+    serve_api_opts(
         handle,
         ApiOptions {
             addr: "127.0.0.1:0".parse().unwrap(),
             token: token.map(str::to_string),
             cors_origin: cors_origin.map(str::to_string),
+            // These suites send hundreds of requests in seconds on purpose; the limit has its
+            // own tests in tests/api_security.rs.
+            rate_limit: None,
+            ..ApiOptions::default()
         },
     )
     .await
-    .expect("the API starts on loopback");
+}
+
+/// Serves the API of `handle` with `opts` (their `addr` should be on loopback, port 0).
+pub async fn serve_api_opts(handle: ServiceHandle, opts: ApiOptions) -> Api {
+    let token = opts.token.clone();
+    let addr = serve(handle, opts)
+        .await
+        .expect("the API starts on loopback");
     assert_ne!(addr.port(), 0, "serve returns the bound port");
     Api {
         addr,
@@ -61,7 +73,7 @@ pub async fn serve_api_with(
             .timeout(Duration::from_secs(60))
             .build()
             .unwrap(),
-        token: token.map(str::to_string),
+        token,
     }
 }
 
@@ -105,8 +117,10 @@ impl Api {
         }
     }
 
+    /// GET, with the token when [`Api::token`] is set.
     pub async fn get(&self, path: &str) -> Resp {
-        self.raw(Method::GET, path, None, None).await
+        self.raw(Method::GET, path, None, self.token.as_deref())
+            .await
     }
 
     /// GET that must answer 200 with JSON.
