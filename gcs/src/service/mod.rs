@@ -16,6 +16,7 @@
 //! - [`projection`]: the snapshot, CSV rows and GET answers projected from the tick's state.
 //! - [`outbox`]: the setpoint and its SET_ATTITUDE_TARGET.
 //! - [`runner`]: the tick on its own OS thread.
+//! - [`saturation`]: a disturbance estimate or thrust at its limit, reported with advice.
 //! - [`fleet`]: the phases as the tick last published them, for everyone else.
 //! - [`handle`]: [`ServiceHandle`], the one seam the CLI, the API and the tests use.
 //! - [`snapshot`]: the published state (API, WebSocket, status lines).
@@ -40,6 +41,7 @@ pub mod projection;
 pub mod record;
 pub mod requests;
 pub mod runner;
+pub mod saturation;
 pub mod signing;
 pub mod snapshot;
 pub mod stats;
