@@ -3,7 +3,6 @@
 
 use std::fmt;
 
-
 use super::translational::f_bound;
 
 /// Largest gain accepted (beyond it the law's numbers only lose precision).

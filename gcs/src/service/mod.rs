@@ -12,7 +12,8 @@
 //! - [`commands`]: COMMAND_LONG with its ack, retries and timeout, driven by the tick.
 //! - [`tick`]: the control tick ([`tick::Controller`]): telemetry, sequences, membership,
 //!   guard, the rate-mode law, setpoints; no sockets, no clock.
-//! - [`requests`]: the requests of the handle, checked and applied between ticks.
+//! - [`checks`]: a request's checks on a copy of the plan, off the control thread, pure.
+//! - [`requests`]: the requests of the handle, committed between ticks.
 //! - [`projection`]: the snapshot, CSV rows and GET answers projected from the tick's state.
 //! - [`outbox`]: the setpoint and its SET_ATTITUDE_TARGET.
 //! - [`runner`]: the tick on its own OS thread.
@@ -26,6 +27,7 @@
 //! - [`record`]: `--record`: the `.tlog` and the law's CSV.
 //! - [`signing`]: MAVLink 2 message signing: keys, signer, verifier (docs/signing.md).
 
+pub mod checks;
 pub mod commands;
 pub mod config;
 pub mod events;

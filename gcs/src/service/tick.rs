@@ -73,6 +73,8 @@ pub struct Controller {
     pub(crate) engaged: bool,
     was_blending: (bool, bool),
     pub(crate) graph_version: u64,
+    /// Bumped by every accepted change of gains or edges (the checks' stability is of those).
+    pub(crate) tuning_version: u64,
     /// Ever flew in the law, per vehicle (for the benchmarks' self-check).
     flew: Vec<bool>,
     /// Ticks run so far (the snapshot's `seq`).
@@ -114,12 +116,13 @@ impl Controller {
         for j in 0..n {
             law.set_active(j, false);
         }
-        let plan = FlightPlan::new(
+        let mut plan = FlightPlan::new(
             cfg.reference.clone(),
             cfg.accel_limit_mps2(),
             cfg.graph.names().to_vec(),
             cfg.graph.offsets().to_vec(),
         )?;
+        plan.set_max_transition_s(cfg.max_transition_s)?;
         let timing = Timing {
             telemetry_rate_hz: cfg.telemetry_rate_hz,
             warmup_s: cfg.setpoint_warmup_s,
@@ -159,6 +162,7 @@ impl Controller {
             engaged: false,
             was_blending: (false, false),
             graph_version: 0,
+            tuning_version: 0,
             flew: vec![false; n],
             ticks: 0,
             v_est: vec![None; n],
