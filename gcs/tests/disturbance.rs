@@ -465,11 +465,11 @@ fn with_the_estimate_wind_drag_mass_and_thrust_errors_are_rejected() {
 /// Gusts of 0.3 m/s std per axis with 2 s correlation, each vehicle its own, on equal vehicles
 /// with Table I's gains. Means over the last 30 s of the worst pair's formation error and the
 /// worst vehicle's velocity error, measured: the paper's law alone 0.83 m / 0.51 m/s, the
-/// constant model at 5 rad/s 0.36 m / 0.21 m/s, the ramp model at 8 rad/s 0.092 m / 0.107 m/s
-/// (50 Hz), and at 125 Hz the ramp model at its limit of 18 rad/s 0.043 m / 0.052 m/s: the
-/// issue's 5 cm is reached there, its 5 cm/s not quite. Both are reached with `ŝ` fed forward
-/// (`rate_feedforward`), 0.027 m / 0.048 m/s, and without it with k_d = 20 and every
-/// k_jk = 10, 0.034 m / 0.048 m/s (docs/disturbance.md §5).
+/// constant model at 5 rad/s 0.36 m / 0.21 m/s, the ramp model at its 50 Hz limit of 9 rad/s
+/// 0.080 m / 0.095 m/s, and at 125 Hz the ramp model at its limit of 18 rad/s 0.043 m /
+/// 0.053 m/s: the 5 cm is reached there, its 5 cm/s not quite. Both are reached with `ŝ`
+/// fed forward (`rate_feedforward`), 0.028 m / 0.048 m/s, and without it with k_d = 20 and
+/// every k_jk = 9.5, 0.034 m / 0.048 m/s (docs/disturbance.md §5).
 #[test]
 fn gusts_are_cut_by_the_constant_model_and_cut_again_by_the_ramp_model() {
     let gusts = WindConfig {
@@ -506,7 +506,8 @@ fn gusts_are_cut_by_the_constant_model_and_cut_again_by_the_ramp_model() {
             rate_hz,
         )
     };
-    let ramp = ramp_at(8.0, 50.0);
+    // Its limit at 50 Hz, 9 rad/s: 8 is refused there by the stability check (docs/stability.md).
+    let ramp = ramp_at(DisturbanceModel::Ramp.max_bandwidth_radps(50.0), 50.0);
     let fast_observer = ObserverConfig {
         bandwidth_radps: DisturbanceModel::Ramp.max_bandwidth_radps(125.0),
         max_mps2: 2.0,
@@ -521,14 +522,14 @@ fn gusts_are_cut_by_the_constant_model_and_cut_again_by_the_ramp_model() {
         }),
         125.0,
     );
-    // Stiffer formation gains than Table I's: k_d = 20 and every k_jk = 10.
+    // Stiffer formation gains than Table I's: k_d = 20 and every k_jk = 9.5 (10 is refused at 125 Hz by the stability check; 9.52 is its limit).
     let mut stiff_cfg = config_at(Some(fast_observer), false, 64.0, 125.0);
     stiff_cfg.gains.k_d = 20.0;
     let edges = stiff_cfg
         .graph
         .edges()
         .iter()
-        .map(|e| Edge { k: 10.0, ..*e })
+        .map(|e| Edge { k: 9.5, ..*e })
         .collect();
     stiff_cfg.graph = FormationGraph::new(
         stiff_cfg.graph.names().to_vec(),
@@ -549,7 +550,7 @@ fn gusts_are_cut_by_the_constant_model_and_cut_again_by_the_ramp_model() {
         ("ramp", &ramp),
         ("ramp at 18 rad/s and 125 Hz", &fast),
         ("the same with the rate feedforward", &fast_ff),
-        ("the same without it but k_d = 20, k_jk = 10", &stiff),
+        ("the same without it but k_d = 20, k_jk = 9.5", &stiff),
     ] {
         eprintln!(
             "gusts, {label}: mean over the last 30 s of the worst formation error {:.3} m (max {:.3}), of the worst velocity error {:.3} m/s (max {:.3})",

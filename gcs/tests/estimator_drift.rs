@@ -131,7 +131,9 @@ fn through_ekf2_like_drift_the_shipped_estimate_climbs_within_2_cm_per_s_and_fol
 }
 
 /// The configuration px4-sitl.toml shipped before: 50 Hz, the ramp model at 6 rad/s with
-/// 1.5 m/s², Table I's kθ1 = kθ2 = 2.
+/// 1.5 m/s², Table I's kθ1 = kθ2 = 2. The service now refuses it (6 rad/s is below what the
+/// stability check passes at 50 Hz for these gains); it is flown here anyway, past the check,
+/// to measure what the change of rate and bandwidth bought.
 #[test]
 fn the_shipped_rate_and_bandwidth_cut_the_measured_error_against_the_previous_ones() {
     let mut before = shipped();
@@ -144,7 +146,8 @@ fn the_shipped_rate_and_bandwidth_cut_the_measured_error_against_the_previous_on
         max_mps2: 1.5,
         ..before.observer.unwrap()
     });
-    before.check_derived().unwrap();
+    let refused = before.check_derived().unwrap_err();
+    assert_eq!(refused.key, "disturbance.bandwidth_radps", "{refused:?}");
     let old = fly(before, 1);
     let new = fly(shipped(), 1);
     eprintln!(

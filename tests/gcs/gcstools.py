@@ -48,17 +48,17 @@ def formation_error(p: dict) -> float:
     return worst
 
 
-def write_config(path: Path, address_of, replacements=()) -> Path:
-    """config/demo.toml with vehicle i's address replaced by `address_of(i)` (i from 0), and each
-    (old, new) of `replacements` applied once; fails if a pattern is missing, so a change of
-    demo.toml cannot silently turn a test into a no-op."""
-    text = DEMO_CONFIG.read_text()
+def write_config(path: Path, address_of, replacements=(), source: Path = DEMO_CONFIG) -> Path:
+    """`source` (config/demo.toml) with vehicle i's address replaced by `address_of(i)` (i from
+    0), and each (old, new) of `replacements` applied once; fails if a pattern is missing, so a
+    change of the shipped file cannot silently turn a test into a no-op."""
+    text = source.read_text()
     text, n = re.subn(
         r'"udpin:127\.0\.0\.1:1454(\d)"', lambda m: f'"{address_of(int(m.group(1)))}"', text
     )
-    assert n == 4, f"expected 4 vehicle addresses in {DEMO_CONFIG}, found {n}"
+    assert n == 4, f"expected 4 vehicle addresses in {source}, found {n}"
     for old, new in replacements:
-        assert old in text, f"{DEMO_CONFIG} no longer contains {old!r}"
+        assert old in text, f"{source} no longer contains {old!r}"
         text = text.replace(old, new, 1)
     path.write_text(text)
     return path
@@ -255,7 +255,8 @@ def _free_tcp_port(port_scheme) -> int:
 
 def start_flight(processes, sim_bin, gcs_bin, port_scheme, tmp_path: Path, name: str = "flight",
                  gcs_args=(), sim_args=(), land_timeout_s: float = 3.0, api: bool = True,
-                 truth_log: bool = False, truth_log_every: int = 5) -> Flight:
+                 truth_log: bool = False, truth_log_every: int = 5,
+                 config_source: Path = DEMO_CONFIG) -> Flight:
     """Starts the paper scenario and `gcs run` on it, on free ports of 127.0.0.1.
 
     The monitoring socket opens first so that no HEARTBEAT is missed. `land_timeout_s` is short
@@ -266,12 +267,14 @@ def start_flight(processes, sim_bin, gcs_bin, port_scheme, tmp_path: Path, name:
     `flight.api`) rather than on the default 127.0.0.1:8080, which another process may hold;
     skipped when `gcs_args` already has `--api` or `--no-api`. `truth_log`: the simulator writes
     its ground truth every `truth_log_every` physics steps (250 Hz) to a CSV, read as
-    `flight.truth`."""
+    `flight.truth`. `config_source`: the shipped configuration flown (its addresses moved to the
+    test's ports), written next to the test's other files."""
     ports = port_scheme(4)
     monitor = Monitor(ports.gcs_port)
     processes.on_teardown(monitor.close)
     config = write_config(
-        tmp_path / f"{name}.toml", lambda i: f"udpin:127.0.0.1:{ports.onboard_remote + i}"
+        tmp_path / f"{name}.toml", lambda i: f"udpin:127.0.0.1:{ports.onboard_remote + i}",
+        source=config_source,
     )
     gcs_args = [str(a) for a in gcs_args]
     client = None

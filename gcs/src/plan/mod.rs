@@ -71,6 +71,16 @@ pub fn preset_offsets(
     (a.iter().map(|&s| round_offsets(&slots[s])).collect(), a)
 }
 
+/// `x` as a person reads it back: plain below a million, else in exponent form (1e300, not 301
+/// digits).
+fn readable(x: f64) -> String {
+    if x.is_finite() && x.abs() < 1e6 {
+        format!("{x}")
+    } else {
+        format!("{x:e}")
+    }
+}
+
 /// Why a change of the plan is refused. Nothing changes on a refusal.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum PlanError {
@@ -84,8 +94,9 @@ pub enum PlanError {
     #[error("transition_s = {0} must be finite and >= 0")]
     BadDuration(f64),
     #[error(
-        "transition_s = {requested_s} s is longer than the maximum transition of {max_s} s \
-         (max_transition_s)"
+        "transition_s = {} s is longer than the longest transition allowed, max_transition_s = \
+         {max_s} s",
+        readable(*requested_s)
     )]
     TransitionTooLong { requested_s: f64, max_s: f64 },
     #[error(

@@ -110,6 +110,7 @@ struct RawService {
     ws_rate_hz: f64,
     min_separation_m: f64,
     max_transition_s: f64,
+    signing_key_file: Option<String>,
 }
 
 /// The `[safety]` section as written (docs/design.md §13.9): every key optional.
@@ -173,6 +174,7 @@ impl Default for RawService {
             ws_rate_hz: 20.0,
             min_separation_m: 1.0,
             max_transition_s: 600.0,
+            signing_key_file: None,
         }
     }
 }
@@ -214,6 +216,8 @@ struct RawVehicle {
     #[serde(default)]
     origin_ned_m: [f64; 3],
     offset_m: [f64; 3],
+    #[serde(default)]
+    signing_key_file: Option<String>,
 }
 
 fn default_component() -> i64 {
@@ -241,6 +245,9 @@ pub struct VehicleConfig {
     pub inertia_kgm2: Matrix3<f64>,
     /// Its local NED origin in the common frame: common = local + origin, m.
     pub origin_ned_m: Vector3<f64>,
+    /// MAVLink 2 signing key of its link: every frame sent is signed, and only frames signed
+    /// with it are read (docs/signing.md). `None`: unsigned, as PX4 before v1.17.
+    pub signing_key: Option<super::signing::SigningKey>,
 }
 
 /// The validated configuration.
@@ -396,14 +403,22 @@ pub mod ranges {
 }
 
 impl Config {
+    /// Reads and validates a configuration file; key files it names are found relative to its
+    /// directory.
     pub fn load(path: &Path) -> Result<Self, ConfigError> {
         let text = std::fs::read_to_string(path)
             .map_err(|e| bad(path.display().to_string(), e.to_string()))?;
-        Self::parse(&text)
+        let dir = path.parent().unwrap_or_else(|| Path::new("."));
+        Self::parse_in(&text, dir)
     }
 
-    /// Parses and validates a configuration text.
+    /// Parses and validates a configuration text (key files relative to the working directory).
     pub fn parse(text: &str) -> Result<Self, ConfigError> {
+        Self::parse_in(text, Path::new("."))
+    }
+
+    /// Parses and validates a configuration text whose relative paths are relative to `dir`.
+    pub fn parse_in(text: &str, dir: &Path) -> Result<Self, ConfigError> {
         let raw: RawFile = toml::from_str(text).map_err(|e| {
             let msg = e.message().to_string();
             let key = e
@@ -507,6 +522,21 @@ impl Config {
                 ));
             }
             let component_id = int_in(&key("component_id"), v.component_id, 1, 255)? as u8;
+            let signing_key = match v.signing_key_file.as_ref().or(s.signing_key_file.as_ref()) {
+                None => None,
+                Some(f) => {
+                    let which = if v.signing_key_file.is_some() {
+                        key("signing_key_file")
+                    } else {
+                        "service.signing_key_file".to_string()
+                    };
+                    let path = dir.join(f);
+                    Some(
+                        super::signing::SigningKey::load(&path)
+                            .map_err(|e| bad(which, e.to_string()))?,
+                    )
+                }
+            };
             let mass_kg = MASS_KG.check(&key("mass_kg"), v.mass_kg)?;
             let thrust_max_n = THRUST_MAX_N.check(&key("thrust_max_n"), v.thrust_max_n)?;
             let hover = mass_kg * gains.g_mps2;
@@ -549,6 +579,7 @@ impl Config {
                 thrust_max_n,
                 inertia_kgm2: Matrix3::from_diagonal(&Vector3::from(inertia)),
                 origin_ned_m: Vector3::from(v.origin_ned_m),
+                signing_key,
             });
             offsets.push((v.name.clone(), Vector3::from(v.offset_m)));
         }

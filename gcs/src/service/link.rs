@@ -21,6 +21,7 @@ use super::config::{LinkAddress, VehicleConfig};
 use super::events::{EventKind, Events};
 use super::frame::{encode, parse_datagram, FrameError};
 use super::record::Recorder;
+use super::signing::{SignatureDrops, Signer, SigningKey, Verdict, Verifier};
 use super::telemetry::{HeartbeatInfo, Store};
 
 /// How long a vehicle's address stays its link's only accepted source after its last valid
@@ -53,6 +54,9 @@ pub struct Link {
     gcs_system_id: u8,
     gcs_component_id: u8,
     recorder: Option<Arc<Recorder>>,
+    /// Signs every frame sent when the vehicle has a key (docs/signing.md).
+    signer: Option<Signer>,
+    key: Option<SigningKey>,
     pub counters: LinkCounters,
 }
 
@@ -107,6 +111,12 @@ impl Link {
             gcs_system_id,
             gcs_component_id,
             recorder,
+            // The link id is the vehicle's index: one stream per link, as the spec asks.
+            signer: v
+                .signing_key
+                .clone()
+                .map(|k| Signer::new(k, (index % 256) as u8)),
+            key: v.signing_key.clone(),
             counters: LinkCounters::default(),
         }))
     }
@@ -131,7 +141,10 @@ impl Link {
             sequence: self.seq.fetch_add(1, Ordering::Relaxed),
         };
         let mut raw = MAVLinkV2MessageRaw::new();
-        let bytes = encode(&mut raw, header, msg);
+        let bytes = match &self.signer {
+            Some(s) => s.encode(&mut raw, header, msg),
+            None => encode(&mut raw, header, msg),
+        };
         if let Some(r) = &self.recorder {
             r.frame(bytes);
         }
@@ -167,7 +180,8 @@ impl Link {
     /// Receives, validates and files every datagram (see [`Ingest`]).
     pub async fn receive_loop(self: Arc<Self>, store: Arc<Store>, events: Arc<Events>) {
         let mut buf = vec![0u8; 65_536];
-        let mut ingest = Ingest::new(self.index, &self.name, self.system_id, self.component_id);
+        let mut ingest = Ingest::new(self.index, &self.name, self.system_id, self.component_id)
+            .with_key(self.key.clone());
         // When the peer last sent a valid frame: while it is heard, datagrams from any other
         // address are someone else's (a second process with the same system id on the same
         // port, seen on a shared machine) and are dropped before they are read.
@@ -216,6 +230,9 @@ pub struct Ingest {
     system_id: u8,
     component_id: u8,
     connected: bool,
+    /// Checks every frame's signature when the vehicle has a key: an unsigned, wrongly signed
+    /// or replayed frame is dropped before anything reads it.
+    verifier: Option<Verifier>,
 }
 
 impl Ingest {
@@ -226,7 +243,14 @@ impl Ingest {
             system_id,
             component_id,
             connected: false,
+            verifier: None,
         }
+    }
+
+    /// With `key`, only frames signed with it get in (docs/signing.md).
+    pub fn with_key(mut self, key: Option<SigningKey>) -> Self {
+        self.verifier = key.map(Verifier::new);
+        self
     }
 
     /// Files one datagram received at `now` (COMMAND_ACKs go to the store's mailbox for the
@@ -256,6 +280,20 @@ impl Ingest {
                     return;
                 }
             };
+            if let Some(v) = &mut self.verifier {
+                let verdict = v.verify(bytes);
+                if verdict != Verdict::Ok {
+                    let mut drops = SignatureDrops::default();
+                    drops.count(verdict);
+                    tracing::trace!("{}: dropped a frame: {verdict:?}", self.name);
+                    store.count_drop(j, |d| {
+                        d.unsigned += drops.unsigned;
+                        d.bad_signature += drops.bad_signature;
+                        d.replayed += drops.replayed;
+                    });
+                    return;
+                }
+            }
             if frame.header.system_id != self.system_id as u32 {
                 store.count_drop(j, |d| d.wrong_system += 1);
                 return;
@@ -338,6 +376,7 @@ mod tests {
             thrust_max_n: 20.0,
             inertia_kgm2: Matrix3::identity(),
             origin_ned_m: Vector3::zeros(),
+            signing_key: None,
         };
         let link = Link::open(0, &v, 255, 190, None).await.unwrap();
         let to = link.local_addr().unwrap();

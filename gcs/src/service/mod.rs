@@ -453,7 +453,7 @@ impl std::fmt::Display for RunSummary {
         )?;
         write!(
             f,
-            "frames received {}, sent {}; dropped input: {} undecodable, {} unknown message, {} unknown value, {} wrong system, {} other source, {} non-finite, {} non-unit, {} out of order",
+            "frames received {}, sent {}; dropped input: {} undecodable, {} unknown message, {} unknown value, {} wrong system, {} other source, {} non-finite, {} non-unit, {} out of order, {} unsigned, {} bad signature, {} replayed",
             self.frames_received,
             self.frames_sent,
             self.dropped.undecodable,
@@ -463,7 +463,10 @@ impl std::fmt::Display for RunSummary {
             self.dropped.other_source,
             self.dropped.non_finite,
             self.dropped.non_unit,
-            self.dropped.out_of_order
+            self.dropped.out_of_order,
+            self.dropped.unsigned,
+            self.dropped.bad_signature,
+            self.dropped.replayed
         )
     }
 }

@@ -37,6 +37,12 @@ pub struct DropCounts {
     pub non_unit: u64,
     /// Samples older than one already held (reordered or duplicated).
     pub out_of_order: u64,
+    /// With signing on: frames without a signature (docs/signing.md).
+    pub unsigned: u64,
+    /// With signing on: frames whose signature the key does not give.
+    pub bad_signature: u64,
+    /// With signing on: correctly signed frames not newer than their stream's last.
+    pub replayed: u64,
 }
 
 impl DropCounts {
@@ -49,6 +55,9 @@ impl DropCounts {
             + self.non_finite
             + self.non_unit
             + self.out_of_order
+            + self.unsigned
+            + self.bad_signature
+            + self.replayed
     }
 
     /// Adds another vehicle's counts.
@@ -61,6 +70,9 @@ impl DropCounts {
         self.non_finite += o.non_finite;
         self.non_unit += o.non_unit;
         self.out_of_order += o.out_of_order;
+        self.unsigned += o.unsigned;
+        self.bad_signature += o.bad_signature;
+        self.replayed += o.replayed;
     }
 }
 

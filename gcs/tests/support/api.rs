@@ -427,6 +427,9 @@ pub const DROPPED_KEYS: &[&str] = &[
     "non_finite",
     "non_unit",
     "out_of_order",
+    "unsigned",
+    "bad_signature",
+    "replayed",
 ];
 
 /// Asserts that `v` is one vehicle of a flying formation, shaped as docs/api.md §3 says.

@@ -16,6 +16,7 @@ use gcs::service::fleet::{Fleet, Phase};
 use gcs::service::frame::{encode, parse_datagram};
 use gcs::service::handle::VehicleAction;
 use gcs::service::link::Ingest;
+use gcs::service::signing::Signer;
 use gcs::service::snapshot::{Snapshot, StatsView};
 use gcs::service::telemetry::{Store, VehicleSnapshot};
 use gcs::service::tick::{Controller, Wire};
@@ -56,6 +57,10 @@ pub struct LockstepFlight {
     pub events: Arc<Events>,
     pub cfg: Config,
     ingest: Vec<Ingest>,
+    /// Per vehicle: signs its setpoints and commands when it has a key, as the service's link.
+    signers: Vec<Option<Signer>>,
+    /// Per vehicle: the last frame delivered to it (a capture to replay).
+    last_delivered: Vec<Option<Vec<u8>>>,
     snap: Vec<VehicleSnapshot>,
     t0: Instant,
     steps_per_tick: u64,
@@ -110,7 +115,19 @@ impl LockstepFlight {
             .vehicles
             .iter()
             .enumerate()
-            .map(|(j, v)| Ingest::new(j, &v.name, v.system_id, v.component_id))
+            .map(|(j, v)| {
+                Ingest::new(j, &v.name, v.system_id, v.component_id).with_key(v.signing_key.clone())
+            })
+            .collect();
+        let signers = cfg
+            .vehicles
+            .iter()
+            .enumerate()
+            .map(|(j, v)| {
+                v.signing_key
+                    .clone()
+                    .map(|k| Signer::new(k, (j % 256) as u8))
+            })
             .collect();
         Self {
             sim,
@@ -120,6 +137,8 @@ impl LockstepFlight {
             events,
             cfg,
             ingest,
+            signers,
+            last_delivered: vec![None; n],
             snap: Vec::with_capacity(n),
             t0,
             steps_per_tick: steps.round() as u64,
@@ -210,7 +229,29 @@ impl LockstepFlight {
         {
             let (_, j, bytes) = self.uplink.pop_front().unwrap();
             let _ = self.sim.deliver(j, &bytes);
+            self.last_delivered[j] = Some(bytes);
         }
+    }
+
+    /// The last frame the service delivered to vehicle `j`, as it went on the wire.
+    pub fn last_delivered(&self, j: usize) -> Option<&[u8]> {
+        self.last_delivered[j].as_deref()
+    }
+
+    /// A datagram from someone else into vehicle `j`'s port (a forgery, a replay).
+    pub fn deliver_to_vehicle(&mut self, j: usize, bytes: &[u8]) {
+        let _ = self.sim.deliver(j, bytes);
+    }
+
+    /// A datagram from someone else into the service's socket of vehicle `j`.
+    pub fn deliver_to_service(&mut self, j: usize, bytes: &[u8]) {
+        let now = self.now();
+        self.ingest[j].datagram(bytes, now, &self.store, &self.events, None);
+    }
+
+    /// What the vehicles sent and the service has not read yet (see [`Self::step_plant_unread`]).
+    pub fn unread(&self) -> &[(usize, Vec<u8>)] {
+        &self.unread
     }
 
     /// One control tick now, `dt_s` after the previous one (as the service's loop would run it).
@@ -225,6 +266,7 @@ impl LockstepFlight {
             raw: &mut self.raw,
             seq: &mut self.seq,
             due_s: self.sim.t_s() + self.uplink_latency_s,
+            signers: &self.signers,
             system_id: self.cfg.gcs_system_id,
             component_id: self.cfg.gcs_component_id,
         };
@@ -472,6 +514,7 @@ struct Uplink<'a> {
     raw: &'a mut MAVLinkV2MessageRaw,
     seq: &'a mut u8,
     due_s: f64,
+    signers: &'a [Option<Signer>],
     system_id: u8,
     component_id: u8,
 }
@@ -484,7 +527,10 @@ impl Wire for Uplink<'_> {
             sequence: *self.seq,
         };
         *self.seq = self.seq.wrapping_add(1);
-        let bytes = encode(self.raw, header, msg).to_vec();
+        let bytes = match &self.signers[j] {
+            Some(s) => s.encode(self.raw, header, msg).to_vec(),
+            None => encode(self.raw, header, msg).to_vec(),
+        };
         self.queue.push_back((self.due_s, j, bytes));
         true
     }
