@@ -1300,8 +1300,9 @@ impl Machine {
                 Some(c) => format!("is holding ({}), not flying in the formation", c.name()),
                 None => format!("is {}, not flying in the formation", phase.name()),
             }),
-            // R25: resume a held vehicle, whoever held it: warm up, OFFBOARD, arm, engage.
-            (VehicleAction::Resume, State::Holding { .. }) => {
+            // R25: resume a held vehicle, whoever held it, or one still landing (the operator
+            // takes the landing back): warm up, OFFBOARD, arm, engage.
+            (VehicleAction::Resume, State::Holding { .. } | State::Landing { .. }) => {
                 self.supersede(out);
                 self.order = Some(action);
                 self.attempts = 0;
