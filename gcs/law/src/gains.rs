@@ -3,7 +3,7 @@
 
 use std::fmt;
 
-
+use super::design::TradeOff;
 use super::translational::f_bound;
 
 /// Largest gain accepted (beyond it the law's numbers only lose precision).
@@ -170,6 +170,9 @@ pub struct GainReport {
     pub cond26_margin_mps2: f64,
     pub thrust: Vec<ThrustCheck>,
     pub cond28: Condition28,
+    /// The gain design's trade-off for the configuration (docs/disturbance.md §7), when the
+    /// disturbance estimate is on and the service computed it.
+    pub trade_off: Option<TradeOff>,
 }
 
 impl GainReport {
@@ -211,6 +214,7 @@ impl GainReport {
             cond26_margin_mps2: gains.g_mps2 - fb,
             thrust,
             cond28: condition_28(gains, a),
+            trade_off: None,
         }
     }
 
@@ -321,6 +325,9 @@ impl fmt::Display for GainReport {
                 f,
                 "  (28) WARNING: L_p − L_v > σ1 T^b/m fails for every σ1 > 0 (L_p must exceed L_v)"
             )?,
+        }
+        if let Some(t) = &self.trade_off {
+            write!(f, "{t}")?;
         }
         Ok(())
     }

@@ -11,8 +11,11 @@
 //! - [`gains`]: the gains and the checker of (26), (16), (28).
 //! - [`reference`]: `v_d` and its derivatives, with C³ blends that keep (26).
 //! - [`stability`]: whether the closed loop is stable at the control rate, per gain and edge.
+//! - [`design`]: `kθ` and the disturbance estimate's settings chosen for the vehicles, and the
+//!   trade-off behind them.
 
 pub mod attitude;
+pub mod design;
 pub mod disturbance;
 pub mod extraction;
 pub mod formation;

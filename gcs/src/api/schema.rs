@@ -1,5 +1,5 @@
 //! OpenAPI schemas of the law's types that the API carries (`Gains`, `ReferenceKind`, the gain
-//! report). The law is a crate of its own with no HTTP documentation dependency, so its types
+//! report and its gain design's trade-off). The law is a crate of its own with no HTTP documentation dependency, so its types
 //! cannot derive `utoipa::ToSchema`; these mirrors describe the same JSON, and the test below
 //! proves it: every real value written by serde reads back into its mirror with unknown keys
 //! refused and writes out to the same JSON.
@@ -103,6 +103,107 @@ pub struct GainReport {
     pub cond26_margin_mps2: f64,
     pub thrust: Vec<ThrustCheck>,
     pub cond28: Condition28,
+    /// The gain design's trade-off for the configuration (docs/disturbance.md §7); null without
+    /// the disturbance estimate.
+    pub trade_off: Option<TradeOff>,
+}
+
+/// The disturbance estimate's model.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum DisturbanceModel {
+    Constant,
+    Ramp,
+}
+
+/// The designed values and how they sit against (26) and (16).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct GainDesign {
+    pub k_theta1: f64,
+    pub k_theta2: f64,
+    /// The estimate's limit (its authority), m/s².
+    pub max_mps2: f64,
+    pub model: DisturbanceModel,
+    pub bandwidth_radps: f64,
+    pub rate_feedforward: bool,
+    /// `reference.accel_margin` flown: the configured one, or higher where (16) binds.
+    pub accel_margin: f64,
+    /// The service's limit on `sup ‖v̇_d‖` with these values, m/s².
+    pub reference_limit_mps2: f64,
+    /// The reference's share the design kept, m/s².
+    pub reference_reserved_mps2: f64,
+    /// Room (26) leaves for `√3 (kθ1 + kθ2) + max_mps2`, m/s².
+    pub budget_26_mps2: f64,
+    /// Room (16) leaves for it, m/s².
+    pub budget_16_mps2: f64,
+    /// `"(26)"` or `"(16) <vehicle>"`.
+    pub binding: String,
+    /// The configuration keys the design chose.
+    pub designed: Vec<String>,
+    /// (16) per vehicle at the service's limit.
+    pub thrust: Vec<ThrustCheck>,
+    pub own_radius: f64,
+    pub coupled_radius: f64,
+}
+
+/// One candidate `kθ1 = kθ2` of the trade-off.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct KThetaRow {
+    pub k_theta: f64,
+    /// `1/kθ1`, s².
+    pub static_gain_s2: f64,
+    /// `ζ` of the θ loop.
+    pub damping: f64,
+    /// The largest `max_mps2` with the reference's share kept, m/s²; null: no room.
+    pub max_mps2: Option<f64>,
+    /// The reference's limit with the chosen `max_mps2` kept, m/s²; null: it does not fit.
+    pub reference_limit_mps2: Option<f64>,
+    /// (16) per vehicle there (empty when it does not fit).
+    pub thrust: Vec<ThrustCheck>,
+    pub covers_expected: Option<bool>,
+    /// RMS of θ per m/s² RMS of gust acceleration, m.
+    pub theta_rms_m_per_mps2: f64,
+    pub stable: bool,
+}
+
+/// What gust rejection a control rate and a bandwidth buy.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct GustRow {
+    pub rate_hz: f64,
+    pub model: DisturbanceModel,
+    pub bandwidth_radps: f64,
+    /// `|1 − G(j/τ)|` at the gusts' corner.
+    pub residual_at_corner: f64,
+    /// RMS of θ per m/s² RMS of gust acceleration, m.
+    pub theta_rms_m_per_mps2: f64,
+    /// The same as a fraction of what it is without the estimate.
+    pub fraction_left: f64,
+    pub stable: bool,
+}
+
+/// The gain design's trade-off table.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct TradeOff {
+    pub rate_hz: f64,
+    pub g_mps2: f64,
+    /// `reference.accel_margin` as configured.
+    pub accel_margin: f64,
+    pub thrust_margin: f64,
+    pub disturbance_margin: f64,
+    pub expected_mps2: Option<f64>,
+    pub k_theta_min: f64,
+    pub k_theta_max: f64,
+    pub bandwidth_cap_radps: f64,
+    pub gust_tau_s: f64,
+    pub design: GainDesign,
+    /// Whether the configuration flies the design (else it is what "auto" would choose).
+    pub applied: bool,
+    pub rows: Vec<KThetaRow>,
+    pub gusts: Vec<GustRow>,
 }
 
 #[cfg(test)]
@@ -144,5 +245,33 @@ mod tests {
         // The branch of (28) without σ1 (L_p ≤ L_v) has nulls where the other has numbers.
         let flat = law::Gains { l_p: 2.0, ..g };
         same_json::<GainReport>(&law::GainReport::new(&flat, 0.5, &vehicles));
+        // With the gain design's trade-off, for the px4-sih airframe with an expected
+        // disturbance (so that every optional field has a value) and the heavy one (rows that
+        // do not fit, with nulls).
+        let sitl = crate::service::Config::parse(&px4_sitl_with_autos()).unwrap();
+        let mut report = crate::service::gain_report(&sitl);
+        report.trade_off = crate::service::auto::trade_off_for(&sitl).unwrap();
+        let t = report.trade_off.as_ref().expect("the estimate is on");
+        assert!(t.applied && t.expected_mps2.is_some());
+        assert!(t.rows.iter().any(|r| r.reference_limit_mps2.is_none()));
+        same_json::<GainReport>(&report);
+    }
+
+    /// config/px4-sitl.toml with every value the design may choose left to it and an expected
+    /// disturbance.
+    fn px4_sitl_with_autos() -> String {
+        const SITL: &str = include_str!("../../../config/px4-sitl.toml");
+        SITL.lines()
+            .map(|l| {
+                let key = l.split('=').next().unwrap_or("").trim();
+                match key {
+                    "k_theta1" | "k_theta2" | "max_mps2" | "model" | "bandwidth_radps" => {
+                        format!("{key} = \"auto\"\n")
+                    }
+                    "enabled" => format!("{l}\nexpected_mps2 = 2.0\n"),
+                    _ => format!("{l}\n"),
+                }
+            })
+            .collect()
     }
 }

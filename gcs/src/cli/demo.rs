@@ -13,6 +13,7 @@ use vehicle_sim::{PortScheme, SimConfig, Simulator};
 
 use super::{check, ApiArgs, Exit, DURATION};
 use crate::law::{DisturbanceModel, ObserverConfig, ReferenceKind};
+use crate::service::auto::{self, DesignState};
 use crate::service::config::{LinkAddress, Range};
 use crate::service::handle::ReferenceRequest;
 use crate::service::{Config, Service, ServiceHandle, ServiceOptions};
@@ -77,6 +78,9 @@ const MAX_PORT_OFFSET: u32 = 40_000;
 const PAPER_GROUND_Z_M: f64 = 10.0;
 const PAPER_HOLD_AFTER_S: f64 = 60.0;
 const GROUND_HOLD_AFTER_S: f64 = 10.0;
+/// The disturbance the ground scenario's gains are designed for, m/s²: the quadrotor's drag
+/// (1 N/(m/s) per kg) at its 1 m/s climb.
+const GROUND_EXPECTED_MPS2: f64 = 1.0;
 
 /// The demo configuration with every link moved by `offset`.
 fn paper_config(offset: u32) -> anyhow::Result<Config> {
@@ -91,20 +95,21 @@ fn paper_config(offset: u32) -> anyhow::Result<Config> {
 }
 
 /// The ground scenario: the paper's graph and offsets on vehicle-sim's 1.5 kg quadrotors, each
-/// in its own local frame at its spawn point, climbing at 1 m/s. Built from the parsed demo
-/// configuration, so a change of the file's comments or layout cannot break it silently.
-fn ground_config(offset: u32, sim: &vehicle_sim::SimHandle) -> anyhow::Result<Config> {
+/// in its own local frame at its spawn point (`origins_ned_m`, the simulator's), climbing at
+/// 1 m/s. Built from the parsed demo configuration, so a change of the file's comments or layout
+/// cannot break it silently.
+pub fn ground_config(offset: u32, origins_ned_m: &[Vector3<f64>]) -> anyhow::Result<Config> {
     let mut cfg = paper_config(offset)?;
     let airframe = vehicle_sim::Airframe::quad();
     let p = &airframe.params;
     cfg.gains.g_mps2 = p.gravity_mps2;
     anyhow::ensure!(
-        sim.endpoints().len() == cfg.vehicles.len(),
+        origins_ned_m.len() == cfg.vehicles.len(),
         "the simulator has {} vehicles, the demo configuration {}",
-        sim.endpoints().len(),
+        origins_ned_m.len(),
         cfg.vehicles.len()
     );
-    for (v, e) in cfg.vehicles.iter_mut().zip(sim.endpoints()) {
+    for (v, origin) in cfg.vehicles.iter_mut().zip(origins_ned_m) {
         v.mass_kg = p.mass_kg;
         v.thrust_max_n = p.thrust_max_n;
         v.inertia_kgm2 = Matrix3::from_diagonal(&Vector3::new(
@@ -112,19 +117,30 @@ fn ground_config(offset: u32, sim: &vehicle_sim::SimHandle) -> anyhow::Result<Co
             p.inertia_kgm2[(1, 1)],
             p.inertia_kgm2[(2, 2)],
         ));
-        v.origin_ned_m = e.origin_ned_m;
+        v.origin_ned_m = *origin;
     }
     cfg.reference = ReferenceKind::Constant {
         velocity_mps: [0.0, 0.0, -1.0],
     };
     // The quadrotors have drag: without integral action the paper's law would climb at half
-    // of v_d (docs/disturbance.md), so the demo flies with the disturbance estimate.
+    // of v_d (docs/disturbance.md), so the demo flies with the disturbance estimate, its gains
+    // designed for the quadrotor as "auto" would (docs/disturbance.md §7).
     cfg.observer = Some(ObserverConfig {
-        bandwidth_radps: 3.0,
-        max_mps2: 1.5,
-        model: DisturbanceModel::Constant,
+        bandwidth_radps: 1.0,
+        max_mps2: 0.0,
+        model: DisturbanceModel::Ramp,
         rate_feedforward: false,
     });
+    cfg.design = DesignState {
+        k_theta: true,
+        max_mps2: true,
+        model: true,
+        bandwidth_radps: true,
+        accel_margin: cfg.accel_margin,
+        expected_mps2: Some(GROUND_EXPECTED_MPS2),
+        ..DesignState::default()
+    };
+    auto::redesign(&mut cfg).map_err(|e| anyhow::anyhow!("built-in ground demo config: {e}"))?;
     cfg.check_derived()
         .map_err(|e| anyhow::anyhow!("built-in ground demo config: {e}"))?;
     Ok(cfg)
@@ -165,8 +181,16 @@ pub fn main(args: DemoArgs) -> anyhow::Result<Exit> {
     })?;
     let config = match args.scenario {
         DemoScenario::Paper => paper_config(args.port_offset)?,
-        DemoScenario::Ground => ground_config(args.port_offset, &sim)?,
+        DemoScenario::Ground => {
+            let origins: Vec<Vector3<f64>> =
+                sim.endpoints().iter().map(|e| e.origin_ned_m).collect();
+            ground_config(args.port_offset, &origins)?
+        }
     };
+    let mut config = config;
+    if let Some(e) = crate::service::auto::fill_trade_off(&mut config) {
+        tracing::warn!("gain design: {e} (the configuration flies as written)");
+    }
     super::run::print_gain_report(&config);
     let hold_after_s = args.hold_after_s.unwrap_or(match args.scenario {
         DemoScenario::Paper => PAPER_HOLD_AFTER_S,

@@ -5,6 +5,7 @@
 //! and `gcs run` / `gcs demo` end with an [`Exit`] code that says how the flight went.
 
 pub mod demo;
+pub mod gains;
 pub mod paper;
 pub mod run;
 
@@ -30,7 +31,8 @@ use crate::service::Service;
         "Exit status of `run` and `demo`: 0 every vehicle flew and is down; 1 an error ",
         "(configuration, sockets, the law refused); 2 a command-line error; 3 a vehicle was ",
         "lost, failed or never flew (the others are down); 4 a landing was not confirmed ",
-        "(timeout, or a second Ctrl-C)."
+        "(timeout, or a second Ctrl-C). `gains`: 0 the configuration's gains pass its checks; 1 it ",
+        "cannot be read or its loop fails the stability check."
     )
 )]
 pub struct Cli {
@@ -48,6 +50,9 @@ pub enum Command {
     /// Reproduce the paper's Section VII offline (torque mode, Table I): CSV, Fig. 1, Fig. 2 and a
     /// summary.
     Paper(paper::PaperArgs),
+    /// Check a configuration's gains ((26), (16), (28), stability at its rate) and print the
+    /// gain design for its vehicles with its trade-off table; resolves "auto" values.
+    Gains(gains::GainsArgs),
 }
 
 /// How a flight ended, as the process's exit status.
@@ -72,6 +77,7 @@ pub fn main() -> std::process::ExitCode {
         Command::Run(args) => run::main(args),
         Command::Demo(args) => demo::main(args),
         Command::Paper(args) => paper::main(args).map(|()| Exit::Ok),
+        Command::Gains(args) => gains::main(args),
     };
     match result {
         Ok(exit) => std::process::ExitCode::from(exit as u8),

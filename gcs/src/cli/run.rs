@@ -81,6 +81,9 @@ pub fn main(args: RunArgs) -> anyhow::Result<Exit> {
         },
         args.api.api_token.is_some() || config.api_token_file.is_some(),
     )?;
+    if let Some(e) = crate::service::auto::fill_trade_off(&mut config) {
+        tracing::warn!("gain design: {e} (the configuration flies as written)");
+    }
     print_gain_report(&config);
     let rt = tokio::runtime::Runtime::new().context("starting the async runtime")?;
     rt.block_on(async move {

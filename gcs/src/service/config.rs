@@ -8,6 +8,7 @@ use std::path::Path;
 use nalgebra::{Matrix3, Vector3};
 use serde::Deserialize;
 
+use super::auto::{self, Auto, DesignState, RawGains};
 use super::guard::SafetyConfig;
 
 use crate::law::{
@@ -76,7 +77,7 @@ struct RawFile {
     service: RawService,
     #[serde(default)]
     reference: toml::Table,
-    gains: Option<Gains>,
+    gains: Option<RawGains>,
     disturbance: Option<RawDisturbance>,
     #[serde(default)]
     safety: RawSafety,
@@ -182,21 +183,27 @@ impl Default for RawService {
 struct RawDisturbance {
     enabled: bool,
     #[serde(default = "default_bandwidth")]
-    bandwidth_radps: f64,
+    bandwidth_radps: Auto<f64>,
     #[serde(default = "default_max_disturbance")]
-    max_mps2: f64,
-    #[serde(default)]
-    model: DisturbanceModel,
+    max_mps2: Auto<f64>,
+    #[serde(default = "default_model")]
+    model: Auto<DisturbanceModel>,
     #[serde(default)]
     rate_feedforward: bool,
+    /// The largest disturbance expected, m/s²: what an `"auto"` `max_mps2` must cover.
+    expected_mps2: Option<f64>,
 }
 
-fn default_bandwidth() -> f64 {
-    3.0
+fn default_bandwidth() -> Auto<f64> {
+    Auto::Given(3.0)
 }
 
-fn default_max_disturbance() -> f64 {
-    1.5
+fn default_max_disturbance() -> Auto<f64> {
+    Auto::Given(1.5)
+}
+
+fn default_model() -> Auto<DisturbanceModel> {
+    Auto::Given(DisturbanceModel::Constant)
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -283,6 +290,8 @@ pub struct Config {
     pub land_timeout_s: f64,
     /// The safety guard's limits.
     pub safety: SafetyConfig,
+    /// What the gain design chose for `"auto"` values, and its trade-off (docs/disturbance.md §7).
+    pub design: DesignState,
 }
 
 /// An accepted range of a number: `lo` (open or closed) to `hi` (closed).
@@ -467,18 +476,44 @@ impl Config {
         };
         let api_token_file = s.api_token_file.map(std::path::PathBuf::from);
 
-        let gains = raw.gains.unwrap_or_else(Gains::paper);
+        let (mut gains, k_theta_auto) = match &raw.gains {
+            Some(g) => g.gains()?,
+            None => (Gains::paper(), false),
+        };
         gains.validate().map_err(|e| bad("gains", e.to_string()))?;
-        let observer = match raw.disturbance {
+        let mut design = DesignState {
+            k_theta: k_theta_auto,
+            ..DesignState::default()
+        };
+        let mut observer = match raw.disturbance {
             Some(d) if d.enabled => {
+                design.max_mps2 = d.max_mps2.is_auto();
+                design.model = d.model.is_auto();
+                design.bandwidth_radps = d.bandwidth_radps.is_auto();
+                if let Some(e) = d.expected_mps2 {
+                    if !(e.is_finite() && (0.0..gains.g_mps2).contains(&e)) {
+                        return Err(bad(
+                            "disturbance.expected_mps2",
+                            format!(
+                                "must be a finite number in [0, g = {}), got {e}",
+                                gains.g_mps2
+                            ),
+                        ));
+                    }
+                }
+                design.expected_mps2 = d.expected_mps2;
+                // Stand-ins for "auto" (valid ones) until the design replaces them; a model's
+                // bandwidth can be checked only once the model is known.
                 let o = ObserverConfig {
-                    bandwidth_radps: d.bandwidth_radps,
-                    max_mps2: d.max_mps2,
-                    model: d.model,
+                    bandwidth_radps: d.bandwidth_radps.given().unwrap_or(1.0),
+                    max_mps2: d.max_mps2.given().unwrap_or(0.0),
+                    model: d.model.given().unwrap_or(DisturbanceModel::Ramp),
                     rate_feedforward: d.rate_feedforward,
                 };
-                o.validate(gains.g_mps2, rate_hz)
-                    .map_err(|e| bad("disturbance", e.to_string()))?;
+                if !design.model {
+                    o.validate(gains.g_mps2, rate_hz)
+                        .map_err(|e| bad("disturbance", e.to_string()))?;
+                }
                 Some(o)
             }
             _ => None,
@@ -587,13 +622,24 @@ impl Config {
                 .or_else(|| v.as_integer().map(|i| i as f64))
                 .ok_or_else(|| bad("reference.accel_margin", "must be a number"))?,
         };
-        let accel_margin = ACCEL_MARGIN.check("reference.accel_margin", accel_margin)?;
+        let mut accel_margin = ACCEL_MARGIN.check("reference.accel_margin", accel_margin)?;
         let reference = if table.is_empty() {
             ReferenceKind::Hold
         } else {
             ReferenceKind::deserialize(toml::Value::Table(table))
                 .map_err(|e| bad("reference", e.message().to_string()))?
         };
+        design.accel_margin = accel_margin;
+        auto::resolve(
+            &mut design,
+            &mut gains,
+            &mut observer,
+            &mut accel_margin,
+            &vehicles,
+            &graph,
+            rate_hz,
+            &reference,
+        )?;
         let limit = accel_limit(&gains, observer.as_ref(), accel_margin);
         if limit <= 0.0 {
             return Err(bad(
@@ -661,6 +707,7 @@ impl Config {
             max_transition_s,
             land_timeout_s: 180.0,
             safety,
+            design,
         })
     }
 

@@ -25,6 +25,7 @@
 //! - [`record`]: `--record`: the `.tlog` and the law's CSV.
 //! - [`signing`]: MAVLink 2 message signing: keys, signer, verifier (docs/signing.md).
 
+pub mod auto;
 pub mod commands;
 pub mod config;
 pub mod events;
@@ -128,6 +129,11 @@ impl Service {
         let start = Instant::now();
         let n = config.vehicles.len();
         config.land_timeout_s = opts.land_timeout_s;
+        // The gain design's table for GET /api/gains: a few stability checks, before the tick
+        // runs (the tick must not wait on them).
+        if let Some(e) = auto::fill_trade_off(&mut config) {
+            tracing::warn!("gain design: {e} (the configuration flies as written)");
+        }
         let recorder = match &opts.record_dir {
             Some(dir) => {
                 let (r, h) = Recorder::start(dir)

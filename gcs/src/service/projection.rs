@@ -49,7 +49,8 @@ pub(crate) fn edge_views(g: &FormationGraph) -> Vec<EdgeView> {
 }
 
 /// The gain check for gains `g` on `cfg`'s vehicles: at the fastest reference the service
-/// accepts, with the disturbance compensation's thrust share added to `T^b`.
+/// accepts, with the disturbance compensation's thrust share added to `T^b`, and the gain
+/// design's trade-off computed at start.
 pub fn gain_report_for(g: &Gains, cfg: &Config) -> GainReport {
     let vehicles: Vec<(String, f64, f64)> = cfg
         .vehicles
@@ -58,7 +59,9 @@ pub fn gain_report_for(g: &Gains, cfg: &Config) -> GainReport {
         .collect();
     let limit = accel_limit(g, cfg.observer.as_ref(), cfg.accel_margin);
     let extra = cfg.observer.map_or(0.0, |o| o.max_mps2);
-    GainReport::new_with_compensation(g, limit.max(0.0), extra, &vehicles)
+    let mut report = GainReport::new_with_compensation(g, limit.max(0.0), extra, &vehicles);
+    report.trade_off = cfg.design.trade_off.clone();
+    report
 }
 
 /// The published state before the first tick.
