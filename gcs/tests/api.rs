@@ -27,6 +27,7 @@ const ROUTES: &[(&str, &[&str])] = &[
     ("/api/formation", &["get", "put"]),
     ("/api/reference", &["get", "put"]),
     ("/api/gains", &["get", "put"]),
+    ("/api/transition/cancel", &["post"]),
     ("/api/vehicles/{name}/{action}", &["post"]),
     ("/api/fleet/{action}", &["post"]),
     ("/api/events", &["get"]),
@@ -305,7 +306,15 @@ async fn every_endpoint_answers_on_a_flying_formation() {
         )
         .await;
     assert_eq!(r.status, StatusCode::OK, "{:?}", r.body);
-    assert_eq!(r.body, json!({"reference": new_ref, "transition_s": 4.0}));
+    assert_eq!(
+        keys(&r.body),
+        set(&["reference", "transition_s", "start_law_s"])
+    );
+    assert_eq!(r.body["reference"], new_ref);
+    assert_eq!(r.body["transition_s"], 4.0);
+    // It starts a tick or two after the check, at the earliest at the law time it was asked.
+    let start = number(&r.body["start_law_s"], "start_law_s");
+    assert!(start > 0.0, "{start}");
     let rf2 = api.get_ok("/api/reference").await;
     assert_eq!(rf2["reference"], new_ref);
     assert_eq!(rf2["transition"]["duration_s"], 4.0);
@@ -339,9 +348,12 @@ async fn every_endpoint_answers_on_a_flying_formation() {
             "min_transition_s",
             "min_pair_distance_m",
             "closest_pair",
-            "edges"
+            "edges",
+            "unchanged",
+            "start_law_s"
         ])
     );
+    assert_eq!(a["unchanged"], false);
     let slots: BTreeSet<u64> = NAMES
         .iter()
         .map(|n| a["assignment"][n].as_u64().unwrap())
@@ -1048,9 +1060,9 @@ async fn with_a_token_every_mutation_and_the_websocket_need_it() {
 
     let f = start(demo_config_ephemeral(), |_| {}).await;
     let mut api = serve_api(f.handle.clone(), Some("s3cret")).await;
+    api.until_all_flying().await;
     // Requests below choose their token explicitly.
     api.token = None;
-    api.until_all_flying().await;
 
     let h = api.get_ok("/api/health").await;
     assert_eq!(h["auth_required"], true);

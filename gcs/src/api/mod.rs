@@ -99,6 +99,7 @@ pub fn check_exposure(addr: Option<SocketAddr>, has_token: bool) -> anyhow::Resu
         routes::set_reference,
         routes::gains,
         routes::set_gains,
+        routes::cancel_transition,
         routes::vehicle_command,
         routes::fleet_command,
         routes::events,
@@ -159,6 +160,7 @@ pub fn router(
             get(routes::reference).put(routes::set_reference),
         )
         .route("/api/gains", get(routes::gains).put(routes::set_gains))
+        .route("/api/transition/cancel", post(routes::cancel_transition))
         .route("/api/events", get(routes::events))
         .route("/api/openapi.json", get(openapi_json))
         .route("/api/ws", get(ws::upgrade))
@@ -250,6 +252,7 @@ mod tests {
             "/api/formation",
             "/api/reference",
             "/api/gains",
+            "/api/transition/cancel",
             "/api/events",
             "/api/openapi.json",
             "/api/ws",

@@ -9,9 +9,9 @@ use serde::{Deserialize, Serialize};
 use super::error::{ApiError, ApiJson, ErrorBody};
 use crate::service::events::Event;
 use crate::service::handle::{
-    CommandOutcome, FleetOutcome, FormationAnswer, FormationRequest, FormationState, GainsPatch,
-    GainsState, Health, ReferenceAnswer, ReferenceRequest, ReferenceState, ServiceHandle,
-    VehicleAction,
+    CancelAnswer, CancelRequest, CommandOutcome, FleetOutcome, FormationAnswer, FormationRequest,
+    FormationState, GainsPatch, GainsState, Health, ReferenceAnswer, ReferenceRequest,
+    ReferenceState, ServiceHandle, VehicleAction,
 };
 use crate::service::snapshot::{Snapshot, VehicleView};
 
@@ -113,6 +113,24 @@ pub async fn set_gains(
     ApiJson(patch): ApiJson<GainsPatch>,
 ) -> ApiResult<GainsState> {
     Ok(Json(h.set_gains(patch).await?))
+}
+
+#[utoipa::path(
+    post,
+    path = "/api/transition/cancel",
+    request_body = CancelRequest,
+    responses(
+        (status = 200, body = CancelAnswer),
+        (status = 400, body = ErrorBody),
+        (status = 409, body = ErrorBody),
+        (status = 422, body = ErrorBody)
+    )
+)]
+pub async fn cancel_transition(
+    State(h): State<ServiceHandle>,
+    ApiJson(req): ApiJson<CancelRequest>,
+) -> ApiResult<CancelAnswer> {
+    Ok(Json(h.cancel_transition(req).await?))
 }
 
 fn action(s: &str, allowed: &[VehicleAction]) -> Result<VehicleAction, ApiError> {

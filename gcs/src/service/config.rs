@@ -388,7 +388,8 @@ pub mod ranges {
         crate::law::graph::MAX_OFFSET_M,
     );
     pub const EDGE_K: Range = Range::above(0.0, crate::law::graph::MAX_GAIN);
-    pub const MAX_TRANSITION_S: Range = Range::above(0.0, 86_400.0);
+    pub const MAX_TRANSITION_S: Range =
+        Range::above(0.0, crate::law::reference::LONGEST_MAX_TRANSITION_S);
     pub const SAFETY_SPEED_MPS: Range = Range::above(0.0, 200.0);
     pub const SAFETY_TILT_DEG: Range = Range::above(0.0, 90.0);
     pub const SAFETY_ALTITUDE_M: Range = Range::closed(-1e5, 1e5);
@@ -653,6 +654,15 @@ impl Config {
         }
         ReferenceGenerator::new(reference.clone(), limit)
             .map_err(|e| bad("reference", e.to_string()))?;
+        let models: Vec<VehicleModel> = vehicles
+            .iter()
+            .map(|v| VehicleModel {
+                mass_kg: v.mass_kg,
+                inertia_kgm2: v.inertia_kgm2,
+                thrust_max_n: v.thrust_max_n,
+            })
+            .collect();
+        check_stability(&gains, &graph, &models, observer.as_ref(), rate_hz)?;
         if safety.enabled {
             if min_separation_m > 0.0 && safety.min_separation_m > min_separation_m {
                 return Err(bad(
@@ -664,8 +674,8 @@ impl Config {
                     ),
                 ));
             }
-            let sup = super::requests::sup_speed_mps(&reference);
-            let share = super::requests::REFERENCE_SPEED_SHARE;
+            let sup = super::checks::sup_speed_mps(&reference);
+            let share = super::checks::REFERENCE_SPEED_SHARE;
             if sup > share * safety.max_speed_mps {
                 return Err(bad(
                     "reference",
@@ -742,6 +752,13 @@ impl Config {
         }
         ReferenceGenerator::new(self.reference.clone(), limit)
             .map_err(|e| bad("reference", e.to_string()))?;
+        check_stability(
+            &self.gains,
+            &self.graph,
+            &self.models(),
+            self.observer.as_ref(),
+            self.rate_hz,
+        )?;
         Ok(())
     }
 
@@ -766,6 +783,30 @@ impl Config {
     pub fn edges(&self) -> &[Edge] {
         self.graph.edges()
     }
+}
+
+/// The law's discrete-time stability at the control rate (docs/stability.md): the gains, the
+/// edge weights and the estimate's bandwidth together, refused naming the one at fault.
+fn check_stability(
+    gains: &Gains,
+    graph: &FormationGraph,
+    models: &[VehicleModel],
+    observer: Option<&ObserverConfig>,
+    rate_hz: f64,
+) -> Result<(), ConfigError> {
+    use crate::law::stability::{check, Parameter};
+    check(gains, graph, models, observer, rate_hz)
+        .map(|_| ())
+        .map_err(|e| {
+            let key = match &e.parameter {
+                Parameter::Gain(name) => format!("gains.{name}"),
+                Parameter::Edge { a, b } => format!("edge ({a}-{b}).k"),
+                Parameter::AllEdges => "edge".into(),
+                Parameter::Bandwidth => "disturbance.bandwidth_radps".into(),
+                Parameter::Setup => "service.rate_hz".into(),
+            };
+            bad(key, e.to_string())
+        })
 }
 
 fn parse_safety(r: &RawSafety) -> Result<SafetyConfig, ConfigError> {

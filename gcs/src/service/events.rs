@@ -45,6 +45,15 @@ pub enum EventKind {
         /// Who took it out, and so who may bring it back.
         cause: super::machine::HoldCause,
     },
+    /// A vehicle's disturbance estimate or thrust has sat at its limit for a second.
+    Saturated {
+        /// `disturbance` or `thrust`.
+        what: String,
+        /// m/s² for the estimate, N for the thrust asked for.
+        value: f64,
+        limit: f64,
+        advice: String,
+    },
     /// The safety guard found a vehicle beyond a limit and took it out.
     SafetyBreach {
         rule: String,
@@ -112,6 +121,7 @@ fn log(ev: &Event) {
         | EventKind::LawError { .. }
         | EventKind::Stall { .. }
         | EventKind::SafetyBreach { .. }
+        | EventKind::Saturated { .. }
         | EventKind::ThrustClamped { .. } => {
             tracing::warn!(target: "gcs::events", "{who}: {:?}", ev.kind)
         }

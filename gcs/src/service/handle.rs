@@ -83,6 +83,8 @@ pub struct ReferenceAnswer {
     #[schema(value_type = crate::api::schema::ReferenceKind)]
     pub reference: ReferenceKind,
     pub transition_s: f64,
+    /// Law time the blend starts, s.
+    pub start_law_s: f64,
 }
 
 /// `GET /api/reference`.
@@ -115,6 +117,82 @@ pub struct FormationRequest {
     pub force: bool,
 }
 
+impl FormationRequest {
+    /// The request's shape checked against the vehicles `names` (pure): the change as the
+    /// control thread applies it, and the preset still to be placed (with its spacing) once
+    /// the current offsets are known.
+    pub fn to_spec(
+        &self,
+        names: &[String],
+    ) -> Result<(FormationChangeSpec, Option<(Preset, Option<f64>)>), ServiceError> {
+        let bad = |field: &str, reason: String| {
+            Err(ServiceError::new(ErrorKind::Unprocessable, field, reason))
+        };
+        if self.preset.is_some() && self.offsets_m.is_some() {
+            return Err(ServiceError::new(
+                ErrorKind::BadRequest,
+                "preset",
+                "give either a preset or offsets_m, not both",
+            ));
+        }
+        if self.preset.is_none() && self.offsets_m.is_none() && self.edges.is_none() {
+            return Err(ServiceError::new(
+                ErrorKind::BadRequest,
+                "formation",
+                "nothing to change: give a preset, offsets_m or edges",
+            ));
+        }
+        if self.spacing_m.is_some() && self.preset.is_none() {
+            return Err(ServiceError::new(
+                ErrorKind::BadRequest,
+                "spacing_m",
+                "spacing_m applies to a preset only",
+            ));
+        }
+        if let Some(s) = self.spacing_m {
+            if !(s.is_finite() && s > 0.0 && s <= crate::law::graph::MAX_OFFSET_M) {
+                return bad(
+                    "spacing_m",
+                    format!("must be a finite number in (0, 10000], got {s}"),
+                );
+            }
+        }
+        let mut spec = FormationChangeSpec {
+            offsets_m: None,
+            edges: self.edges.clone(),
+            transition_s: self.transition_s,
+            force: self.force,
+            assignment: None,
+        };
+        if let Some(map) = &self.offsets_m {
+            let mut out = vec![None; names.len()];
+            for (name, d) in map {
+                let Some(j) = names.iter().position(|n| n == name) else {
+                    return bad(
+                        &format!("offsets_m.{name}"),
+                        format!("unknown vehicle '{name}'; known: {}", names.join(", ")),
+                    );
+                };
+                if !d.iter().all(|x| x.is_finite()) {
+                    return bad(
+                        &format!("offsets_m.{name}"),
+                        "offsets must be finite".into(),
+                    );
+                }
+                out[j] = Some(V3::from(*d));
+            }
+            if let Some(j) = out.iter().position(Option::is_none) {
+                return bad(
+                    "offsets_m",
+                    format!("every vehicle needs an offset; '{}' has none", names[j]),
+                );
+            }
+            spec.offsets_m = Some(out.into_iter().map(|d| d.unwrap_or_default()).collect());
+        }
+        Ok((spec, self.preset.map(|p| (p, self.spacing_m))))
+    }
+}
+
 /// What a formation change did.
 #[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
 pub struct FormationAnswer {
@@ -127,6 +205,31 @@ pub struct FormationAnswer {
     pub min_pair_distance_m: Option<f64>,
     pub closest_pair: Option<[String; 2]>,
     pub edges: Vec<EdgeView>,
+    /// The offsets asked for are those held: nothing starts.
+    pub unchanged: bool,
+    /// Law time the transition starts (a tick or two after the request was checked), s.
+    pub start_law_s: f64,
+}
+
+/// `POST /api/transition/cancel`: stop a formation or reference transition under way.
+#[derive(Debug, Clone, PartialEq, Default, Deserialize, Serialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct CancelRequest {
+    /// `formation`, `reference` or `all` (default: whatever is in a transition).
+    pub what: Option<String>,
+    /// `hold` (default): come to rest where the transition is; `revert`: go back to what was
+    /// held before it. Either by the shortest blend that keeps (26), at least 1 s.
+    #[schema(value_type = Option<String>)]
+    pub mode: Option<crate::law::reference::CancelMode>,
+}
+
+/// What a cancel did.
+#[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
+pub struct CancelAnswer {
+    /// The formation's cancel: the offsets it comes to and over how long.
+    pub formation: Option<FormationAnswer>,
+    /// The reference's cancel.
+    pub reference: Option<ReferenceAnswer>,
 }
 
 /// `GET /api/formation`.
@@ -268,18 +371,6 @@ pub(crate) type Pending = oneshot::Receiver<CommandOutcome>;
 /// Requests to the control task.
 #[derive(Debug)]
 pub(crate) enum Request {
-    SetReference {
-        req: ReferenceRequest,
-        reply: Reply<ReferenceAnswer>,
-    },
-    SetFormation {
-        spec: FormationChangeSpec,
-        reply: Reply<FormationAnswer>,
-    },
-    SetGains {
-        patch: GainsPatch,
-        reply: Reply<GainsState>,
-    },
     GetFormation {
         reply: oneshot::Sender<FormationState>,
     },
@@ -302,7 +393,39 @@ pub(crate) enum Request {
     TaskFailed {
         vehicle: usize,
     },
+    /// The plan and the tuning as they are, for a check off the control thread.
+    View {
+        reply: oneshot::Sender<super::checks::PlanView>,
+    },
+    CommitFormation {
+        planned: super::checks::PlannedFormation,
+        reply: oneshot::Sender<Commit<FormationAnswer>>,
+    },
+    CommitReference {
+        planned: crate::plan::ReferenceChange,
+        reply: oneshot::Sender<Commit<ReferenceAnswer>>,
+    },
+    CommitGains {
+        planned: super::checks::PlannedGains,
+        reply: oneshot::Sender<Commit<GainsState>>,
+    },
+    CommitCancel {
+        planned: super::checks::PlannedCancel,
+        reply: oneshot::Sender<Commit<CancelAnswer>>,
+    },
 }
+
+/// How a commit of a checked change ended.
+#[derive(Debug)]
+pub(crate) enum Commit<T> {
+    Done(T),
+    Refused(ServiceError),
+    /// The plan or the tuning changed while the check ran: check again.
+    Replan,
+}
+
+/// How many times a request is checked again when the plan keeps changing under it.
+const REPLANS: u32 = 4;
 
 /// What the handle knows without asking the control task.
 #[derive(Debug)]
@@ -395,12 +518,68 @@ impl ServiceHandle {
         rx.await.map_err(|_| ServiceError::stopped())
     }
 
+    /// Checks a change off the control thread on a view of the plan, then commits it at a
+    /// tick boundary; checked again (a little later in law time) when the plan changed meanwhile.
+    async fn plan_and_commit<P: Send + 'static, T>(
+        &self,
+        check: impl Fn(&super::checks::PlanView, f64) -> Result<P, ServiceError>
+            + Send
+            + Sync
+            + Clone
+            + 'static,
+        commit: impl Fn(P, oneshot::Sender<Commit<T>>) -> Request,
+    ) -> Result<T, ServiceError> {
+        let period_s = 1.0 / self.info.rate_hz;
+        for attempt in 0..REPLANS {
+            let view = self.ask(|reply| Request::View { reply }).await?;
+            // Law time moves on while the check runs: start the change a few ticks ahead (at
+            // once before the formation engages, when law time stands still).
+            let lead_s = if view.engaged {
+                2.0 * period_s * f64::from(1u32 << attempt)
+            } else {
+                0.0
+            };
+            let t_start_s = view.t_law_s + lead_s;
+            let check = check.clone();
+            let planned = tokio::task::spawn_blocking(move || check(&view, t_start_s))
+                .await
+                .map_err(|e| {
+                    ServiceError::new(ErrorKind::Unavailable, "service", e.to_string())
+                })??;
+            match self.ask(|reply| commit(planned, reply)).await? {
+                Commit::Done(t) => return Ok(t),
+                Commit::Refused(e) => return Err(e),
+                Commit::Replan => continue,
+            }
+        }
+        Err(ServiceError::new(
+            ErrorKind::Conflict,
+            "plan",
+            format!("the plan changed {REPLANS} times while this request was checked; try again"),
+        ))
+    }
+
     pub async fn set_reference(
         &self,
         req: ReferenceRequest,
     ) -> Result<ReferenceAnswer, ServiceError> {
-        self.ask(|reply| Request::SetReference { req, reply })
-            .await?
+        self.plan_and_commit(
+            move |view, t| super::checks::plan_reference(view, &req, t),
+            |planned, reply| Request::CommitReference { planned, reply },
+        )
+        .await
+    }
+
+    /// Cancels a transition under way (`POST /api/transition/cancel`).
+    pub async fn cancel_transition(
+        &self,
+        req: CancelRequest,
+    ) -> Result<CancelAnswer, ServiceError> {
+        self.plan_and_commit(
+            move |view, t| super::checks::plan_cancel(view, &req, t),
+            |planned, reply| Request::CommitCancel { planned, reply },
+        )
+        .await
     }
 
     pub async fn reference(&self) -> Result<ReferenceState, ServiceError> {
@@ -416,98 +595,35 @@ impl ServiceHandle {
     }
 
     pub async fn set_gains(&self, patch: GainsPatch) -> Result<GainsState, ServiceError> {
-        self.ask(|reply| Request::SetGains { patch, reply }).await?
+        self.plan_and_commit(
+            move |view, _| super::checks::plan_gains(view, &patch),
+            |planned, reply| Request::CommitGains { planned, reply },
+        )
+        .await
     }
 
     /// Changes the formation: a preset is generated for the current vehicles and assigned by
-    /// least squared displacement (off the control task: O(n³)), then applied like explicit
-    /// offsets.
+    /// least squared displacement, then checked like explicit offsets; all of it off the control
+    /// thread (the assignment is O(n³)).
     pub async fn set_formation(
         &self,
         req: FormationRequest,
     ) -> Result<FormationAnswer, ServiceError> {
-        let names = &self.info.names;
-        let bad = |field: &str, reason: String| {
-            Err(ServiceError::new(ErrorKind::Unprocessable, field, reason))
-        };
-        if req.preset.is_some() && req.offsets_m.is_some() {
-            return Err(ServiceError::new(
-                ErrorKind::BadRequest,
-                "preset",
-                "give either a preset or offsets_m, not both",
-            ));
-        }
-        if req.preset.is_none() && req.offsets_m.is_none() && req.edges.is_none() {
-            return Err(ServiceError::new(
-                ErrorKind::BadRequest,
-                "formation",
-                "nothing to change: give a preset, offsets_m or edges",
-            ));
-        }
-        if req.spacing_m.is_some() && req.preset.is_none() {
-            return Err(ServiceError::new(
-                ErrorKind::BadRequest,
-                "spacing_m",
-                "spacing_m applies to a preset only",
-            ));
-        }
-        let mut spec = FormationChangeSpec {
-            offsets_m: None,
-            edges: req.edges.clone(),
-            transition_s: req.transition_s,
-            force: req.force,
-            assignment: None,
-        };
-        if let Some(map) = &req.offsets_m {
-            let mut out = vec![None; names.len()];
-            for (name, d) in map {
-                let Some(j) = names.iter().position(|n| n == name) else {
-                    return bad(
-                        &format!("offsets_m.{name}"),
-                        format!("unknown vehicle '{name}'; known: {}", names.join(", ")),
-                    );
-                };
-                if !d.iter().all(|x| x.is_finite()) {
-                    return bad(
-                        &format!("offsets_m.{name}"),
-                        "offsets must be finite".into(),
-                    );
+        let (spec, preset) = req.to_spec(&self.info.names)?;
+        self.plan_and_commit(
+            move |view, t| {
+                let mut spec = spec.clone();
+                if let Some((preset, spacing)) = preset {
+                    let now = view.plan.offsets.current(view.t_law_s);
+                    let (offsets, assignment) = crate::plan::preset_offsets(preset, &now, spacing);
+                    spec.offsets_m = Some(offsets);
+                    spec.assignment = Some(assignment);
                 }
-                out[j] = Some(V3::from(*d));
-            }
-            if let Some(j) = out.iter().position(Option::is_none) {
-                return bad(
-                    "offsets_m",
-                    format!("every vehicle needs an offset; '{}' has none", names[j]),
-                );
-            }
-            spec.offsets_m = Some(out.into_iter().map(|d| d.unwrap_or_default()).collect());
-        }
-        if let Some(preset) = req.preset {
-            let current = self.formation().await?;
-            let now: Vec<V3> = names
-                .iter()
-                .map(|n| V3::from(current.current_offsets_m[n]))
-                .collect();
-            if let Some(s) = req.spacing_m {
-                if !(s.is_finite() && s > 0.0 && s <= crate::law::graph::MAX_OFFSET_M) {
-                    return bad(
-                        "spacing_m",
-                        format!("must be a finite number in (0, 10000], got {s}"),
-                    );
-                }
-            }
-            let spacing = req.spacing_m;
-            let (offsets, assignment) = tokio::task::spawn_blocking(move || {
-                crate::plan::preset_offsets(preset, &now, spacing)
-            })
-            .await
-            .map_err(|e| ServiceError::new(ErrorKind::Unavailable, "preset", e.to_string()))?;
-            spec.offsets_m = Some(offsets);
-            spec.assignment = Some(assignment);
-        }
-        self.ask(|reply| Request::SetFormation { spec, reply })
-            .await?
+                super::checks::plan_formation(view, &spec, t)
+            },
+            |planned, reply| Request::CommitFormation { planned, reply },
+        )
+        .await
     }
 
     /// Holds, resumes, lands or starts one vehicle; answers once its commands were acknowledged.

@@ -12,10 +12,12 @@
 //! - [`commands`]: COMMAND_LONG with its ack, retries and timeout, driven by the tick.
 //! - [`tick`]: the control tick ([`tick::Controller`]): telemetry, sequences, membership,
 //!   guard, the rate-mode law, setpoints; no sockets, no clock.
-//! - [`requests`]: the requests of the handle, checked and applied between ticks.
+//! - [`checks`]: a request's checks on a copy of the plan, off the control thread, pure.
+//! - [`requests`]: the requests of the handle, committed between ticks.
 //! - [`projection`]: the snapshot, CSV rows and GET answers projected from the tick's state.
 //! - [`outbox`]: the setpoint and its SET_ATTITUDE_TARGET.
 //! - [`runner`]: the tick on its own OS thread.
+//! - [`saturation`]: a disturbance estimate or thrust at its limit, reported with advice.
 //! - [`fleet`]: the phases as the tick last published them, for everyone else.
 //! - [`handle`]: [`ServiceHandle`], the one seam the CLI, the API and the tests use.
 //! - [`snapshot`]: the published state (API, WebSocket, status lines).
@@ -26,6 +28,7 @@
 //! - [`signing`]: MAVLink 2 message signing: keys, signer, verifier (docs/signing.md).
 
 pub mod auto;
+pub mod checks;
 pub mod commands;
 pub mod config;
 pub mod events;
@@ -41,6 +44,7 @@ pub mod projection;
 pub mod record;
 pub mod requests;
 pub mod runner;
+pub mod saturation;
 pub mod signing;
 pub mod snapshot;
 pub mod stats;

@@ -215,6 +215,7 @@ impl Controller {
             v.frames_received = sn.frames_received;
             v.dropped = sn.drops;
             v.speed_mps = self.guard_speed_mps(j);
+            v.saturated = self.saturation.warning(j).map(str::to_string);
             if in_law[j] {
                 let e = &self.law.evals()[j];
                 v.v_est_mps = self.v_est[j].map(Into::into);
@@ -222,12 +223,14 @@ impl Controller {
                 v.thrust_n = Some(e.thrust_n);
                 v.omega_err_radps = Some(e.omega_err.into());
                 v.disturbance_mps2 = self.law.observer().map(|_| e.d_comp.into());
+                v.disturbance_fraction = self.law.observer().map(|o| e.d_comp.norm() / o.max_mps2);
             } else {
                 v.v_est_mps = None;
                 v.v_err_mps = None;
                 v.thrust_n = None;
                 v.omega_err_radps = None;
                 v.disturbance_mps2 = None;
+                v.disturbance_fraction = None;
             }
         }
     }

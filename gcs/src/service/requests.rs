@@ -1,42 +1,27 @@
 //! Requests from the [`super::handle::ServiceHandle`], applied by the control thread between
 //! ticks, where they take effect atomically or are refused with a [`ServiceError`] that names
-//! the field and the reason, changing nothing. Every number a request carries is checked here
-//! against a bound that follows from what it means (docs/design.md §13.8): durations against
-//! `service.max_transition_s`, gains and edge weights against the law's discrete-time
-//! stability at `rate_hz`, references against the safety guard's speed limit and (26).
+//! the field and the reason, changing nothing. A change arrives checked ([`super::checks`], off
+//! this thread) and is committed here only if the plan and the tuning are still those it was
+//! checked on; otherwise the handle checks it again.
 
 use std::collections::BTreeMap;
 
-use super::config::accel_limit;
+use super::checks::{
+    self, plan_error, worth_replanning, PlanView, PlannedCancel, PlannedFormation, PlannedGains,
+};
 use super::events::EventKind;
 use super::handle::{
-    ErrorKind, FormationAnswer, FormationChangeSpec, GainsPatch, GainsState, ReferenceAnswer,
-    ReferenceRequest, Request, ServiceError,
+    CancelAnswer, CancelRequest, Commit, ErrorKind, FormationAnswer, FormationChangeSpec,
+    GainsPatch, GainsState, ReferenceAnswer, ReferenceRequest, Request, ServiceError,
 };
-use super::projection::{by_name, edge_views, gain_report_for};
+use super::projection::{by_name, edge_views};
 use super::tick::Controller;
-use crate::law::{FormationGraph, ReferenceKind};
-use crate::plan::PlanError;
-
-type V3 = nalgebra::Vector3<f64>;
-
-/// The fraction of the safety guard's speed limit a reference may ask for: the law tracks
-/// `v_d` with some overshoot, and the guard must not take a vehicle out for flying the plan.
-pub const REFERENCE_SPEED_SHARE: f64 = 0.8;
+use crate::plan::ReferenceChange;
 
 impl Controller {
     /// Applies one request (between ticks: atomically).
     pub(crate) fn handle(&mut self, req: Request) {
         match req {
-            Request::SetReference { req, reply } => {
-                let _ = reply.send(self.set_reference(req));
-            }
-            Request::SetFormation { spec, reply } => {
-                let _ = reply.send(self.set_formation(spec));
-            }
-            Request::SetGains { patch, reply } => {
-                let _ = reply.send(self.set_gains(patch));
-            }
             Request::GetFormation { reply } => {
                 let _ = reply.send(self.formation_state());
             }
@@ -57,119 +42,65 @@ impl Controller {
                 let _ = reply.send(self.fleet_command(action));
             }
             Request::TaskFailed { vehicle } => self.task_failed(vehicle),
-        }
-    }
-
-    fn check_transition(&self, transition_s: Option<f64>) -> Result<(), ServiceError> {
-        match transition_s {
-            Some(d) if d.is_finite() && d > self.cfg.max_transition_s => Err(ServiceError::new(
-                ErrorKind::Unprocessable,
-                "transition_s",
-                format!(
-                    "transition_s = {d} s exceeds service.max_transition_s = {} s: a longer \
-                     transition would lock out every other change until it ends",
-                    self.cfg.max_transition_s
-                ),
-            )),
-            _ => Ok(()),
-        }
-    }
-
-    pub fn set_reference(
-        &mut self,
-        req: ReferenceRequest,
-    ) -> Result<ReferenceAnswer, ServiceError> {
-        self.check_transition(req.transition_s)?;
-        let limit = self.cfg.safety.max_speed_mps * REFERENCE_SPEED_SHARE;
-        if self.cfg.safety.enabled {
-            let sup = sup_speed_mps(&req.reference);
-            if sup > limit {
-                return Err(ServiceError::new(
-                    ErrorKind::Unprocessable,
-                    "reference",
-                    format!(
-                        "the reference reaches {sup:.2} m/s, above {limit:.2} m/s ({} % of \
-                         safety.max_speed_mps = {} m/s, which the safety guard holds a vehicle for)",
-                        (REFERENCE_SPEED_SHARE * 100.0).round(),
-                        self.cfg.safety.max_speed_mps
-                    ),
-                ));
+            Request::View { reply } => {
+                let _ = reply.send(self.view());
+            }
+            Request::CommitFormation { planned, reply } => {
+                let _ = reply.send(self.commit_formation(planned));
+            }
+            Request::CommitReference { planned, reply } => {
+                let _ = reply.send(self.commit_reference(planned));
+            }
+            Request::CommitGains { planned, reply } => {
+                let _ = reply.send(self.commit_gains(planned));
+            }
+            Request::CommitCancel { planned, reply } => {
+                let _ = reply.send(self.commit_cancel(planned));
             }
         }
-        let d = self
-            .plan
-            .request_reference(self.t_law_s, req.reference.clone(), req.transition_s)
-            .map_err(|e| plan_error(e, "reference"))?;
-        self.emit(
-            None,
-            EventKind::ReferenceChanged {
-                reference: req.reference.clone(),
-                duration_s: d,
-            },
-        );
-        Ok(ReferenceAnswer {
-            reference: req.reference,
-            transition_s: d,
-        })
     }
 
-    pub fn set_formation(
+    /// The plan and the tuning now, for a check.
+    pub fn view(&self) -> PlanView {
+        PlanView {
+            plan: self.plan.clone(),
+            t_law_s: self.t_law_s,
+            engaged: self.engaged,
+            anyone_flying: self.in_law.iter().any(|&x| x),
+            gains: *self.law.gains(),
+            graph: self.law.graph().clone(),
+            tuning_version: self.tuning_version,
+            cfg: self.cfg.clone(),
+        }
+    }
+
+    /// Commits a checked formation change if nothing changed since its check.
+    pub(crate) fn commit_formation(
         &mut self,
-        spec: FormationChangeSpec,
-    ) -> Result<FormationAnswer, ServiceError> {
-        self.check_transition(spec.transition_s)?;
+        planned: PlannedFormation,
+    ) -> Commit<FormationAnswer> {
+        if planned.graph.is_some() && planned.tuning_version != self.tuning_version {
+            return Commit::Replan;
+        }
         let names = self.law.graph().names().to_vec();
-        // Validate the graph first, apply it only once the offsets are accepted too.
-        let new_graph = match &spec.edges {
-            Some(edges) => {
-                let named: Vec<(String, String, f64)> = edges
-                    .iter()
-                    .map(|e| (e.a.clone(), e.b.clone(), e.k))
-                    .collect();
-                let offsets: Vec<(String, V3)> = names
-                    .iter()
-                    .cloned()
-                    .zip(self.plan.offsets.target().iter().copied())
-                    .collect();
-                Some(
-                    FormationGraph::from_named(names.clone(), &offsets, &named).map_err(|e| {
-                        ServiceError::new(ErrorKind::Unprocessable, "edges", e.to_string())
-                    })?,
-                )
-            }
+        let change = match planned.offsets {
+            Some(c) => match self.plan.commit_offsets(self.t_law_s, c) {
+                Ok(c) => Some(c),
+                Err(e) if worth_replanning(&e) => return Commit::Replan,
+                Err(e) => return Commit::Refused(plan_error(e, "transition_s")),
+            },
             None => None,
         };
-        let anyone_flying = self.in_law.iter().any(|&x| x);
-        let change = match &spec.offsets_m {
-            Some(to) => {
-                // Before the formation engages law time stands still: a change is a step then.
-                let transition = if self.engaged {
-                    spec.transition_s
-                } else {
-                    Some(0.0)
-                };
-                Some(
-                    self.plan
-                        .request_offsets(
-                            self.t_law_s,
-                            to.clone(),
-                            transition,
-                            spec.force || !anyone_flying,
-                            self.cfg.min_separation_m,
-                        )
-                        .map_err(|e| plan_error(e, "transition_s"))?,
-                )
-            }
-            None => None,
-        };
-        if let Some(mut g) = new_graph {
+        let unchanged = change.as_ref().is_some_and(|c| c.unchanged) && planned.graph.is_none();
+        if let Some(mut g) = planned.graph {
             // The graph carries the offsets being flown to.
             let _ = g.set_offsets(self.plan.offsets.target().to_vec());
             let _ = self.law.set_graph(g);
             self.graph_version += 1;
+            self.tuning_version += 1;
             // New edges may leave a vehicle in the law without a neighbour (or give one back).
             self.settle_membership();
-        } else if change.is_some() {
+        } else if change.as_ref().is_some_and(|c| !c.unchanged) {
             let mut g = self.law.graph().clone();
             let _ = g.set_offsets(self.plan.offsets.target().to_vec());
             let _ = self.law.set_graph(g);
@@ -178,16 +109,18 @@ impl Controller {
         let (transition_s, min_transition_s) = change
             .as_ref()
             .map_or((0.0, 0.0), |c| (c.transition_s, c.min_transition_s));
-        self.emit(
-            None,
-            EventKind::FormationChanged {
-                duration_s: transition_s,
-                offsets_m: offsets_m.clone(),
-            },
-        );
-        Ok(FormationAnswer {
+        if !unchanged {
+            self.emit(
+                None,
+                EventKind::FormationChanged {
+                    duration_s: transition_s,
+                    offsets_m: offsets_m.clone(),
+                },
+            );
+        }
+        Commit::Done(FormationAnswer {
             offsets_m,
-            assignment: spec.assignment.map(|a| {
+            assignment: planned.assignment.map(|a| {
                 names
                     .iter()
                     .cloned()
@@ -202,78 +135,134 @@ impl Controller {
                 .and_then(|c| c.closest_pair)
                 .map(|(a, b)| [names[a].clone(), names[b].clone()]),
             edges: edge_views(self.law.graph()),
+            unchanged,
+            start_law_s: self.plan_start_s(),
         })
     }
 
-    pub fn set_gains(&mut self, patch: GainsPatch) -> Result<GainsState, ServiceError> {
-        let new = patch.apply(self.law.gains());
-        new.validate().map_err(|e| {
-            let field = match &e {
-                crate::law::gains::GainError::NotPositive { name, .. } => format!("gains.{name}"),
-                _ => "gains".into(),
-            };
-            ServiceError::new(ErrorKind::Unprocessable, field, e.to_string())
-        })?;
-        let limit = accel_limit(&new, self.cfg.observer.as_ref(), self.cfg.accel_margin);
-        if limit <= 0.0 {
-            return Err(ServiceError::new(
+    /// Law time the change just committed starts (the formation's or the reference's newest).
+    fn plan_start_s(&self) -> f64 {
+        let f = self.plan.offsets.transition(f64::INFINITY).map(|w| w.0);
+        let r = self.plan.reference.blend_window(f64::INFINITY).map(|w| w.0);
+        f.or(r).unwrap_or(self.t_law_s)
+    }
+
+    pub(crate) fn commit_reference(&mut self, planned: ReferenceChange) -> Commit<ReferenceAnswer> {
+        match self.plan.commit_reference(self.t_law_s, planned) {
+            Ok(o) => {
+                self.emit(
+                    None,
+                    EventKind::ReferenceChanged {
+                        reference: o.target.clone(),
+                        duration_s: o.transition_s,
+                    },
+                );
+                Commit::Done(ReferenceAnswer {
+                    reference: o.target,
+                    transition_s: o.transition_s,
+                    start_law_s: o.t_start_s,
+                })
+            }
+            Err(e) if worth_replanning(&e) => Commit::Replan,
+            Err(e) => Commit::Refused(plan_error(e, "reference")),
+        }
+    }
+
+    pub(crate) fn commit_gains(&mut self, planned: PlannedGains) -> Commit<GainsState> {
+        if planned.tuning_version != self.tuning_version
+            || planned.plan_version != self.plan.version()
+        {
+            return Commit::Replan;
+        }
+        if let Err(e) = self.plan.set_limit(self.t_law_s, planned.limit_mps2) {
+            return Commit::Refused(plan_error(e, "gains"));
+        }
+        if let Err(e) = self.law.set_gains(planned.gains) {
+            return Commit::Refused(ServiceError::new(
                 ErrorKind::Unprocessable,
                 "gains",
-                "condition (26) fails: √3 (kθ1 + kθ2) plus the disturbance compensation leaves no room below g",
+                e.to_string(),
             ));
         }
-        let report = gain_report_for(&new, &self.cfg);
-        if let Some(t) = report.thrust.iter().find(|t| !t.ok) {
-            return Err(ServiceError::new(
-                ErrorKind::Unprocessable,
-                "gains",
-                format!(
-                    "bound (16) fails for {}: T^b = {:.2} N exceeds T_max = {:.2} N",
-                    t.name, t.thrust_bound_n, t.thrust_max_n
-                ),
-            ));
-        }
-        let mut plan = self.plan.clone();
-        plan.set_limit(self.t_law_s, limit)
-            .map_err(|e| plan_error(e, "gains"))?;
-        self.law
-            .set_gains(new)
-            .map_err(|e| ServiceError::new(ErrorKind::Unprocessable, "gains", e.to_string()))?;
-        self.plan = plan;
+        self.tuning_version += 1;
         self.emit(None, EventKind::GainsChanged);
-        Ok(GainsState { gains: new, report })
+        Commit::Done(GainsState {
+            gains: planned.gains,
+            report: planned.report,
+        })
     }
-}
 
-/// An upper bound of `‖v_d(t)‖` over all `t`: per axis the offset plus the amplitude.
-pub fn sup_speed_mps(k: &ReferenceKind) -> f64 {
-    let per_axis = |o: [f64; 3], a: [f64; 3]| V3::from_fn(|i, _| o[i].abs() + a[i].abs()).norm();
-    match k {
-        ReferenceKind::Hold => 0.0,
-        ReferenceKind::Constant { velocity_mps } => V3::from(*velocity_mps).norm(),
-        // v_d = (sin 0.1t, 0.5 cos 0.1t, −1).
-        ReferenceKind::PaperSinusoid => per_axis([0.0, 0.0, -1.0], [1.0, 0.5, 0.0]),
-        ReferenceKind::Sinusoid {
-            offset_mps,
-            amplitude_mps,
-            ..
-        } => per_axis(*offset_mps, *amplitude_mps),
+    pub(crate) fn commit_cancel(&mut self, planned: PlannedCancel) -> Commit<CancelAnswer> {
+        let formation = match planned.formation {
+            Some(c) => match self.commit_formation(PlannedFormation {
+                offsets: Some(c),
+                graph: None,
+                tuning_version: self.tuning_version,
+                assignment: None,
+            }) {
+                Commit::Done(a) => Some(a),
+                Commit::Refused(e) => return Commit::Refused(e),
+                Commit::Replan => return Commit::Replan,
+            },
+            None => None,
+        };
+        let reference = match planned.reference {
+            Some(c) => match self.commit_reference(c) {
+                Commit::Done(a) => Some(a),
+                Commit::Refused(e) => return Commit::Refused(e),
+                Commit::Replan => return Commit::Replan,
+            },
+            None => None,
+        };
+        Commit::Done(CancelAnswer {
+            formation,
+            reference,
+        })
     }
-}
 
-pub(crate) fn plan_error(e: PlanError, field: &str) -> ServiceError {
-    let field = match &e {
-        PlanError::TooClose { .. } => "offsets_m",
-        PlanError::NonFinite { .. } => "offsets_m",
-        PlanError::TransitionTooShort { .. } | PlanError::BadDuration(_) => "transition_s",
-        PlanError::Reference(crate::law::ReferenceError::BlendTooShort { .. })
-        | PlanError::Reference(crate::law::ReferenceError::BadDuration(_)) => "transition_s",
-        _ => field,
-    };
-    let kind = if e.is_conflict() {
-        ErrorKind::Conflict
-    } else {
-        ErrorKind::Unprocessable
-    };
-    ServiceError::new(kind, field, e.to_string())
+    /// Checks and commits in place: the synchronous path of a lockstep test (the service checks
+    /// off the control thread and commits here, [`super::handle::ServiceHandle`]).
+    fn in_place<P, T>(
+        &mut self,
+        check: impl FnOnce(&PlanView, f64) -> Result<P, ServiceError>,
+        commit: impl FnOnce(&mut Self, P) -> Commit<T>,
+    ) -> Result<T, ServiceError> {
+        let view = self.view();
+        let planned = check(&view, self.t_law_s)?;
+        match commit(self, planned) {
+            Commit::Done(t) => Ok(t),
+            Commit::Refused(e) => Err(e),
+            Commit::Replan => {
+                unreachable!("nothing can change between a check and its commit here")
+            }
+        }
+    }
+
+    pub fn set_reference(
+        &mut self,
+        req: ReferenceRequest,
+    ) -> Result<ReferenceAnswer, ServiceError> {
+        self.in_place(
+            |v, t| checks::plan_reference(v, &req, t),
+            Self::commit_reference,
+        )
+    }
+
+    pub fn set_formation(
+        &mut self,
+        spec: FormationChangeSpec,
+    ) -> Result<FormationAnswer, ServiceError> {
+        self.in_place(
+            |v, t| checks::plan_formation(v, &spec, t),
+            Self::commit_formation,
+        )
+    }
+
+    pub fn set_gains(&mut self, patch: GainsPatch) -> Result<GainsState, ServiceError> {
+        self.in_place(|v, _| checks::plan_gains(v, &patch), Self::commit_gains)
+    }
+
+    pub fn cancel_transition(&mut self, req: CancelRequest) -> Result<CancelAnswer, ServiceError> {
+        self.in_place(|v, t| checks::plan_cancel(v, &req, t), Self::commit_cancel)
+    }
 }

@@ -105,6 +105,11 @@ pub struct VehicleView {
     pub omega_err_radps: Option<[f64; 3]>,
     /// `sat(d̂)` when the disturbance estimate is on, m/s².
     pub disturbance_mps2: Option<[f64; 3]>,
+    /// `‖sat(d̂)‖ / max_mps2`: 1 when the estimate is at its limit.
+    pub disturbance_fraction: Option<f64>,
+    /// A warning while the estimate or the thrust has sat at its limit (the `saturated` event
+    /// says more).
+    pub saturated: Option<String>,
     /// The safety guard's estimate from the vehicle's own positions, m/s (in the law only).
     pub speed_mps: Option<f64>,
     pub frames_received: u64,
@@ -136,6 +141,8 @@ impl VehicleView {
             thrust_clamps: 0,
             omega_err_radps: None,
             disturbance_mps2: None,
+            disturbance_fraction: None,
+            saturated: None,
             speed_mps: None,
             frames_received: 0,
             dropped: DropCounts::default(),

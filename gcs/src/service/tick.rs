@@ -59,6 +59,7 @@ pub struct Controller {
     pub(crate) machines: Vec<Machine>,
     membership: Membership,
     guard: Guard,
+    pub(crate) saturation: super::saturation::Monitor,
     commands: Vec<CommandQueue>,
     orders: Vec<Option<Order>>,
     pub(crate) states: Vec<CtrlState>,
@@ -72,6 +73,8 @@ pub struct Controller {
     pub(crate) engaged: bool,
     was_blending: (bool, bool),
     pub(crate) graph_version: u64,
+    /// Bumped by every accepted change of gains or edges (the checks' stability is of those).
+    pub(crate) tuning_version: u64,
     /// Ever flew in the law, per vehicle (for the benchmarks' self-check).
     flew: Vec<bool>,
     /// Ticks run so far (the snapshot's `seq`).
@@ -113,12 +116,13 @@ impl Controller {
         for j in 0..n {
             law.set_active(j, false);
         }
-        let plan = FlightPlan::new(
+        let mut plan = FlightPlan::new(
             cfg.reference.clone(),
             cfg.accel_limit_mps2(),
             cfg.graph.names().to_vec(),
             cfg.graph.offsets().to_vec(),
         )?;
+        plan.set_max_transition_s(cfg.max_transition_s)?;
         let timing = Timing {
             telemetry_rate_hz: cfg.telemetry_rate_hz,
             warmup_s: cfg.setpoint_warmup_s,
@@ -137,6 +141,7 @@ impl Controller {
             machines: vec![Machine::new(timing); n],
             membership: Membership::new(n),
             guard: Guard::new(cfg.safety, n),
+            saturation: super::saturation::Monitor::new(n),
             commands: vec![CommandQueue::new(cfg.command_timeout_s, cfg.command_retries); n],
             orders: (0..n).map(|_| None).collect(),
             states: vec![CtrlState::default(); n],
@@ -157,6 +162,7 @@ impl Controller {
             engaged: false,
             was_blending: (false, false),
             graph_version: 0,
+            tuning_version: 0,
             flew: vec![false; n],
             ticks: 0,
             v_est: vec![None; n],
@@ -344,6 +350,7 @@ impl Controller {
             self.plan.prune(self.t_law_s);
         }
         self.fill_outbox();
+        self.watch_saturation();
         for j in 0..n {
             if let Some(sp) = self.outbox[j] {
                 let msg = super::outbox::setpoint_message(
@@ -825,6 +832,44 @@ impl Controller {
                 clamped,
                 from_law: in_law,
             });
+        }
+    }
+
+    /// Reports a disturbance estimate or a thrust that has sat at its limit (docs/disturbance.md).
+    fn watch_saturation(&mut self) {
+        let max = self.law.observer().map(|o| o.max_mps2);
+        let mut reports = Vec::new();
+        for j in 0..self.machines.len() {
+            if !self.in_law[j] {
+                self.saturation.clear(j);
+                continue;
+            }
+            let e = &self.law.evals()[j];
+            let sp = self.outbox[j];
+            self.saturation.observe(
+                self.now_s,
+                j,
+                max.map(|m| (e.d_comp.norm(), m)),
+                e.thrust_n,
+                self.cfg.vehicles[j].thrust_max_n,
+                sp.is_some_and(|s| s.clamped),
+                &mut reports,
+            );
+        }
+        for r in reports {
+            let what = match r.limit {
+                super::saturation::Limit::Disturbance => "disturbance",
+                super::saturation::Limit::Thrust => "thrust",
+            };
+            self.emit(
+                Some(r.vehicle),
+                EventKind::Saturated {
+                    what: what.into(),
+                    value: r.value,
+                    limit: r.bound,
+                    advice: r.advice,
+                },
+            );
         }
     }
 

@@ -411,6 +411,8 @@ pub const VEHICLE_KEYS: &[&str] = &[
     "thrust_clamps",
     "omega_err_radps",
     "disturbance_mps2",
+    "disturbance_fraction",
+    "saturated",
     "speed_mps",
     "frames_received",
     "dropped",
@@ -482,6 +484,8 @@ pub fn assert_flying_vehicle(v: &Value, name: &str) {
     assert!(v["thrust_clamps"].is_u64());
     // No [disturbance] in the demo configuration.
     assert!(v["disturbance_mps2"].is_null(), "{v}");
+    assert!(v["disturbance_fraction"].is_null(), "{v}");
+    assert!(v["saturated"].is_null(), "{v}");
     assert!(v["frames_received"].as_u64().unwrap() > 0);
     assert_eq!(keys(&v["dropped"]), set(DROPPED_KEYS));
     for k in DROPPED_KEYS {
