@@ -193,6 +193,8 @@ async fn every_endpoint_answers_on_a_flying_formation() {
     }
     assert_eq!(rep["cond26_ok"], true);
     assert!(number(&rep["cond26_margin_mps2"], "margin") > 0.0);
+    // No disturbance estimate, no gain design (gcs/tests/gains_design.rs has one).
+    assert!(rep["trade_off"].is_null(), "{}", rep["trade_off"]);
     let thrust = rep["thrust"].as_array().unwrap();
     assert_eq!(thrust.len(), 4);
     for t in thrust {

@@ -218,6 +218,8 @@ fn validate(args: &[String]) -> Result<(), String> {
         Command::Run(a) => a.validate().map_err(|e| e.to_string()),
         Command::Demo(a) => a.validate().map_err(|e| e.to_string()),
         Command::Paper(a) => a.validate().map_err(|e| e.to_string()),
+        // `gcs gains` takes a path and a flag: no number to check.
+        Command::Gains(_) => Ok(()),
     }
 }
 

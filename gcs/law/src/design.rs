@@ -380,11 +380,25 @@ fn split(i: &DesignInputs<'_>, b: &Budget) -> Result<(f64, f64, f64), DesignErro
     let g = i.gains.g_mps2;
     let total = b.total();
     let need = i.expected_mps2.map(|e| e * (1.0 + DISTURBANCE_MARGIN));
+    let binding = if b.b16 < b.b26 {
+        let j = b.worst;
+        let m = &i.models[j];
+        format!(
+            "(16) binds: {}'s thrust, {} N for {} kg, gives (1 − {THRUST_MARGIN}) T_max/m − g = \
+             {:.4} m/s² in all",
+            i.graph.names()[j],
+            m.thrust_max_n,
+            m.mass_kg,
+            b.a16
+        )
+    } else {
+        format!("(26) binds: the law's bound (15) must stay below g = {g}")
+    };
     let room = |what: &str| {
         format!(
             "{what}: (26) with reference.accel_margin = {} leaves {:.4} m/s² and (16) with {} % of \
              T_max kept leaves {:.4} m/s² for √3 (kθ1 + kθ2) + max_mps2 once the reference keeps \
-             {:.4} m/s²",
+             {:.4} m/s²; {binding}",
             i.accel_margin,
             b.b26,
             THRUST_MARGIN * 100.0,

@@ -246,29 +246,43 @@ mod tests {
         let flat = law::Gains { l_p: 2.0, ..g };
         same_json::<GainReport>(&law::GainReport::new(&flat, 0.5, &vehicles));
         // With the gain design's trade-off, for the px4-sih airframe with an expected
-        // disturbance (so that every optional field has a value) and the heavy one (rows that
-        // do not fit, with nulls).
-        let sitl = crate::service::Config::parse(&px4_sitl_with_autos()).unwrap();
+        // disturbance (every optional field with a value) and for a heavy airframe (8 kg, 120 N)
+        // without one (rows that do not fit, with nulls).
+        let sitl = crate::service::Config::parse(&px4_sitl_with_autos(Some(2.0), None)).unwrap();
         let mut report = crate::service::gain_report(&sitl);
         report.trade_off = crate::service::auto::trade_off_for(&sitl).unwrap();
         let t = report.trade_off.as_ref().expect("the estimate is on");
         assert!(t.applied && t.expected_mps2.is_some());
+        assert!(t.rows.iter().all(|r| r.covers_expected.is_some()));
+        same_json::<GainReport>(&report);
+        let heavy =
+            crate::service::Config::parse(&px4_sitl_with_autos(None, Some((8.0, 120.0)))).unwrap();
+        let mut report = crate::service::gain_report(&heavy);
+        report.trade_off = crate::service::auto::trade_off_for(&heavy).unwrap();
+        let t = report.trade_off.as_ref().expect("the estimate is on");
+        assert!(t.applied && t.expected_mps2.is_none());
         assert!(t.rows.iter().any(|r| r.reference_limit_mps2.is_none()));
+        assert!(t.rows.iter().any(|r| r.max_mps2.is_none()));
         same_json::<GainReport>(&report);
     }
 
-    /// config/px4-sitl.toml with every value the design may choose left to it and an expected
-    /// disturbance.
-    fn px4_sitl_with_autos() -> String {
+    /// config/px4-sitl.toml with every value the design may choose left to it, `expected_mps2`
+    /// if given, and every vehicle's (mass, T_max) replaced if given.
+    fn px4_sitl_with_autos(expected_mps2: Option<f64>, airframe: Option<(f64, f64)>) -> String {
         const SITL: &str = include_str!("../../../config/px4-sitl.toml");
         SITL.lines()
             .map(|l| {
                 let key = l.split('=').next().unwrap_or("").trim();
-                match key {
-                    "k_theta1" | "k_theta2" | "max_mps2" | "model" | "bandwidth_radps" => {
+                match (key, airframe) {
+                    ("k_theta1" | "k_theta2" | "max_mps2" | "model" | "bandwidth_radps", _) => {
                         format!("{key} = \"auto\"\n")
                     }
-                    "enabled" => format!("{l}\nexpected_mps2 = 2.0\n"),
+                    ("enabled", _) => match expected_mps2 {
+                        Some(e) => format!("{l}\nexpected_mps2 = {e:?}\n"),
+                        None => format!("{l}\n"),
+                    },
+                    ("mass_kg", Some((m, _))) => format!("mass_kg = {m:?}\n"),
+                    ("thrust_max_n", Some((_, t))) => format!("thrust_max_n = {t:?}\n"),
                     _ => format!("{l}\n"),
                 }
             })

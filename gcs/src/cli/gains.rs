@@ -13,32 +13,48 @@ use crate::service::{auto, Config};
 
 /// Options of `gcs gains`.
 #[derive(Debug, Args)]
+#[command(after_help = concat!(
+    "Prints the gains flown, the gain check ((26), (16) per vehicle, (28)), the stability check ",
+    "at service.rate_hz (a vehicle 1.25x slower than the plant model) and, with [disturbance] ",
+    "enabled, the gain design and its trade-off table (kθ against the estimate's authority, the ",
+    "reference's limit and each vehicle's thrust headroom; gust rejection by control rate and ",
+    "bandwidth). Without \"auto\" values the design is what \"auto\" everywhere would choose, ",
+    "shown beside the values flown (`applied` false). docs/disturbance.md §7 states the rule.\n\n",
+    "Exit status: 0 the configuration is accepted as `gcs run` accepts it (a (16) or (28) ",
+    "warning on given gains included: the service flies them); 1 it is refused, with the key at ",
+    "fault and why: unreadable, a value out of range, a loop the stability check refuses at its ",
+    "rate, or an \"auto\" the design cannot meet (e.g. an expected_mps2 the thrust cannot cover); ",
+    "2 a command-line error."
+))]
 pub struct GainsArgs {
     /// The flight configuration (TOML). Its "auto" values (gains.k_theta1, gains.k_theta2,
     /// disturbance.max_mps2, disturbance.model, disturbance.bandwidth_radps) are resolved as
-    /// `gcs run` resolves them.
+    /// `gcs run` resolves them, and checked as given values are.
     #[arg(long)]
     pub config: PathBuf,
-    /// Print the gain report as JSON, as GET /api/gains carries it (`report`), instead of text.
+    /// Print the gain report as JSON, as GET /api/gains carries it (`report`, with the design's
+    /// `trade_off`), instead of text.
     #[arg(long)]
     pub json: bool,
 }
 
-/// Prints the report; exit 0 when the configuration's gains pass every check the service
-/// applies (a (16) or (28) warning included, as `gcs run` flies them), 1 when the configuration
-/// cannot be read or its loop fails the stability check at its rate.
+/// Prints the report; exit 0 when the configuration loads as `gcs run` loads it (a (16) or (28)
+/// warning on given gains included, as `gcs run` flies them), an error (exit 1) when it does not:
+/// loading runs every check, the stability check at its rate included.
 pub fn main(args: GainsArgs) -> anyhow::Result<Exit> {
     let mut config = Config::load(&args.config)
         .map_err(|e| anyhow::anyhow!("{}: {e}", args.config.display()))?;
     let design_error = auto::fill_trade_off(&mut config);
     let report = crate::service::gain_report(&config);
+    // Loading passed this check; it is run again for its figures.
     let stable = stability::check(
         &config.gains,
         &config.graph,
         &config.models(),
         config.observer.as_ref(),
         config.rate_hz,
-    );
+    )
+    .map_err(|e| anyhow::anyhow!("{}: stability: {e}", args.config.display()))?;
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
@@ -69,22 +85,15 @@ pub fn main(args: GainsArgs) -> anyhow::Result<Exit> {
             println!("gain design: none for this configuration: {e}");
         }
         print!("{report}");
-        match &stable {
-            Ok(r) => println!(
-                "stability at {} Hz: ok (own loop |z| = {:.6}, {:.1} s; couplings up to {:.4} /s², \
-                 |z| ≤ {:.6})",
-                r.rate_hz,
-                r.own_radius,
-                r.own_time_constant_s,
-                r.mu_max_per_s2,
-                r.coupled_radius
-            ),
-            Err(e) => println!("stability: REFUSED: {e}"),
-        }
+        println!(
+            "stability at {} Hz: ok (own loop |z| = {:.6}, {:.1} s; couplings up to {:.4} /s², \
+             |z| ≤ {:.6})",
+            stable.rate_hz,
+            stable.own_radius,
+            stable.own_time_constant_s,
+            stable.mu_max_per_s2,
+            stable.coupled_radius
+        );
     }
-    Ok(if stable.is_ok() {
-        Exit::Ok
-    } else {
-        Exit::Error
-    })
+    Ok(Exit::Ok)
 }

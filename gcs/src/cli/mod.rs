@@ -31,8 +31,8 @@ use crate::service::Service;
         "Exit status of `run` and `demo`: 0 every vehicle flew and is down; 1 an error ",
         "(configuration, sockets, the law refused); 2 a command-line error; 3 a vehicle was ",
         "lost, failed or never flew (the others are down); 4 a landing was not confirmed ",
-        "(timeout, or a second Ctrl-C). `gains`: 0 the configuration's gains pass its checks; 1 it ",
-        "cannot be read or its loop fails the stability check."
+        "(timeout, or a second Ctrl-C). `gains`: 0 the configuration is accepted as `run` accepts it; ",
+        "1 it is refused (the key at fault and why are printed)."
     )
 )]
 pub struct Cli {

@@ -275,34 +275,8 @@ pub fn plan_cancel(
 /// A gains change: each gain within its range, condition (26) and bound (16) with the margins,
 /// and the discrete-time stability of the law at the configured rate.
 pub fn plan_gains(view: &PlanView, patch: &GainsPatch) -> Result<PlannedGains, ServiceError> {
-    let cfg = &view.cfg;
     let new = patch.apply(&view.gains);
-    new.validate().map_err(|e| {
-        let field = match &e {
-            crate::law::gains::GainError::NotPositive { name, .. } => format!("gains.{name}"),
-            _ => "gains".into(),
-        };
-        ServiceError::new(ErrorKind::Unprocessable, field, e.to_string())
-    })?;
-    let limit = accel_limit(&new, cfg.observer.as_ref(), cfg.accel_margin);
-    if limit <= 0.0 {
-        return Err(ServiceError::new(
-            ErrorKind::Unprocessable,
-            "gains",
-            "condition (26) fails: √3 (kθ1 + kθ2) plus the disturbance compensation leaves no room below g",
-        ));
-    }
-    let report = gain_report_for(&new, cfg);
-    if let Some(t) = report.thrust.iter().find(|t| !t.ok) {
-        return Err(ServiceError::new(
-            ErrorKind::Unprocessable,
-            "gains",
-            format!(
-                "bound (16) fails for {}: T^b = {:.2} N exceeds T_max = {:.2} N",
-                t.name, t.thrust_bound_n, t.thrust_max_n
-            ),
-        ));
-    }
+    let (limit, report) = check_gains(&new, &view.cfg)?;
     check_stability(view, &new, &view.graph, "gains")?;
     let mut plan = view.plan.clone();
     plan.set_limit(view.t_law_s, limit)
@@ -314,6 +288,40 @@ pub fn plan_gains(view: &PlanView, patch: &GainsPatch) -> Result<PlannedGains, S
         tuning_version: view.tuning_version,
         plan_version: view.plan.version(),
     })
+}
+
+/// Gains `new` on `cfg`'s vehicles and estimate: each gain within its range, condition (26)
+/// leaving the reference room, and bound (16) for every vehicle; the reference's limit and the
+/// gain report. Requests and `"auto"` gains at load pass through here (the stability check
+/// follows in each).
+pub fn check_gains(new: &Gains, cfg: &Config) -> Result<(f64, GainReport), ServiceError> {
+    new.validate().map_err(|e| {
+        let field = match &e {
+            crate::law::gains::GainError::NotPositive { name, .. } => format!("gains.{name}"),
+            _ => "gains".into(),
+        };
+        ServiceError::new(ErrorKind::Unprocessable, field, e.to_string())
+    })?;
+    let limit = accel_limit(new, cfg.observer.as_ref(), cfg.accel_margin);
+    if limit <= 0.0 {
+        return Err(ServiceError::new(
+            ErrorKind::Unprocessable,
+            "gains",
+            "condition (26) fails: √3 (kθ1 + kθ2) plus the disturbance compensation leaves no room below g",
+        ));
+    }
+    let report = gain_report_for(new, cfg);
+    if let Some(t) = report.thrust.iter().find(|t| !t.ok) {
+        return Err(ServiceError::new(
+            ErrorKind::Unprocessable,
+            "gains",
+            format!(
+                "bound (16) fails for {}: T^b = {:.2} N exceeds T_max = {:.2} N",
+                t.name, t.thrust_bound_n, t.thrust_max_n
+            ),
+        ));
+    }
+    Ok((limit, report))
 }
 
 /// A plan's refusal as the API says it: the field at fault and the HTTP class.

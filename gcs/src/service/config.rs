@@ -503,18 +503,39 @@ impl Config {
                     }
                 }
                 design.expected_mps2 = d.expected_mps2;
-                // Stand-ins for "auto" (valid ones) until the design replaces them; a model's
-                // bandwidth can be checked only once the model is known.
+                if let (Some(e), Some(m)) = (d.expected_mps2, d.max_mps2.given()) {
+                    if m < e {
+                        return Err(bad(
+                            "disturbance.max_mps2",
+                            format!(
+                                "{m} m/s² does not cover disturbance.expected_mps2 = {e} m/s²: \
+                                 the estimate would sit at its limit (raise it, or \"auto\")"
+                            ),
+                        ));
+                    }
+                }
+                // Stand-ins for "auto" (valid ones) until the design replaces them, so that the
+                // given values are checked now, each by its own rule. An "auto" model stands in
+                // as the one whose bandwidth limit is the higher at this rate (the ramp model
+                // with the rate feedforward): a given bandwidth above it fits no model.
+                let model = d.model.given().unwrap_or_else(|| {
+                    let (c, r) = (DisturbanceModel::Constant, DisturbanceModel::Ramp);
+                    if d.rate_feedforward
+                        || r.max_bandwidth_radps(rate_hz) >= c.max_bandwidth_radps(rate_hz)
+                    {
+                        r
+                    } else {
+                        c
+                    }
+                });
                 let o = ObserverConfig {
                     bandwidth_radps: d.bandwidth_radps.given().unwrap_or(1.0),
                     max_mps2: d.max_mps2.given().unwrap_or(0.0),
-                    model: d.model.given().unwrap_or(DisturbanceModel::Ramp),
+                    model,
                     rate_feedforward: d.rate_feedforward,
                 };
-                if !design.model {
-                    o.validate(gains.g_mps2, rate_hz)
-                        .map_err(|e| bad("disturbance", e.to_string()))?;
-                }
+                o.validate(gains.g_mps2, rate_hz)
+                    .map_err(|e| bad("disturbance", e.to_string()))?;
                 Some(o)
             }
             _ => None,
@@ -641,6 +662,15 @@ impl Config {
             rate_hz,
             &reference,
         )?;
+        if design.any() {
+            // What the design chose meets the rules a given value meets, checked by the same
+            // code (the stability check at rate_hz follows for both).
+            gains.validate().map_err(|e| bad("gains", e.to_string()))?;
+            if let Some(o) = &observer {
+                o.validate(gains.g_mps2, rate_hz)
+                    .map_err(|e| bad("disturbance", e.to_string()))?;
+            }
+        }
         let limit = accel_limit(&gains, observer.as_ref(), accel_margin);
         if limit <= 0.0 {
             return Err(bad(
@@ -689,7 +719,7 @@ impl Config {
             }
         }
 
-        Ok(Config {
+        let cfg = Config {
             rate_hz,
             telemetry_rate_hz,
             gcs_system_id,
@@ -718,7 +748,13 @@ impl Config {
             land_timeout_s: 180.0,
             safety,
             design,
-        })
+        };
+        if cfg.design.any() {
+            // The designed gains pass what `PUT /api/gains` would ask of them, (16) included:
+            // a given value's (16) failure is a warning, a design's would be a bug.
+            super::checks::check_gains(&cfg.gains, &cfg).map_err(|e| bad(e.field, e.reason))?;
+        }
+        Ok(cfg)
     }
 
     /// The checks that tie several fields together, for a configuration changed in code after
@@ -759,6 +795,9 @@ impl Config {
             self.observer.as_ref(),
             self.rate_hz,
         )?;
+        if self.design.any() {
+            super::checks::check_gains(&self.gains, self).map_err(|e| bad(e.field, e.reason))?;
+        }
         Ok(())
     }
 
