@@ -638,7 +638,7 @@ fn the_ground_demo_flies_gains_designed_for_its_quadrotors() {
         let sim = SimConfig {
             vehicles: vehicle_sim::scenario::hover(4),
             ready_delay_s: 0.2,
-            wind: wind.clone(),
+            wind,
             ..SimConfig::default()
         };
         let cfgs = ground_demo(&sim);

@@ -220,7 +220,7 @@ pub struct DesignError {
     pub key: &'static str,
     pub reason: String,
     /// The stability check's refusal, when that is the reason.
-    pub stability: Option<StabilityError>,
+    pub stability: Option<Box<StabilityError>>,
 }
 
 fn fail(key: &'static str, reason: impl Into<String>) -> DesignError {
@@ -592,7 +592,7 @@ pub fn design(i: &DesignInputs<'_>) -> Result<GainDesign, DesignError> {
                 first.model.name(),
                 first.bandwidth_radps
             ),
-            stability: Some(e),
+            stability: Some(Box::new(e)),
         });
     };
     let x = SQRT3 * (k1 + k2) + c;

@@ -264,5 +264,45 @@ mod tests {
         }
         assert!(paths["/api/formation"]["put"].is_object());
         assert!(doc["components"]["schemas"]["Snapshot"].is_object());
+        // The gain report's design and table (docs/disturbance.md §7) are described, and every
+        // reference in the document names a schema it carries.
+        let schemas = doc["components"]["schemas"].as_object().unwrap();
+        for s in [
+            "GainReport",
+            "TradeOff",
+            "GainDesign",
+            "KThetaRow",
+            "GustRow",
+        ] {
+            assert!(
+                schemas.contains_key(s),
+                "{s} missing from the OpenAPI document"
+            );
+        }
+        let trade_off = &schemas["GainReport"]["properties"]["trade_off"];
+        assert!(
+            trade_off
+                .to_string()
+                .contains("#/components/schemas/TradeOff"),
+            "{trade_off}"
+        );
+        fn refs(v: &serde_json::Value, out: &mut Vec<String>) {
+            match v {
+                serde_json::Value::Object(m) => {
+                    if let Some(serde_json::Value::String(r)) = m.get("$ref") {
+                        out.push(r.clone());
+                    }
+                    m.values().for_each(|x| refs(x, out));
+                }
+                serde_json::Value::Array(a) => a.iter().for_each(|x| refs(x, out)),
+                _ => {}
+            }
+        }
+        let mut all = Vec::new();
+        refs(&doc, &mut all);
+        for r in all {
+            let name = r.trim_start_matches("#/components/schemas/");
+            assert!(schemas.contains_key(name), "{r} names no schema");
+        }
     }
 }
