@@ -8,6 +8,7 @@ use std::path::Path;
 use nalgebra::{Matrix3, Vector3};
 use serde::Deserialize;
 
+use super::auto::{self, Auto, DesignState, RawGains};
 use super::guard::SafetyConfig;
 
 use crate::law::{
@@ -76,7 +77,7 @@ struct RawFile {
     service: RawService,
     #[serde(default)]
     reference: toml::Table,
-    gains: Option<Gains>,
+    gains: Option<RawGains>,
     disturbance: Option<RawDisturbance>,
     #[serde(default)]
     safety: RawSafety,
@@ -184,21 +185,27 @@ impl Default for RawService {
 struct RawDisturbance {
     enabled: bool,
     #[serde(default = "default_bandwidth")]
-    bandwidth_radps: f64,
+    bandwidth_radps: Auto<f64>,
     #[serde(default = "default_max_disturbance")]
-    max_mps2: f64,
-    #[serde(default)]
-    model: DisturbanceModel,
+    max_mps2: Auto<f64>,
+    #[serde(default = "default_model")]
+    model: Auto<DisturbanceModel>,
     #[serde(default)]
     rate_feedforward: bool,
+    /// The largest disturbance expected, m/s²: what an `"auto"` `max_mps2` must cover.
+    expected_mps2: Option<f64>,
 }
 
-fn default_bandwidth() -> f64 {
-    3.0
+fn default_bandwidth() -> Auto<f64> {
+    Auto::Given(3.0)
 }
 
-fn default_max_disturbance() -> f64 {
-    1.5
+fn default_max_disturbance() -> Auto<f64> {
+    Auto::Given(1.5)
+}
+
+fn default_model() -> Auto<DisturbanceModel> {
+    Auto::Given(DisturbanceModel::Constant)
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -290,6 +297,8 @@ pub struct Config {
     pub land_timeout_s: f64,
     /// The safety guard's limits.
     pub safety: SafetyConfig,
+    /// What the gain design chose for `"auto"` values, and its trade-off (docs/disturbance.md §7).
+    pub design: DesignState,
 }
 
 /// An accepted range of a number: `lo` (open or closed) to `hi` (closed).
@@ -483,14 +492,61 @@ impl Config {
         };
         let api_token_file = s.api_token_file.map(std::path::PathBuf::from);
 
-        let gains = raw.gains.unwrap_or_else(Gains::paper);
+        let (mut gains, k_theta_auto) = match &raw.gains {
+            Some(g) => g.gains()?,
+            None => (Gains::paper(), false),
+        };
         gains.validate().map_err(|e| bad("gains", e.to_string()))?;
-        let observer = match raw.disturbance {
+        let mut design = DesignState {
+            k_theta: k_theta_auto,
+            ..DesignState::default()
+        };
+        let mut observer = match raw.disturbance {
             Some(d) if d.enabled => {
+                design.max_mps2 = d.max_mps2.is_auto();
+                design.model = d.model.is_auto();
+                design.bandwidth_radps = d.bandwidth_radps.is_auto();
+                if let Some(e) = d.expected_mps2 {
+                    if !(e.is_finite() && (0.0..gains.g_mps2).contains(&e)) {
+                        return Err(bad(
+                            "disturbance.expected_mps2",
+                            format!(
+                                "must be a finite number in [0, g = {}), got {e}",
+                                gains.g_mps2
+                            ),
+                        ));
+                    }
+                }
+                design.expected_mps2 = d.expected_mps2;
+                if let (Some(e), Some(m)) = (d.expected_mps2, d.max_mps2.given()) {
+                    if m < e {
+                        return Err(bad(
+                            "disturbance.max_mps2",
+                            format!(
+                                "{m} m/s² does not cover disturbance.expected_mps2 = {e} m/s²: \
+                                 the estimate would sit at its limit (raise it, or \"auto\")"
+                            ),
+                        ));
+                    }
+                }
+                // Stand-ins for "auto" (valid ones) until the design replaces them, so that the
+                // given values are checked now, each by its own rule. An "auto" model stands in
+                // as the one whose bandwidth limit is the higher at this rate (the ramp model
+                // with the rate feedforward): a given bandwidth above it fits no model.
+                let model = d.model.given().unwrap_or_else(|| {
+                    let (c, r) = (DisturbanceModel::Constant, DisturbanceModel::Ramp);
+                    if d.rate_feedforward
+                        || r.max_bandwidth_radps(rate_hz) >= c.max_bandwidth_radps(rate_hz)
+                    {
+                        r
+                    } else {
+                        c
+                    }
+                });
                 let o = ObserverConfig {
-                    bandwidth_radps: d.bandwidth_radps,
-                    max_mps2: d.max_mps2,
-                    model: d.model,
+                    bandwidth_radps: d.bandwidth_radps.given().unwrap_or(1.0),
+                    max_mps2: d.max_mps2.given().unwrap_or(0.0),
+                    model,
                     rate_feedforward: d.rate_feedforward,
                 };
                 o.validate(gains.g_mps2, rate_hz)
@@ -619,13 +675,33 @@ impl Config {
                 .or_else(|| v.as_integer().map(|i| i as f64))
                 .ok_or_else(|| bad("reference.accel_margin", "must be a number"))?,
         };
-        let accel_margin = ACCEL_MARGIN.check("reference.accel_margin", accel_margin)?;
+        let mut accel_margin = ACCEL_MARGIN.check("reference.accel_margin", accel_margin)?;
         let reference = if table.is_empty() {
             ReferenceKind::Hold
         } else {
             ReferenceKind::deserialize(toml::Value::Table(table))
                 .map_err(|e| bad("reference", e.message().to_string()))?
         };
+        design.accel_margin = accel_margin;
+        auto::resolve(
+            &mut design,
+            &mut gains,
+            &mut observer,
+            &mut accel_margin,
+            &vehicles,
+            &graph,
+            rate_hz,
+            &reference,
+        )?;
+        if design.any() {
+            // What the design chose meets the rules a given value meets, checked by the same
+            // code (the stability check at rate_hz follows for both).
+            gains.validate().map_err(|e| bad("gains", e.to_string()))?;
+            if let Some(o) = &observer {
+                o.validate(gains.g_mps2, rate_hz)
+                    .map_err(|e| bad("disturbance", e.to_string()))?;
+            }
+        }
         let limit = accel_limit(&gains, observer.as_ref(), accel_margin);
         if limit <= 0.0 {
             return Err(bad(
@@ -674,7 +750,7 @@ impl Config {
             }
         }
 
-        Ok(Config {
+        let cfg = Config {
             rate_hz,
             telemetry_rate_hz,
             gcs_system_id,
@@ -702,7 +778,14 @@ impl Config {
             max_transition_s,
             land_timeout_s: 180.0,
             safety,
-        })
+            design,
+        };
+        if cfg.design.any() {
+            // The designed gains pass what `PUT /api/gains` would ask of them, (16) included:
+            // a given value's (16) failure is a warning, a design's would be a bug.
+            super::checks::check_gains(&cfg.gains, &cfg).map_err(|e| bad(e.field, e.reason))?;
+        }
+        Ok(cfg)
     }
 
     /// The checks that tie several fields together, for a configuration changed in code after
@@ -743,6 +826,9 @@ impl Config {
             self.observer.as_ref(),
             self.rate_hz,
         )?;
+        if self.design.any() {
+            super::checks::check_gains(&self.gains, self).map_err(|e| bad(e.field, e.reason))?;
+        }
         Ok(())
     }
 
