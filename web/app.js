@@ -8,7 +8,10 @@
 //   snapshot       the latest snapshot, as the service sent it (docs/api.md §3)
 //   snapshots      how many snapshots were received
 //   series         [t, value] pairs over the plots' window: formationError, velocityError[name],
-//                  thrustNorm[name], rateSp[name] ([t, [p, q, r]]), t
+//                  thrustNorm[name], rateSp[name] ([t, [p, q, r]]), disturbanceFraction[name], t
+//   plotData       what each uPlot chart was last given ({ferr, verr, thrust, rates, dhat}: x first)
+//   history        null until GET /api/history answered, then {samples (put in the plots),
+//                  from_s, to_s} or {error}
 //   events         the events shown, oldest first
 //   lastFormationAnswer  the last accepted PUT /api/formation answer ({answer, request})
 //   scene          { ok, frames, vehicles: [names drawn] }
@@ -21,13 +24,17 @@ import { FormationControls, ReferenceControls, GainControls } from './controls.j
 import { EventLog } from './eventlog.js';
 import { assignColours } from './palette.js';
 import { fmt, sig, vec, isNum } from './ui.js';
+import { WINDOW_S } from './plots.js';
 
 const $ = (id) => document.getElementById(id);
 
 const client = new GcsClient();
 const store = new SeriesStore();
 const scene = new SceneView($('scene'));
-const plots = new Plots({ ferr: $('plot-ferr'), verr: $('plot-verr'), thrust: $('plot-thrust'), rates: $('plot-rates'), ratesSelect: $('rates-vehicle') }, store);
+const plots = new Plots({
+  ferr: $('plot-ferr'), verr: $('plot-verr'), thrust: $('plot-thrust'), rates: $('plot-rates'), ratesSelect: $('rates-vehicle'),
+  dhat: $('plot-dhat'), dhatNote: $('dhat-note'),
+}, store);
 const fleet = new FleetPanel(client, { body: $('fleet-body'), result: $('command-result'), fleetButtons: document.querySelectorAll('[data-fleet-action]') });
 const eventLog = new EventLog($('event-log'), $('event-count'));
 
@@ -38,6 +45,8 @@ const dash = {
   snapshot: null,
   snapshots: 0,
   series: store.view(),
+  get plotData() { return plots.data(); },
+  history: null,
   get events() { return eventLog.events.slice(); },
   lastFormationAnswer: null,
   get scene() { return { ok: scene.ok, frames: scene.frames, vehicles: [...scene.vehicles.keys()] }; },
@@ -174,7 +183,8 @@ $('token-form').addEventListener('submit', (ev) => {
     delete el.dataset.status;
     delete el.dataset.field;
   }
-  client.get('api/state').then(onSnapshot).catch(() => { /* the socket's state says why */ });
+  client.get('api/state').then((snap) => { onSnapshot(snap); return loadHistory(snap && snap.t_s); })
+    .catch(() => { /* the socket's state says why */ });
   loadForms();
 });
 $('token-clear').addEventListener('click', () => { client.token = ''; $('token-button').classList.remove('set'); });
@@ -201,8 +211,24 @@ for (const tab of document.querySelectorAll('[data-tab]')) {
 
 // ---- start -----------------------------------------------------------------------------------
 
+/** The flight so far into the plots: the history's samples of the plots' window before the
+ *  newest snapshot, put in front of whatever live snapshots came meanwhile. */
+async function loadHistory(nowS) {
+  try {
+    const since = isNum(nowS) ? Math.max(0, nowS - WINDOW_S) : null;
+    const page = await client.get(since === null ? 'api/history' : `api/history?since_s=${since}`);
+    const samples = store.fill(page);
+    dash.history = { samples, from_s: page.t_s[0] ?? null, to_s: page.t_s[page.t_s.length - 1] ?? null };
+    if (samples) plots.redrawSoon();
+  } catch (e) {
+    dash.history = { error: e.message };
+  }
+}
+
 // One snapshot and the forms over HTTP first, so the page shows the fleet before the socket is
-// up (a service with a token refuses them until one is given: the token form then opens).
-client.get('api/state').then(onSnapshot).catch(() => { /* the socket's state says why */ });
+// up (a service with a token refuses them until one is given: the token form then opens); then
+// the flight so far.
+client.get('api/state').then((snap) => { onSnapshot(snap); return loadHistory(snap && snap.t_s); })
+  .catch(() => { /* the socket's state says why */ });
 loadForms();
 client.connect();

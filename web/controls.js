@@ -2,28 +2,63 @@
 // the service, or the offset table) with its transition time, the reference (kind, values,
 // transition) and the gains with the checker's report. Each reads its current state with a GET,
 // sends a PUT, and shows the answer or the refusal (status, field, reason) in its result line.
-// Client-side checks only catch what cannot be sent at all (an empty or non-numeric cell); every
-// real check is the service's, so that its reason is the one shown.
+// Client-side checks only catch what cannot be sent at all (an empty or non-numeric cell) and
+// the limits the service publishes (max_transition_s); every other check is the service's, so
+// that its reason is the one shown.
+//
+// Number inputs take any value (`step="any"`, forms `novalidate`): a browser's step check once
+// refused every submit after a preset filled the table with 2.8284271247461903. The table shows
+// values rounded to the mm, and sends a cell nobody edited with the service's own value.
 
-import { h, fmt, sig, vec, isNum, showResult, busy } from './ui.js';
+import { h, fmt, sig, vec, isNum, shown, showResult, busy, InputError } from './ui.js';
 import { colourOf } from './palette.js';
+import { describeReference } from './eventlog.js';
 
 const DEFAULT_PRESETS = ['square', 'line', 'wedge', 'circle', 'grid'];
 const AXES = ['x', 'y', 'z'];
 
-/** An optional number input: undefined when empty (the service picks its default). */
+/** An optional number input: undefined when empty (the service picks its default). A number
+ *  input's value is '' for text that is no number ("1..2"): that is refused, not taken as empty. */
 function optionalNumber(input, label) {
+  if (input.validity && input.validity.badInput) throw new InputError(label, 'is not a number');
   const s = input.value.trim();
   if (s === '') return undefined;
   const x = Number(s);
-  if (!Number.isFinite(x)) throw new Error(`${label} is not a number: ${s}`);
+  if (!Number.isFinite(x)) throw new InputError(label, `is not a number: ${s}`);
   return x;
 }
 
 function requiredNumber(input, label) {
   const x = optionalNumber(input, label);
-  if (x === undefined) throw new Error(`${label} is empty`);
+  if (x === undefined) throw new InputError(label, 'is empty');
   return x;
+}
+
+/** Fills a number input with the service's value, rounded for the eye; the exact value is kept
+ *  and sent back while the cell shows what it was filled with. */
+function fillNumber(input, x, digits = 3) {
+  input.value = shown(x, digits);
+  input.dataset.shown = input.value;
+  input.dataset.exact = isNum(x) ? String(x) : '';
+}
+
+function cellNumber(input, label) {
+  if (input.dataset.exact && input.value === input.dataset.shown) return Number(input.dataset.exact);
+  return requiredNumber(input, label);
+}
+
+/** The transition field against what the service publishes: [0, max_transition_s] s. */
+function transition(input, maxS, field = 'transition_s') {
+  const x = optionalNumber(input, field);
+  if (x === undefined) return undefined;
+  if (x < 0) throw new InputError(field, `must be at least 0 s, got ${x}`);
+  if (isNum(maxS) && x > maxS) throw new InputError(field, `must be at most ${maxS} s (service.max_transition_s), got ${x}`);
+  return x;
+}
+
+/** The input's max from a limit the service published. */
+function setMax(input, maxS) {
+  if (isNum(maxS)) input.max = String(maxS); else input.removeAttribute('max');
 }
 
 const presetName = (p) => (typeof p === 'string' ? p : p && p.name);
@@ -80,6 +115,8 @@ export class FormationControls {
       }
       if (force) this.selectPreset(null);
       this.formation = f;
+      this.maxTransitionS = isNum(f.max_transition_s) ? f.max_transition_s : undefined;
+      setMax(this.els.transition, this.maxTransitionS);
     } catch (e) {
       showResult(this.els.result, e);
     }
@@ -92,7 +129,7 @@ export class FormationControls {
       const ins = this.inputs.get(n);
       if (!ins || !Array.isArray(v)) continue;
       // Do not overwrite a cell the user is typing in.
-      ins.forEach((inp, a) => { if (document.activeElement !== inp) inp.value = isNum(v[a]) ? String(+v[a].toFixed(3)) : ''; });
+      ins.forEach((inp, a) => { if (document.activeElement !== inp) fillNumber(inp, v[a]); });
     }
   }
 
@@ -102,7 +139,7 @@ export class FormationControls {
     this.nowCells.clear();
     this.els.body.replaceChildren(...names.map((n) => {
       const ins = AXES.map((ax) => h('input', {
-        type: 'number', step: '0.1', dataset: { testid: `offset-${n}-${ax}` }, 'aria-label': `${n} ${ax}`,
+        type: 'number', step: 'any', dataset: { testid: `offset-${n}-${ax}` }, 'aria-label': `${n} ${ax}`,
         oninput: () => { this.edited = true; this.selectPreset(null); }, // an edit means: fly the table
       }));
       this.inputs.set(n, ins);
@@ -126,13 +163,13 @@ export class FormationControls {
     const b = {};
     if (this.preset) {
       b.preset = this.preset;
-      const sp = optionalNumber(this.els.spacing, 'spacing');
+      const sp = optionalNumber(this.els.spacing, 'spacing_m');
       if (sp !== undefined) b.spacing_m = sp;
     } else {
       b.offsets_m = {};
-      for (const [n, ins] of this.inputs) b.offsets_m[n] = ins.map((inp, a) => requiredNumber(inp, `offset ${n} ${AXES[a]}`));
+      for (const [n, ins] of this.inputs) b.offsets_m[n] = ins.map((inp, a) => cellNumber(inp, `offsets_m.${n}[${a}]`));
     }
-    const tr = optionalNumber(this.els.transition, 'transition');
+    const tr = transition(this.els.transition, this.maxTransitionS);
     if (tr !== undefined) b.transition_s = tr;
     if (this.els.force.checked) b.force = true;
     return b;
@@ -210,10 +247,11 @@ export class ReferenceControls {
     const cur = this.current && this.current.kind === kind ? this.current : {};
     this.vectorInputs = {};
     const rows = (REFERENCE_FIELDS[kind] || []).map(([key, label, unit]) => {
-      const ins = [0, 1, 2].map((a) => h('input', {
-        type: 'number', step: '0.05', dataset: { testid: `ref-${key}-${a}` }, 'aria-label': `${label} ${'NED'[a]}`,
-        value: Array.isArray(cur[key]) && isNum(cur[key][a]) ? String(cur[key][a]) : '0',
-      }));
+      const ins = [0, 1, 2].map((a) => {
+        const inp = h('input', { type: 'number', step: 'any', dataset: { testid: `ref-${key}-${a}` }, 'aria-label': `${label} ${'NED'[a]}` });
+        fillNumber(inp, Array.isArray(cur[key]) && isNum(cur[key][a]) ? cur[key][a] : 0, 4);
+        return inp;
+      });
       this.vectorInputs[key] = ins;
       return h('div', { class: 'vec-row' }, h('span', { class: 'label' }, `${label} (N, E, D) ${unit}`), ...ins);
     });
@@ -227,6 +265,9 @@ export class ReferenceControls {
       this.current = r.reference || null;
       if (Array.isArray(r.kinds) && r.kinds.length) this.setKinds(r.kinds.map(presetName).filter(Boolean));
       if (!this.edited && this.current && this.current.kind) { this.els.kind.value = this.current.kind; this.renderFields(); }
+      this.maxTransitionS = isNum(r.max_transition_s) ? r.max_transition_s : undefined;
+      this.limitMps2 = isNum(r.limit_mps2) ? r.limit_mps2 : undefined;
+      setMax(this.els.transition, this.maxTransitionS);
       this.showInfo(r);
     } catch (e) {
       showResult(this.els.result, e);
@@ -234,8 +275,9 @@ export class ReferenceControls {
   }
 
   showInfo(r) {
-    this.els.info.textContent = `now: ${JSON.stringify(r.reference)}; v_d ${vec(r.v_d_mps)} m/s` +
-      (isNum(r.limit_mps2) ? `; |dv_d/dt| limit ${fmt(r.limit_mps2, 3)} m/s²` : '');
+    this.els.info.textContent = `now: ${describeReference(r.reference)}; v_d ${vec(r.v_d_mps)} m/s` +
+      (isNum(r.limit_mps2) ? `; |dv_d/dt| limit ${fmt(r.limit_mps2, 3)} m/s²` : '') +
+      (isNum(r.max_transition_s) ? `; transitions up to ${fmt(r.max_transition_s, 0)} s` : '');
   }
 
   update(snap) {
@@ -244,9 +286,9 @@ export class ReferenceControls {
 
   body() {
     const reference = { kind: this.els.kind.value };
-    for (const [key, ins] of Object.entries(this.vectorInputs)) reference[key] = ins.map((inp, a) => requiredNumber(inp, `${key}[${a}]`));
+    for (const [key, ins] of Object.entries(this.vectorInputs)) reference[key] = ins.map((inp, a) => cellNumber(inp, `reference.${key}[${a}]`));
     const b = { reference };
-    const tr = optionalNumber(this.els.transition, 'transition');
+    const tr = transition(this.els.transition, this.maxTransitionS);
     if (tr !== undefined) b.transition_s = tr;
     return b;
   }

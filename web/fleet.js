@@ -1,11 +1,20 @@
-// The fleet panel: one row per vehicle (link badge, phase, PX4 mode, altitude, velocity error,
-// thrust, per-vehicle hold/resume/land) and the fleet-wide start/hold/resume/land buttons,
-// with each command's per-vehicle results (COMMAND_ACK) or its refusal shown below the table.
+// The fleet panel: one row per vehicle (link badge, phase with why it holds, PX4 mode,
+// altitude, velocity error, thrust, disturbance estimate, per-vehicle hold/resume/land; while it
+// saturates, a warning badge on the vehicle and the service's words in a line beneath its row) and the fleet-wide start/hold/resume/land buttons, with each
+// command's per-vehicle results (COMMAND_ACK) or its refusal shown below the table.
 
 import { colourOf } from './palette.js';
-import { h, fmt, isNum, showResult, busy } from './ui.js';
+import { h, fmt, vec, isNum, showResult, busy } from './ui.js';
 
 const LINK_TEXT = { ok: 'ok', stale: 'stale', lost: 'lost', waiting: 'waiting' };
+// Why a vehicle holds (the snapshot's `hold`), and who brings it back (docs/api.md §3).
+const HOLD_TEXT = {
+  operator: ['operator', 'held by the operator: back when resumed'],
+  pilot: ['pilot', 'left OFFBOARD by a decision not ours (RC, another ground station, its failsafe): back only when resumed'],
+  lone: ['no neighbour', 'no neighbour in the law: back by itself once one flies'],
+  law_error: ['law error', 'the law failed for it: back by itself after a back-off'],
+  safety: ['safety', 'taken out by the safety guard: back only when resumed'],
+};
 
 export class FleetPanel {
   constructor(client, { body, result, fleetButtons }) {
@@ -27,16 +36,24 @@ export class FleetPanel {
       phase: h('span', { dataset: { testid: `phase-${name}` } }, '—'),
       mode: h('span', { class: 'mode', dataset: { testid: `mode-${name}` } }, ''),
       alt: cell(), verr: cell(), thrust: cell(),
+      hold: h('span', { class: 'hold', dataset: { testid: `hold-${name}` }, hidden: true }),
+      flag: h('span', { class: 'warn-flag', hidden: true, title: 'saturated: see the line below' }, '⚠'),
+      warning: h('span', { class: 'warn-badge', dataset: { testid: `saturated-${name}` }, role: 'status' }),
+      dfrac: h('span', { class: 'dfrac', dataset: { testid: `dhat-fraction-${name}` } }, '—'),
+      dvec: h('span', { class: 'dvec', dataset: { testid: `dhat-${name}` } }, ''),
     };
     const btn = (action, cls) => h('button', {
       type: 'button', class: `small ${cls || ''}`, dataset: { testid: `vehicle-${action}-${name}` },
       onclick: (ev) => this.command(`api/vehicles/${encodeURIComponent(name)}/${action}`, `${name} ${action}`, ev.currentTarget),
     }, action);
     r.tr = h('tr', { dataset: { testid: `vehicle-row-${name}`, vehicle: name } },
-      h('td', {}, h('span', { class: 'swatch', style: `background:${colourOf(name)}` }), name),
-      h('td', {}, r.badge), h('td', { class: 'phase-cell' }, r.phase, r.mode), r.alt, r.verr, r.thrust,
+      h('td', { class: 'name-cell' }, h('span', { class: 'swatch', style: `background:${colourOf(name)}` }), name, r.flag),
+      h('td', {}, r.badge), h('td', { class: 'phase-cell' }, r.phase, r.hold, r.mode), r.alt, r.verr, r.thrust,
+      h('td', { class: 'dhat-cell' }, r.dfrac, r.dvec),
       h('td', { class: 'actions' }, btn('hold'), btn('resume'), btn('land', 'danger')));
-    this.body.append(r.tr);
+    r.warnRow = h('tr', { class: 'warning-row', hidden: true, dataset: { testid: `warning-row-${name}` } },
+      h('td', { colspan: 8 }, r.warning));
+    this.body.append(r.tr, r.warnRow);
     this.rows.set(name, r);
     return r;
   }
@@ -59,6 +76,24 @@ export class FleetPanel {
       r.thrust.classList.toggle('clamped', !!v.clamped);
       r.thrust.title = `${isNum(v.thrust_n) ? fmt(v.thrust_n, 1) + ' N' : ''}${v.thrust_clamps ? `, clamped ${v.thrust_clamps}×` : ''}`;
       r.tr.classList.toggle('out-of-law', !v.in_law);
+      const [holdText, holdWhy] = (v.phase === 'holding' && v.hold && (HOLD_TEXT[v.hold] || [v.hold, v.hold])) || [];
+      r.hold.hidden = !holdText;
+      r.hold.textContent = holdText ? ` (${holdText})` : '';
+      r.hold.title = holdWhy || '';
+      r.hold.dataset.cause = v.phase === 'holding' && v.hold ? v.hold : '';
+      // The estimate: its share of the limit, and the vector (NED, m/s²) beneath.
+      const frac = isNum(v.disturbance_fraction) ? v.disturbance_fraction : null;
+      r.dfrac.textContent = frac === null ? '—' : `${Math.round(frac * 100)} %`;
+      r.dfrac.classList.toggle('at-limit', frac !== null && frac >= 0.999);
+      r.dvec.textContent = Array.isArray(v.disturbance_mps2) ? vec(v.disturbance_mps2, 1) : '';
+      r.dvec.title = Array.isArray(v.disturbance_mps2) ? `sat(d̂) = ${vec(v.disturbance_mps2, 3)} m/s², NED` : '';
+      // The service's warning while a saturation lasts (the `saturated` event has the advice).
+      const warn = typeof v.saturated === 'string' && v.saturated ? v.saturated : null;
+      r.warnRow.hidden = !warn;
+      r.flag.hidden = !warn;
+      r.warning.textContent = warn ? `⚠ ${v.name}: ${warn}` : '';
+      r.warning.title = warn ? 'the saturated event in the log says what to change' : '';
+      r.tr.classList.toggle('saturated', !!warn);
     }
   }
 

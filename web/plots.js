@@ -1,9 +1,11 @@
 // The live plots (uPlot) over a sliding window of the service's time t_s: the formation error,
-// each vehicle's velocity error, normalised thrust with the clamp at 1, commanded body rates.
+// each vehicle's velocity error, normalised thrust with the clamp at 1, commanded body rates,
+// and each vehicle's disturbance estimate as a fraction of its limit (1: saturated).
 //
 // The samples live in one columnar store (what uPlot draws, and what window.gcsDashboard.series
 // shows to tests); charts are redrawn at most ~8 times a second whatever the snapshot rate, so
-// a 20 Hz stream costs little CPU on the machine that also runs the control loop.
+// a 20 Hz stream costs little CPU on the machine that also runs the control loop. A page opened
+// mid-flight fills the store from GET /api/history (5 Hz samples) before the live snapshots.
 
 import uPlot from './vendor/uplot-1.6.32/dist/uPlot.esm.js';
 import { colourOf } from './palette.js';
@@ -29,6 +31,7 @@ export class SeriesStore {
     this.verr = {};
     this.thrust = {};
     this.rates = {}; // name → [p[], q[], r[]]
+    this.dfrac = {};
     for (const n of this.names) this._addColumns(n);
     this.lastSeq = null;
   }
@@ -42,6 +45,35 @@ export class SeriesStore {
     this.verr[n] = [];
     this.thrust[n] = [];
     this.rates[n] = [[], [], []];
+    this.dfrac[n] = [];
+  }
+
+  /** Every column, each vehicle's in name order (all of one length). */
+  _columns() {
+    const cols = [this.t, this.ferr];
+    for (const n of this.names) cols.push(this.verr[n], this.thrust[n], ...this.rates[n], this.dfrac[n]);
+    return cols;
+  }
+
+  /** Puts the samples of a GET /api/history answer (docs/api.md §4) that are older than the
+   *  store's first before it, within the window of the newest; returns how many. */
+  fill(page) {
+    if (!page || !Array.isArray(page.t_s)) return 0;
+    const first = this.t.length ? this.t[0] : Infinity;
+    const newest = this.t.length ? this.t[this.t.length - 1] : page.t_s[page.t_s.length - 1];
+    const idx = [];
+    page.t_s.forEach((t, i) => { if (num(t) !== null && t < first && t >= newest - this.windowS) idx.push(i); });
+    if (!idx.length) return 0;
+    const byName = new Map((page.vehicles || []).map((v) => [v.name, v]));
+    const pick = (col) => idx.map((i) => (Array.isArray(col) ? num(col[i]) : null));
+    const pickAxis = (col, a) => idx.map((i) => (Array.isArray(col) && Array.isArray(col[i]) ? num(col[i][a]) : null));
+    const head = [idx.map((i) => page.t_s[i]), pick(page.formation_error_m)];
+    for (const n of this.names) {
+      const v = byName.get(n) || {};
+      head.push(pick(v.v_err_mps), pick(v.thrust_norm), ...[0, 1, 2].map((a) => pickAxis(v.rate_sp_radps, a)), pick(v.disturbance_fraction));
+    }
+    this._columns().forEach((c, k) => c.unshift(...head[k]));
+    return idx.length;
   }
 
   /** Appends one snapshot; returns false when it was not new. */
@@ -63,15 +95,12 @@ export class SeriesStore {
       this.thrust[n].push(num(v.thrust_norm));
       const r = Array.isArray(v.rate_sp_radps) ? v.rate_sp_radps : [];
       for (let a = 0; a < 3; a++) this.rates[n][a].push(num(r[a]));
+      this.dfrac[n].push(num(v.disturbance_fraction));
     }
     // Drop what fell out of the window (all columns by the same count).
     let drop = 0;
     while (drop < this.t.length && this.t[drop] < t - this.windowS) drop++;
-    if (drop) {
-      const cols = [this.t, this.ferr];
-      for (const n of this.names) cols.push(this.verr[n], this.thrust[n], ...this.rates[n]);
-      for (const c of cols) c.splice(0, drop);
-    }
+    if (drop) for (const c of this._columns()) c.splice(0, drop);
     return true;
   }
 
@@ -86,6 +115,7 @@ export class SeriesStore {
       get formationError() { return store.pairs(store.ferr); },
       get velocityError() { return perVehicle(store.verr); },
       get thrustNorm() { return perVehicle(store.thrust); },
+      get disturbanceFraction() { return perVehicle(store.dfrac); },
       get rateSp() {
         return Object.fromEntries(store.names.map((n) => [n, store.t.map((t, i) => [t, store.rates[n].map((c) => c[i])])]));
       },
@@ -179,7 +209,7 @@ const fmtSmall = (u, v) => (v == null ? '—' : v < 0.01 ? v.toExponential(1) : 
 
 export class Plots {
   constructor(els, store) {
-    this.els = els; // { ferr, verr, thrust, rates, ratesSelect }
+    this.els = els; // { ferr, verr, thrust, rates, dhat, ratesSelect, dhatNote }
     this.store = store;
     this.charts = null;
     this.ratesFilter = '*';
@@ -191,7 +221,7 @@ export class Plots {
   /** (Re)builds the charts for these vehicles: the series count is fixed per chart. */
   setVehicles(names) {
     if (this.charts) for (const c of Object.values(this.charts)) c.destroy();
-    for (const el of [this.els.ferr, this.els.verr, this.els.thrust, this.els.rates]) el.replaceChildren();
+    for (const el of [this.els.ferr, this.els.verr, this.els.thrust, this.els.rates, this.els.dhat]) el.replaceChildren();
     const perVehicle = (extra = {}) => names.map((n) => ({ label: n, stroke: colourOf(n), width: 1.5, ...extra }));
     // Log scales where the quantities converge exponentially: 10 m and 1 mm both readable.
     this.charts = {
@@ -210,6 +240,11 @@ export class Plots {
         scaleY: { auto: true },
         legend: false,
       }),
+      dhat: chart(this.els.dhat, {
+        series: perVehicle({ value: fmt(2) }),
+        scaleY: { range: [0, 1.1] },
+        hooks: { draw: [limitLine(1)] },
+      }),
     };
     this.names = [...names];
     const sel = this.els.ratesSelect;
@@ -218,6 +253,11 @@ export class Plots {
     this.ratesFilter = sel.value;
     this._applyRatesFilter();
     this.redrawSoon();
+  }
+
+  /** The test hook: what each chart was last given (uPlot's own data: x first). */
+  data() {
+    return Object.fromEntries(Object.entries(this.charts || {}).map(([k, u]) => [k, u.data.map((c) => Array.from(c))]));
   }
 
   _applyRatesFilter() {
@@ -243,6 +283,11 @@ export class Plots {
     this.charts.verr.setData([t, ...this.names.map((n) => positive(s.verr[n]))]);
     this.charts.thrust.setData([t, ...this.names.map((n) => s.thrust[n])]);
     this.charts.rates.setData([t, ...this.names.flatMap((n) => s.rates[n])]);
+    this.charts.dhat.setData([t, ...this.names.map((n) => s.dfrac[n])]);
+    if (this.els.dhatNote) {
+      const any = this.names.some((n) => s.dfrac[n].some((x) => x !== null));
+      this.els.dhatNote.hidden = any || !t.length;
+    }
     // Without a cursor over it, a legend shows the latest values rather than dashes.
     for (const u of Object.values(this.charts)) if (u.cursor.left == null || u.cursor.left < 0) u.setLegend({ idx: t.length - 1 });
   }

@@ -24,7 +24,8 @@ export const isNum = (x) => typeof x === 'number' && Number.isFinite(x);
 /** A number for people: `null` (the service's NaN/∞) as an em dash. */
 export function fmt(x, digits = 2) {
   if (!isNum(x)) return '—';
-  return x.toFixed(digits);
+  const s = x.toFixed(digits);
+  return /^-0(\.0*)?$/.test(s) ? s.slice(1) : s; // "-0.00" of a tiny negative is just 0
 }
 
 /** Significant digits, for report numbers that span decades. */
@@ -35,7 +36,25 @@ export function sig(x, n = 4) {
   return a >= 1e5 || a < 1e-3 ? x.toExponential(n - 1) : String(Number(x.toPrecision(n)));
 }
 
+/** A number as a form shows it: at most `digits` decimals, no float noise (2.828, not
+ *  2.8284271247461903; 0, not 3.03e-16). */
+export function shown(x, digits = 3) {
+  if (!isNum(x)) return '';
+  const r = +x.toFixed(digits);
+  return String(Object.is(r, -0) ? 0 : r);
+}
+
 export const vec = (v, digits = 2) => (Array.isArray(v) ? `[${v.map((x) => fmt(x, digits)).join(', ')}]` : '—');
+
+/** A value that was not sent: the field and why (a limit the service publishes, a cell that
+ *  is not a number). Shown like a refusal, with `data-state="invalid"`. */
+export class InputError extends Error {
+  constructor(field, reason) {
+    super(`${field}: ${reason}`);
+    this.field = field;
+    this.reason = reason;
+  }
+}
 
 /** Shows an answer (ok) or a refusal (ApiError) in a panel's result line. */
 export function showResult(el, outcome, okText = '') {
@@ -52,6 +71,14 @@ export function showResult(el, outcome, okText = '') {
       el.append(
         h('span', { class: 'status' }, e.status ? `refused ${e.status}` : 'failed'),
         e.field ? h('code', { class: 'field', dataset: { testid: 'refusal-field' } }, e.field) : '',
+        h('span', { class: 'reason', dataset: { testid: 'refusal-reason' } }, e.reason),
+      );
+    } else if (e instanceof InputError) {
+      el.dataset.state = 'invalid';
+      el.dataset.field = e.field;
+      el.append(
+        h('span', { class: 'status' }, 'not sent'),
+        h('code', { class: 'field', dataset: { testid: 'refusal-field' } }, e.field),
         h('span', { class: 'reason', dataset: { testid: 'refusal-reason' } }, e.reason),
       );
     } else {

@@ -30,6 +30,7 @@ const ROUTES: &[(&str, &[&str])] = &[
     ("/api/vehicles/{name}/{action}", &["post"]),
     ("/api/fleet/{action}", &["post"]),
     ("/api/events", &["get"]),
+    ("/api/history", &["get"]),
     ("/api/openapi.json", &["get"]),
     ("/api/ws", &["get"]),
 ];

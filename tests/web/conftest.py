@@ -180,3 +180,69 @@ def dashboard_page(dashboard_url, browser):
     page.on("pageerror", lambda e: page.errors.append(str(e)))
     page.goto(dashboard_url)
     yield page
+
+
+DEMO_CONFIG = ROOT / "config" / "demo.toml"
+
+
+@pytest.fixture
+def start_run(request, processes, port_scheme, free_ports, tmp_path):
+    """`start_run(replacements=(), scenario=None, sim_args=())`: `vehicle-sim` and `gcs run` on
+    config/demo.toml with each `(old, new)` of `replacements` applied once (a missing `old`
+    fails: a change of demo.toml must not silently make a test a no-op), the vehicles on free
+    ports, the API on a free port of 127.0.0.1; the simulator flies `scenario` (the text of a
+    scenario file) or the paper scenario. Both stopped after the test. Returns the dashboard's
+    URL once the API answers."""
+    import re
+
+    def start(replacements=(), scenario=None, sim_args=()) -> str:
+        gcs = request.getfixturevalue("gcs_bin")
+        sim = request.getfixturevalue("sim_bin")
+        ports = port_scheme(4)
+        text = DEMO_CONFIG.read_text()
+        text, n = re.subn(r'"udpin:127\.0\.0\.1:1454(\d)"', lambda m: f'"udpin:127.0.0.1:{ports.onboard_remote + int(m.group(1))}"', text)
+        assert n == 4, f"expected 4 vehicle addresses in {DEMO_CONFIG}, found {n}"
+        for old, new in replacements:
+            assert old in text, f"{DEMO_CONFIG} no longer contains {old!r}"
+            text = text.replace(old, new, 1)
+        config = tmp_path / "run.toml"
+        config.write_text(text)
+        addr = f"127.0.0.1:{free_ports(1)}"
+        proc = processes.start([gcs, "run", "--config", config, "--api", addr, "--land-timeout-s", 2],
+                               name="gcs-run", stop_timeout_s=10.0)
+        scenario_arg = "paper"
+        if scenario is not None:
+            scenario_arg = tmp_path / "scenario.toml"
+            scenario_arg.write_text(scenario)
+        processes.start([sim, "--scenario", scenario_arg, "--ready-delay-s", 0.5, "--status-period-s", 0,
+                         "--no-gcs-link", *ports.args(), *sim_args], name="vehicle-sim")
+        base = f"http://{addr}/"
+        deadline = time.monotonic() + 30.0
+        while True:
+            if proc.poll() is not None:
+                pytest.fail(f"gcs run exited with {proc.returncode} before its API answered:\n{processes.output(proc)[-3000:]}")
+            try:
+                if _get_json(base + "api/health").get("status") == "ok":
+                    return base
+            except (urllib.error.URLError, OSError, ValueError):
+                pass
+            if time.monotonic() > deadline:
+                pytest.fail(f"no answer from {base}api/health within 30 s:\n{processes.output(proc)[-3000:]}")
+            time.sleep(0.2)
+
+    return start
+
+
+@pytest.fixture
+def open_page(browser):
+    """`open_page(url)`: a chromium page on the dashboard at `url`; page errors are collected in
+    `page.errors`."""
+
+    def open_(url: str):
+        page = browser.new_page(viewport=VIEWPORT)
+        page.errors = []
+        page.on("pageerror", lambda e: page.errors.append(str(e)))
+        page.goto(url)
+        return page
+
+    return open_

@@ -8,6 +8,7 @@ looking at it would see; a screenshot is saved to out/test-artifacts/dashboard.p
 """
 
 import math
+import re
 import time
 from pathlib import Path
 
@@ -167,3 +168,324 @@ def _fly_and_switch_to_line(page):
         d = norm(sub(by_name[n]["p_m"], slot))
         assert d < LINE_TOLERANCE_M, f"{n} is {d:.3f} m from its slot in the line ({by_name[n]['p_m']} vs {slot})"
         assert norm(sub(by_name[n]["offset_m"], offsets[n])) < 1e-6, f"{n}'s offset is not the line's: {by_name[n]['offset_m']}"
+
+
+# ---- issue 17: every form any number of times, refusals shown, the flight so far, saturation ----
+
+import json  # noqa: E402
+import urllib.request  # noqa: E402
+
+
+def api_get(base: str, path: str):
+    """GET from the service as a script would (no Origin: the guard lets it through)."""
+    with urllib.request.urlopen(base + path.lstrip("/"), timeout=5) as r:
+        return json.loads(r.read().decode())
+
+
+def clear_result(page, testid: str):
+    """Forgets a result line's last state, so the next answer is told from the one before."""
+    page.evaluate(f"() => {{ const el = document.querySelector('[data-testid={testid}]'); el.dataset.state = ''; }}")
+
+
+def submitted(page, testid: str, timeout_s: float = 20.0) -> dict:
+    """Waits for the result line `testid` to show an answer (ok), a refusal of the service
+    (refused) or a value not sent (invalid); returns its state, status, field and text."""
+    page.wait_for_function(
+        f"() => ['ok', 'refused', 'invalid'].includes(document.querySelector('[data-testid={testid}]').dataset.state)",
+        timeout=timeout_s * 1000)
+    return page.evaluate(f"""() => {{ const el = document.querySelector('[data-testid={testid}]');
+        return {{state: el.dataset.state, status: el.dataset.status || null, field: el.dataset.field || null, text: el.innerText}}; }}""")
+
+
+def wait_flying(page, timeout_s: float = 60.0):
+    wait_for(page, "the first snapshot drawn", "d && d.ready", 30)
+    wait_for(page, "every vehicle flying in the law",
+             "d.snapshot.vehicles.length === 4 && d.snapshot.vehicles.every(v => v.phase === 'flying' && v.in_law)", timeout_s)
+
+
+def wait_no_transition(page, timeout_s: float):
+    wait_for(page, "no formation or reference transition under way",
+             "d.snapshot.formation_transition === null && d.snapshot.reference_transition === null", timeout_s)
+
+
+def wait_transition(page, what: str, timeout_s: float = 90.0):
+    """After an accepted formation change: waits for its transition to show in the snapshot
+    (at the next tick), then to end."""
+    wait_for(page, f"the {what} transition to start", "d.snapshot.formation_transition !== null", 10)
+    wait_for(page, f"the {what} transition to end", "d.snapshot.formation_transition === null", timeout_s)
+
+
+def offsets_close(a: dict, b: dict, tol: float) -> bool:
+    return a.keys() == b.keys() and all(abs(x - y) <= tol for n in a for x, y in zip(a[n], b[n]))
+
+
+def test_presets_an_edited_table_and_a_reference_apply_one_after_another(start_dashboard, open_page):
+    """Issue 17: after `circle` the table held 2.8284271247461903 in step=0.1 inputs and the
+    browser refused every later submit. Three presets in a row (the second with a spacing off
+    any 0.1 step), then an edited offset table, then a reference with a velocity off any 0.05
+    step, each applied from the UI and each seen in GET /api/formation or /api/reference."""
+    base = start_dashboard("--hold-after-s", "100000")  # the demo must not change the reference itself
+    page = open_page(base)
+    try:
+        _presets_table_reference(page, base)
+    except BaseException:
+        ARTIFACTS.mkdir(parents=True, exist_ok=True)
+        page.screenshot(path=str(ARTIFACTS / "dashboard-forms-failure.png"), full_page=True)
+        raise
+    assert not page.errors, f"errors in the page: {page.errors}"
+
+
+def _presets_table_reference(page, base):
+    wait_flying(page)
+    for preset, spacing in (("circle", None), ("wedge", "2.25"), ("line", None)):
+        wait_no_transition(page, 60)
+        page.click(f"[data-testid=preset-{preset}]")
+        assert page.get_attribute(f"[data-testid=preset-{preset}]", "aria-pressed") == "true"
+        page.fill("[data-testid=preset-spacing]", spacing or "")
+        # The browser's own constraint check passes whatever the table holds (the issue's trap).
+        invalid = page.evaluate("() => [...document.querySelectorAll('#tab-formation input')].filter(i => !i.checkValidity()).map(i => i.dataset.testid + '=' + i.value)")
+        assert not invalid, f"inputs the browser holds invalid before applying {preset}: {invalid}"
+        clear_result(page, "formation-result")
+        page.click("[data-testid=apply-formation]")
+        r = submitted(page, "formation-result")
+        assert r["state"] == "ok", f"{preset}: {r}"
+        answer = dash(page, "d.lastFormationAnswer")
+        assert answer["request"].get("preset") == preset, answer
+        if spacing:
+            assert answer["request"].get("spacing_m") == float(spacing), answer
+        got = api_get(base, "api/formation")
+        assert got["offsets_m"] == answer["answer"]["offsets_m"], f"{preset}: GET {got['offsets_m']} vs the answer {answer['answer']['offsets_m']}"
+        # Rounded at the service to 1e-9 m; the table shows them to the mm.
+        for n, v in got["offsets_m"].items():
+            for x in v:
+                assert abs(x * 1e9 - round(x * 1e9)) < 1e-3, f"{preset}: {n} offset {x} not rounded to 1e-9 m"
+        table = dash(page, "Object.fromEntries(['uav1', 'uav2', 'uav3', 'uav4'].map(n => [n, ['x', 'y', 'z'].map(a => "
+                           "document.querySelector(`[data-testid=offset-${n}-${a}]`).value)]))")
+        for n, cells in table.items():
+            for cell, x in zip(cells, got["offsets_m"][n]):
+                decimals = cell.partition(".")[2]
+                assert len(decimals) <= 3 and "e" not in cell, f"{n}: the table shows {cell} for {x}"
+                assert abs(float(cell) - x) <= 5e-4, f"{n}: the table shows {cell} for {x}"
+        print(f"{preset}: {r['text']}")
+        wait_transition(page, preset)
+
+    # The table, edited: uav1 0.37 m up (clear of every other vehicle), every other cell as filled;
+    # a preset selected before the edit gives way to the table.
+    wait_no_transition(page, 60)
+    before = api_get(base, "api/formation")["offsets_m"]
+    page.click("[data-testid=preset-grid]")
+    page.fill("[data-testid=offset-uav1-z]", "-0.37")
+    assert page.get_attribute("[data-testid=preset-grid]", "aria-pressed") == "false", "an edit means: fly the table"
+    clear_result(page, "formation-result")
+    page.click("[data-testid=apply-formation]")
+    r = submitted(page, "formation-result")
+    assert r["state"] == "ok", f"edited table: {r}"
+    after = api_get(base, "api/formation")["offsets_m"]
+    assert after["uav1"][2] == -0.37, after["uav1"]
+    want = {n: list(v) for n, v in before.items()}
+    want["uav1"][2] = -0.37
+    # The untouched cells went back as the service's own values, not the table's rounding.
+    assert offsets_close(after, want, 1e-12), f"GET {after} vs {want}"
+    wait_transition(page, "edited table")
+
+    # The reference: a constant velocity off any 0.05 step.
+    page.click("[data-testid=tab-reference]")
+    page.select_option("[data-testid=reference-kind]", "constant")
+    for i, x in enumerate(("0.123", "0", "-0.25")):
+        page.fill(f"[data-testid=ref-velocity_mps-{i}]", x)
+    clear_result(page, "reference-result")
+    page.click("[data-testid=apply-reference]")
+    r = submitted(page, "reference-result")
+    assert r["state"] == "ok", f"reference: {r}"
+    ref = api_get(base, "api/reference")
+    assert ref["reference"] == {"kind": "constant", "velocity_mps": [0.123, 0.0, -0.25]}, ref
+
+    # The event log says it in words; the event itself is one click away.
+    wait_for(page, "the reference change in the event log",
+             "[...document.querySelectorAll('[data-testid=event-log] li[data-kind=reference_changed] summary')]"
+             ".some(s => /^reference → constant \\[0\\.12, 0\\.00, -0\\.25\\] m\\/s over \\d+\\.\\d s$/.test(s.textContent))", 10)
+    sentences = dash(page, "[...document.querySelectorAll('[data-testid=event-log] li[data-kind=formation_changed] summary')].map(s => s.textContent)")
+    assert len(sentences) >= 4, sentences
+    assert all(re.fullmatch(r"formation change over \d+\.\d s \(4 offsets\)", s) for s in sentences), sentences
+    li = page.locator("[data-testid=event-log] li[data-kind=formation_changed]").first
+    raw = li.locator("[data-testid=event-json]")
+    assert not raw.is_visible(), "the raw event shows before a click"
+    li.locator("summary").click()
+    assert raw.is_visible()
+    ev = json.loads(raw.inner_text())
+    assert ev["kind"] == "formation_changed" and set(ev["offsets_m"]) == {"uav1", "uav2", "uav3", "uav4"}, ev
+
+
+def test_a_transition_too_short_shows_the_services_refusal(start_dashboard, open_page):
+    """A formation change asked over 0.5 s while flying: the service's 422 (field, and the
+    shortest it accepts) is in the form, and nothing changed. One longer than the published
+    max_transition_s is not sent, and the form says why with the service's number."""
+    base = start_dashboard("--hold-after-s", "100000")
+    page = open_page(base)
+    wait_flying(page)
+    wait_no_transition(page, 30)
+    before = api_get(base, "api/formation")
+    page.click("[data-testid=preset-line]")
+    page.fill("[data-testid=formation-transition]", "0.5")
+    clear_result(page, "formation-result")
+    page.click("[data-testid=apply-formation]")
+    r = submitted(page, "formation-result")
+    assert r["state"] == "refused" and r["status"] == "422" and r["field"] == "transition_s", r
+    assert "shortest acceptable" in r["text"], r
+    print(f"refused: {r['text']}")
+    after = api_get(base, "api/formation")
+    assert after["offsets_m"] == before["offsets_m"] and after["transition"] is None, after
+
+    too_long = before["max_transition_s"] + 1
+    assert page.get_attribute("[data-testid=formation-transition]", "max") == f"{before['max_transition_s']:g}"
+    page.fill("[data-testid=formation-transition]", f"{too_long:g}")
+    clear_result(page, "formation-result")
+    page.click("[data-testid=apply-formation]")
+    r = submitted(page, "formation-result")
+    assert r["state"] == "invalid" and r["field"] == "transition_s", r
+    assert f"{before['max_transition_s']:g} s (service.max_transition_s)" in r["text"], r
+    assert api_get(base, "api/formation")["offsets_m"] == before["offsets_m"]
+
+    # The same form then applies a valid change (nothing stuck).
+    page.fill("[data-testid=formation-transition]", "")
+    clear_result(page, "formation-result")
+    page.click("[data-testid=apply-formation]")
+    r = submitted(page, "formation-result")
+    assert r["state"] == "ok", r
+    assert api_get(base, "api/formation")["offsets_m"] != before["offsets_m"]
+    assert not page.errors, f"errors in the page: {page.errors}"
+
+
+def test_a_page_opened_30_s_into_a_flight_shows_the_flight_so_far(start_dashboard, open_page):
+    """The service flies for 30 s before the page opens; as soon as its history arrived, the
+    plots (uPlot's own data) already reach back over the flight so far, not just the seconds
+    since the page opened."""
+    base = start_dashboard("--hold-after-s", "100000")
+    while api_get(base, "api/health")["uptime_s"] < 30.0:
+        time.sleep(0.5)
+    t_open = api_get(base, "api/state")["t_s"]
+    page = open_page(base)
+    wait_for(page, "the history put in the plots", "d.history !== null", 15)
+    wait_for(page, "the plots drawn from the history", "d.plotData.ferr && d.plotData.ferr[0].length && d.plotData.ferr[0][0] < 5", 5)
+    history = dash(page, "d.history")
+    data = dash(page, "d.plotData")
+    t_read = dash(page, "d.snapshot.t_s")
+    assert "error" not in history, history
+    x = data["ferr"][0]
+    print(f"page opened at t = {t_open:.1f} s; read at {t_read:.1f} s; plots from {x[0]:.1f} s to {x[-1]:.1f} s, "
+          f"{len(x)} points, {history['samples']} from the history")
+    assert t_read - t_open < 10, f"the page took {t_read - t_open:.1f} s: live data alone could fill the plots"
+    assert x[0] <= 2.0 and x[-1] >= t_open, f"plots span {x[0]}..{x[-1]} s, the flight {t_open} s"
+    assert history["samples"] >= 0.8 * 5 * t_open, history
+    earlier = [i for i, t in enumerate(x) if t < t_open - 1]
+    assert len(earlier) >= 0.8 * 5 * (t_open - 1), f"{len(earlier)} points before the page opened"
+    # The flight shows in every plot before the page opened: the formation error once two
+    # neighbours flew (engaged ~5 s in), each vehicle's velocity error and thrust.
+    flown = [i for i in earlier if x[i] > 10.0]
+    assert flown, x[:10]
+    for chart, series in (("ferr", 1), ("verr", 4), ("thrust", 4), ("rates", 12)):
+        for s in range(1, series + 1):
+            col = data[chart][s]
+            assert len(col) == len(x), (chart, s)
+            have = sum(col[i] is not None for i in flown)
+            assert have >= 0.9 * len(flown), f"{chart} series {s}: {have} of {len(flown)} values before the page opened"
+    assert not page.errors, f"errors in the page: {page.errors}"
+
+
+# uav2 drags 3 N/(m/s) in 2 m/s of east wind: 6 N on 3 kg, 2 m/s² against the estimate's 1.5;
+# the others drag 1 N/(m/s) (0.67 m/s²). gcs/tests/saturation.rs is the lockstep version.
+SATURATING_SCENARIO = """
+local_origin = "common"
+[defaults]
+airframe = "paper"
+drag_n_per_mps = 1.0
+[[vehicle]]
+position_ned_m = [14.0, 0.0, 2.0]
+velocity_ned_mps = [-0.1, 0.9, -0.1]
+frozen_until_offboard = true
+[[vehicle]]
+position_ned_m = [10.0, -1.0, 2.0]
+velocity_ned_mps = [-0.5, -0.8, 0.3]
+frozen_until_offboard = true
+drag_n_per_mps = 3.0
+[[vehicle]]
+position_ned_m = [6.0, 0.0, -2.0]
+velocity_ned_mps = [-0.2, 0.4, -0.4]
+frozen_until_offboard = true
+[[vehicle]]
+position_ned_m = [9.0, -4.0, 1.0]
+velocity_ned_mps = [0.8, -0.1, 0.1]
+frozen_until_offboard = true
+[wind]
+mean_ned_mps = [0.0, 2.0, 0.0]
+"""
+SATURATING_CONFIG = (
+    ('kind = "paper_sinusoid"', 'kind = "hold"'),
+    ("k_theta1 = 2.0", "k_theta1 = 1.0"),
+    ("k_theta2 = 2.0", "k_theta2 = 1.0"),
+    ("[gains]", "[disturbance]\nenabled = true\nmodel = \"constant\"\nbandwidth_radps = 3.0\nmax_mps2 = 1.5\n\n[gains]"),
+)
+
+
+def test_a_saturating_vehicle_shows_the_warning_and_the_others_do_not(start_run, open_page):
+    base = start_run(SATURATING_CONFIG, SATURATING_SCENARIO)
+    page = open_page(base)
+    try:
+        _saturation(page)
+    except BaseException:
+        ARTIFACTS.mkdir(parents=True, exist_ok=True)
+        page.screenshot(path=str(ARTIFACTS / "dashboard-saturation-failure.png"), full_page=True)
+        raise
+    ARTIFACTS.mkdir(parents=True, exist_ok=True)
+    page.screenshot(path=str(ARTIFACTS / "dashboard-saturation.png"), full_page=True)
+    assert not page.errors, f"errors in the page: {page.errors}"
+
+
+def _saturation(page):
+    wait_flying(page)
+    badge = page.locator("[data-testid=saturated-uav2]")
+    badge.wait_for(state="visible", timeout=30_000)
+    assert "disturbance estimate at its limit" in badge.inner_text(), badge.inner_text()
+    colour = badge.evaluate("el => getComputedStyle(el).backgroundColor")
+    r, g, b = (int(x) for x in colour[colour.index("(") + 1:colour.index(")")].split(",")[:3])
+    assert r > 200 and 120 < g < 200 and b < 80, f"the warning is not amber: {colour}"
+    # The others settle well within their limit (the first seconds of convergence ask more).
+    wait_for(page, "the other vehicles' estimates within 90 % of the limit",
+             "d.snapshot.vehicles.filter(v => v.name !== 'uav2').every(v => v.disturbance_fraction < 0.9)", 40)
+    assert badge.is_visible(), "uav2's warning went while it still drags beyond the limit"
+    for n in ("uav1", "uav3", "uav4"):
+        assert not page.locator(f"[data-testid=saturated-{n}]").is_visible(), f"{n} shows a saturation warning"
+    snap = dash(page, "d.snapshot")
+    by = {v["name"]: v for v in snap["vehicles"]}
+    assert by["uav2"]["saturated"] and all(by[n]["saturated"] is None for n in ("uav1", "uav3", "uav4")), by
+    # The d̂ column: each vehicle's share of the limit as the snapshot has it, and the vector.
+    cells = dash(page, "({snap: d.snapshot.vehicles.map(v => [v.name, v.disturbance_fraction, v.disturbance_mps2]), "
+                       "shown: d.snapshot.vehicles.map(v => [document.querySelector(`[data-testid=dhat-fraction-${v.name}]`).textContent, "
+                       "document.querySelector(`[data-testid=dhat-${v.name}]`).textContent])})")
+    for (n, frac, d), (pct, vec_text) in zip(cells["snap"], cells["shown"]):
+        assert pct == f"{round(frac * 100)} %", f"{n}: shows {pct} for {frac}"
+        # One decimal, and a tiny negative shown as 0.0 rather than -0.0.
+        want = "[" + ", ".join("0.0" if f"{x:.1f}" == "-0.0" else f"{x:.1f}" for x in d) + "]"
+        assert vec_text == want, f"{n}: shows {vec_text} for {d}"
+    # With every column filled the table still fits its panel (the page does not scroll sideways).
+    widths = dash(page, "({table: document.querySelector('[data-testid=fleet-table]').scrollWidth, "
+                        "panel: document.querySelector('[data-testid=fleet-table]').parentElement.clientWidth, "
+                        "page: document.documentElement.scrollWidth, view: window.innerWidth})")
+    assert widths["table"] <= widths["panel"] and widths["page"] <= widths["view"], widths
+    assert page.locator("[data-testid=warning-row-uav2]").is_visible()
+    assert page.locator("[data-testid=vehicle-row-uav2] .warn-flag").is_visible()
+    # The event, as a sentence naming the value, the limit and the advice.
+    wait_for(page, "the saturated event in the log",
+             "document.querySelector('[data-testid=event-log] li[data-kind=saturated]')", 10)
+    li = page.locator("[data-testid=event-log] li[data-kind=saturated]").first
+    assert li.locator(".who").inner_text() == "uav2"
+    text = li.locator("summary").inner_text()
+    assert text.startswith("disturbance estimate at its limit (1.50 of 1.50 m/s²) — "), text
+    assert "max_mps2" in text, text
+    assert "warn" in li.get_attribute("class")
+    # The plot of d̂ / limit: uav2's series (the second) reached 1, the others are below 0.9 now.
+    data = dash(page, "d.plotData.dhat")
+    peak = max(v for v in data[2] if v is not None)
+    latest = [next(v for v in reversed(col) if v is not None) for col in data[1:]]
+    assert peak > 0.999, f"uav2's estimate peaked at {peak} of its limit in the plot"
+    assert all(v < 0.9 for i, v in enumerate(latest) if i != 1), latest

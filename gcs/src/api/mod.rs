@@ -102,6 +102,7 @@ pub fn check_exposure(addr: Option<SocketAddr>, has_token: bool) -> anyhow::Resu
         routes::vehicle_command,
         routes::fleet_command,
         routes::events,
+        routes::history,
         openapi_json,
         ws::upgrade,
     )
@@ -160,6 +161,7 @@ pub fn router(
         )
         .route("/api/gains", get(routes::gains).put(routes::set_gains))
         .route("/api/events", get(routes::events))
+        .route("/api/history", get(routes::history))
         .route("/api/openapi.json", get(openapi_json))
         .route("/api/ws", get(ws::upgrade))
         .route("/api/{*rest}", axum::routing::any(api_not_found))
@@ -251,6 +253,7 @@ mod tests {
             "/api/reference",
             "/api/gains",
             "/api/events",
+            "/api/history",
             "/api/openapi.json",
             "/api/ws",
         ] {

@@ -13,6 +13,7 @@ use crate::service::handle::{
     GainsState, Health, ReferenceAnswer, ReferenceRequest, ReferenceState, ServiceHandle,
     VehicleAction,
 };
+use crate::service::history::HistoryPage;
 use crate::service::snapshot::{Snapshot, VehicleView};
 
 type ApiResult<T> = Result<Json<T>, ApiError>;
@@ -227,4 +228,41 @@ pub async fn events(
         None => h.events().page(q.since, limit),
     };
     Ok(Json(EventsPage { events, last_id }))
+}
+
+/// `GET /api/history` query.
+#[derive(Debug, Deserialize, utoipa::IntoParams)]
+#[serde(deny_unknown_fields)]
+pub struct HistoryQuery {
+    /// Only samples with a later `t_s` (seconds since the service started); all kept when
+    /// left out.
+    pub since_s: Option<f64>,
+}
+
+#[utoipa::path(
+    get,
+    path = "/api/history",
+    params(HistoryQuery),
+    responses((status = 200, body = HistoryPage), (status = 400, body = ErrorBody))
+)]
+pub async fn history(
+    State(h): State<ServiceHandle>,
+    q: Result<Query<HistoryQuery>, axum::extract::rejection::QueryRejection>,
+) -> ApiResult<HistoryPage> {
+    let Query(q) = q.map_err(|e| ApiError::new(StatusCode::BAD_REQUEST, "query", e.body_text()))?;
+    if let Some(s) = q.since_s {
+        if !s.is_finite() {
+            return Err(ApiError::new(
+                StatusCode::BAD_REQUEST,
+                "since_s",
+                format!("must be a finite number of seconds, got {s}"),
+            ));
+        }
+    }
+    // Copying and laying out up to 3000 samples takes a few milliseconds: off the runtime's
+    // worker that serves the WebSocket.
+    let page = tokio::task::spawn_blocking(move || h.history(q.since_s))
+        .await
+        .map_err(|e| ApiError::new(StatusCode::SERVICE_UNAVAILABLE, "history", e.to_string()))?;
+    Ok(Json(page))
 }

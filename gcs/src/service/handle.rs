@@ -15,6 +15,7 @@ use tokio_util::sync::CancellationToken;
 
 use super::events::{Event, Events};
 use super::fleet::Phase;
+use super::history::{History, HistoryPage};
 use super::snapshot::{EdgeView, Snapshot, Transition};
 use crate::law::{GainReport, Gains, ReferenceKind};
 use crate::plan::presets::Preset;
@@ -322,6 +323,7 @@ pub struct ServiceHandle {
     pub(crate) requests: mpsc::Sender<Request>,
     pub(crate) snapshot: watch::Receiver<Arc<Snapshot>>,
     pub(crate) events: Arc<Events>,
+    pub(crate) history: Arc<History>,
     pub(crate) cancel: CancellationToken,
     pub(crate) info: Arc<ServiceInfo>,
 }
@@ -368,6 +370,17 @@ impl ServiceHandle {
 
     pub fn events(&self) -> &Events {
         &self.events
+    }
+
+    /// The snapshot series sampled since `since_s` (everything kept with `None`), for
+    /// `GET /api/history`.
+    pub fn history(&self, since_s: Option<f64>) -> HistoryPage {
+        self.history.page(since_s)
+    }
+
+    /// The history itself: its capacity and bounds.
+    pub fn history_store(&self) -> &History {
+        &self.history
     }
 
     /// Asks every task to stop (the CLI then lands or exits).

@@ -20,6 +20,7 @@
 //! - [`fleet`]: the phases as the tick last published them, for everyone else.
 //! - [`handle`]: [`ServiceHandle`], the one seam the CLI, the API and the tests use.
 //! - [`snapshot`]: the published state (API, WebSocket, status lines).
+//! - [`history`]: the snapshot series of the last minutes, sampled for `GET /api/history`.
 //! - [`stats`]: per-tick compute time, jitter, telemetry age and latency histograms.
 //! - [`events`]: flight events, logged, kept and broadcast.
 //! - [`supervisor`]: the tasks, with panics noticed and reported.
@@ -33,6 +34,7 @@ pub mod fleet;
 pub mod frame;
 pub mod guard;
 pub mod handle;
+pub mod history;
 pub mod link;
 pub mod machine;
 pub mod membership;
@@ -175,6 +177,9 @@ impl Service {
             requests: tx.clone(),
             snapshot: snapshot_rx,
             events: shared.events.clone(),
+            history: Arc::new(history::History::new(
+                config.vehicles.iter().map(|v| v.name.clone()).collect(),
+            )),
             cancel: cancel.clone(),
             info: Arc::new(ServiceInfo {
                 names: config.vehicles.iter().map(|v| v.name.clone()).collect(),
@@ -194,6 +199,11 @@ impl Service {
                 auth_required: Default::default(),
             }),
         };
+        sup.spawn(
+            "history",
+            None,
+            history::record(handle.history.clone(), handle.subscribe_snapshots()),
+        );
         for link in &links {
             let j = link.index;
             sup.spawn(
