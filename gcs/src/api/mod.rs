@@ -99,6 +99,7 @@ pub fn check_exposure(addr: Option<SocketAddr>, has_token: bool) -> anyhow::Resu
         routes::set_reference,
         routes::gains,
         routes::set_gains,
+        routes::cancel_transition,
         routes::vehicle_command,
         routes::fleet_command,
         routes::events,
@@ -160,6 +161,7 @@ pub fn router(
             get(routes::reference).put(routes::set_reference),
         )
         .route("/api/gains", get(routes::gains).put(routes::set_gains))
+        .route("/api/transition/cancel", post(routes::cancel_transition))
         .route("/api/events", get(routes::events))
         .route("/api/history", get(routes::history))
         .route("/api/openapi.json", get(openapi_json))
@@ -252,6 +254,7 @@ mod tests {
             "/api/formation",
             "/api/reference",
             "/api/gains",
+            "/api/transition/cancel",
             "/api/events",
             "/api/history",
             "/api/openapi.json",
