@@ -14,6 +14,7 @@
 //                  from_s, to_s} or {error}
 //   events         the events shown, oldest first
 //   lastFormationAnswer  the last accepted PUT /api/formation answer ({answer, request})
+//   lastCancelAnswer     the last accepted POST /api/transition/cancel answer
 //   scene          { ok, frames, vehicles: [names drawn] }
 
 import { GcsClient } from './api.js';
@@ -49,6 +50,7 @@ const dash = {
   history: null,
   get events() { return eventLog.events.slice(); },
   lastFormationAnswer: null,
+  lastCancelAnswer: null,
   get scene() { return { ok: scene.ok, frames: scene.frames, vehicles: [...scene.vehicles.keys()] }; },
 };
 window.gcsDashboard = dash;
@@ -56,12 +58,14 @@ window.gcsDashboard = dash;
 const formation = new FormationControls(client, {
   form: $('tab-formation'), presets: $('presets'), spacing: $('preset-spacing'), transition: $('formation-transition'),
   force: $('formation-force'), source: $('formation-source'), body: $('offset-body'), revert: $('formation-revert'),
-  progress: $('formation-progress'), result: $('formation-result'),
-}, (answer, request) => { dash.lastFormationAnswer = { answer, request }; });
+  progress: $('formation-progress'), cancelHold: $('formation-cancel-hold'), cancelRevert: $('formation-cancel-revert'),
+  result: $('formation-result'),
+}, (answer, request) => { dash.lastFormationAnswer = { answer, request }; }, (answer) => { dash.lastCancelAnswer = answer; });
 const reference = new ReferenceControls(client, {
   form: $('tab-reference'), kind: $('reference-kind'), transition: $('reference-transition'), fields: $('reference-fields'),
-  progress: $('reference-progress'), info: $('reference-info'), result: $('reference-result'),
-});
+  progress: $('reference-progress'), cancelHold: $('reference-cancel-hold'), cancelRevert: $('reference-cancel-revert'),
+  info: $('reference-info'), result: $('reference-result'),
+}, (answer) => { dash.lastCancelAnswer = answer; });
 const gains = new GainControls(client, { form: $('tab-gains'), fields: $('gain-fields'), report: $('gain-report'), reload: $('gains-reload'), result: $('gains-result') });
 
 // ---- vehicles and snapshots ----------------------------------------------------------------

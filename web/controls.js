@@ -66,9 +66,11 @@ const presetName = (p) => (typeof p === 'string' ? p : p && p.name);
 // ---- formation ---------------------------------------------------------------------------
 
 export class FormationControls {
-  constructor(client, els, onAnswer = () => {}) {
+  constructor(client, els, onAnswer = () => {}, onCancel = () => {}) {
     this.client = client;
-    this.els = els; // form, presets, spacing, transition, force, source, body, revert, progress, result
+    // form, presets, spacing, transition, force, source, body, revert, progress, cancelHold,
+    // cancelRevert, result
+    this.els = els;
     this.onAnswer = onAnswer;
     this.preset = null; // the selected preset name, or null: the table is the target
     this.inputs = new Map(); // name → [x, y, z] inputs
@@ -76,6 +78,10 @@ export class FormationControls {
     this.names = [];
     els.form.addEventListener('submit', (ev) => { ev.preventDefault(); this.apply(ev.submitter); });
     els.revert.addEventListener('click', () => this.load({ force: true }));
+    this.cancel = new CancelButtons(client, 'formation', els, (a) => {
+      onCancel(a);
+      if (a.formation && a.formation.offsets_m) { this.edited = false; this.setOffsets(a.formation.offsets_m); this.selectPreset(null); }
+    });
     this.edited = false; // the user has typed in the table: automatic reloads leave it alone
     this.renderPresets(DEFAULT_PRESETS);
   }
@@ -157,6 +163,7 @@ export class FormationControls {
       if (cell) cell.textContent = vec(v.offset_m, 1);
     }
     showProgress(this.els.progress, snap.formation_transition);
+    this.cancel.show(!!snap.formation_transition);
   }
 
   body() {
@@ -205,6 +212,41 @@ function showProgress(el, tr) {
   }
 }
 
+const CANCEL_TEXT = { hold: 'coming to rest where it was', revert: 'going back to what was held before' };
+
+/** A form's two cancel buttons (POST /api/transition/cancel, docs/api.md §5), shown while its
+ *  transition runs: `hold` ends it where it is, `revert` goes back to what was held before it,
+ *  either by the shortest blend the service allows. The answer or refusal goes to the form's
+ *  result line. */
+class CancelButtons {
+  constructor(client, what, els, onDone) {
+    this.client = client;
+    this.what = what;
+    this.els = els;
+    this.onDone = onDone;
+    els.cancelHold.addEventListener('click', () => this.send('hold', els.cancelHold));
+    els.cancelRevert.addEventListener('click', () => this.send('revert', els.cancelRevert));
+  }
+
+  show(running) {
+    this.els.cancelHold.hidden = !running;
+    this.els.cancelRevert.hidden = !running;
+  }
+
+  async send(mode, button) {
+    await busy(button, async () => {
+      try {
+        const a = await this.client.post('api/transition/cancel', { what: this.what, mode });
+        const part = a[this.what] || {};
+        showResult(this.els.result, null, `${this.what} transition cancelled: ${CANCEL_TEXT[mode]}, over ${fmt(part.transition_s, 1)} s`);
+        this.onDone(a, mode);
+      } catch (e) {
+        showResult(this.els.result, e);
+      }
+    });
+  }
+}
+
 // ---- reference ---------------------------------------------------------------------------
 
 // The values of each kind (docs/api.md §6); a kind the service lists but this table does not
@@ -223,9 +265,10 @@ const REFERENCE_HELP = {
 };
 
 export class ReferenceControls {
-  constructor(client, els) {
+  constructor(client, els, onCancel = () => {}) {
     this.client = client;
-    this.els = els; // form, kind, transition, fields, progress, info, result
+    this.els = els; // form, kind, transition, fields, progress, cancelHold, cancelRevert, info, result
+    this.cancel = new CancelButtons(client, 'reference', els, (a) => { onCancel(a); this.edited = false; this.load(); });
     this.current = null;
     this.vectorInputs = {};
     els.form.addEventListener('submit', (ev) => { ev.preventDefault(); this.apply(ev.submitter); });
@@ -282,6 +325,7 @@ export class ReferenceControls {
 
   update(snap) {
     showProgress(this.els.progress, snap.reference_transition);
+    this.cancel.show(!!snap.reference_transition);
   }
 
   body() {

@@ -278,12 +278,15 @@ export class Plots {
 
   _draw() {
     if (!this.charts) return;
-    const s = this.store, t = s.t;
+    // Copies: the store's columns grow and shift between draws, and uPlot must keep what it
+    // drew (its x and y columns of one length) until the next draw.
+    const s = this.store, t = s.t.slice();
+    const copy = (col) => col.slice();
     this.charts.ferr.setData([t, positive(s.ferr)]);
     this.charts.verr.setData([t, ...this.names.map((n) => positive(s.verr[n]))]);
-    this.charts.thrust.setData([t, ...this.names.map((n) => s.thrust[n])]);
-    this.charts.rates.setData([t, ...this.names.flatMap((n) => s.rates[n])]);
-    this.charts.dhat.setData([t, ...this.names.map((n) => s.dfrac[n])]);
+    this.charts.thrust.setData([t, ...this.names.map((n) => copy(s.thrust[n]))]);
+    this.charts.rates.setData([t, ...this.names.flatMap((n) => s.rates[n].map(copy))]);
+    this.charts.dhat.setData([t, ...this.names.map((n) => copy(s.dfrac[n]))]);
     if (this.els.dhatNote) {
       const any = this.names.some((n) => s.dfrac[n].some((x) => x !== null));
       this.els.dhatNote.hidden = any || !t.length;

@@ -96,6 +96,33 @@ def _interrupt(proc: subprocess.Popen) -> None:
             pass
 
 
+def _start_demo(processes, free_ports, gcs, extra_args) -> tuple[subprocess.Popen, str]:
+    """`gcs demo --api 127.0.0.1:PORT EXTRA_ARGS` started by `processes`, once its API answers;
+    returns the process and the dashboard's URL."""
+    help_text = subprocess.run([gcs, "demo", "--help"], capture_output=True, text=True, timeout=10).stdout
+    for option in ("--api", "--port-offset"):
+        if option not in help_text:
+            pytest.fail(f"{gcs} demo has no {option} option: the binary predates the HTTP API (rebuild it)")
+    addr = f"127.0.0.1:{free_ports(1)}"
+    proc = processes.start(
+        [gcs, "demo", "--port-offset", demo_port_offset(free_ports), "--api", addr, *extra_args],
+        name="gcs-demo", stop_timeout_s=5.0,
+    )
+    base = f"http://{addr}/"
+    deadline = time.monotonic() + 30.0
+    while True:
+        if proc.poll() is not None:
+            pytest.fail(f"gcs demo exited with {proc.returncode} before its API answered:\n{processes.output(proc)[-3000:]}")
+        try:
+            if _get_json(base + "api/health").get("status") == "ok":
+                return proc, base
+        except (urllib.error.URLError, OSError, ValueError):
+            pass
+        if time.monotonic() > deadline:
+            pytest.fail(f"no answer from {base}api/health within 30 s:\n{processes.output(proc)[-3000:]}")
+        time.sleep(0.2)
+
+
 @pytest.fixture
 def start_dashboard(request, processes, free_ports):
     """`start_dashboard(*extra_args)`: `gcs demo --api 127.0.0.1:PORT EXTRA_ARGS` started (and
@@ -103,36 +130,35 @@ def start_dashboard(request, processes, free_ports):
     started = []
 
     def start(*extra_args) -> str:
-        gcs = request.getfixturevalue("gcs_bin")  # GCS_BIN or target/release/gcs; fails if missing
-        help_text = subprocess.run([gcs, "demo", "--help"], capture_output=True, text=True, timeout=10).stdout
-        for option in ("--api", "--port-offset"):
-            if option not in help_text:
-                pytest.fail(f"{gcs} demo has no {option} option: the binary predates the HTTP API (rebuild it)")
-        addr = f"127.0.0.1:{free_ports(1)}"
-        proc = processes.start(
-            [gcs, "demo", "--port-offset", demo_port_offset(free_ports), "--api", addr, *extra_args],
-            name="gcs-demo", stop_timeout_s=5.0,
-        )
+        proc, base = _start_demo(processes, free_ports, request.getfixturevalue("gcs_bin"), extra_args)
         started.append(proc)
-        base = f"http://{addr}/"
-        deadline = time.monotonic() + 30.0
-        while True:
-            if proc.poll() is not None:
-                pytest.fail(f"gcs demo exited with {proc.returncode} before its API answered:\n{processes.output(proc)[-3000:]}")
-            try:
-                if _get_json(base + "api/health").get("status") == "ok":
-                    return base
-            except (urllib.error.URLError, OSError, ValueError):
-                pass
-            if time.monotonic() > deadline:
-                pytest.fail(f"no answer from {base}api/health within 30 s:\n{processes.output(proc)[-3000:]}")
-            time.sleep(0.2)
+        return base
 
     try:
         yield start
     finally:
         for proc in started:
             _interrupt(proc)
+
+
+@pytest.fixture(scope="module")
+def shared_dashboard(request, tmp_path_factory, gcs_bin):
+    """One `gcs demo --api 127.0.0.1:PORT --hold-after-s 100000` for every test of a module that
+    asks for it (in file order, each taking the fleet as the one before left it: a test waits
+    for what it needs, e.g. no transition under way), stopped after the module; its URL. The
+    demo keeps the paper's reference until a test changes it. DASHBOARD_URL overrides it."""
+    if os.environ.get("DASHBOARD_URL"):
+        yield os.environ["DASHBOARD_URL"].rstrip("/") + "/"
+        return
+    root_conftest = next(p for p in request.config.pluginmanager.get_plugins()
+                         if getattr(p, "__file__", None) and Path(p.__file__) == ROOT / "tests" / "conftest.py")
+    processes = root_conftest.Processes(tmp_path_factory.mktemp("shared-demo"))
+    try:
+        proc, base = _start_demo(processes, root_conftest.free_port_range, gcs_bin, ("--hold-after-s", "100000"))
+        yield base
+        _interrupt(proc)
+    finally:
+        processes.stop_all()
 
 
 @pytest.fixture

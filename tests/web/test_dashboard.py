@@ -7,9 +7,12 @@ Everything is read from what the page holds (window.gcsDashboard, the DOM), i.e.
 looking at it would see; a screenshot is saved to out/test-artifacts/dashboard.png.
 """
 
+import json
 import math
 import re
 import time
+import urllib.error
+import urllib.request
 from pathlib import Path
 
 ARTIFACTS = Path(__file__).resolve().parents[2] / "out" / "test-artifacts"  # git-ignored (/out/)
@@ -25,6 +28,9 @@ TRANSITION_BOUND_M = 0.1
 # At the end: every vehicle within this of the line through the two outermost ones, and of its
 # slot (centroid + offset − mean offset).
 LINE_TOLERANCE_M = 0.15
+# The plots' window (web/plots.js WINDOW_S) and the service's history rate (docs/api.md §4).
+PLOT_WINDOW_S = 60.0
+HISTORY_HZ = 5.0
 
 
 def dash(page, expr: str):
@@ -71,8 +77,10 @@ def positions(page):
     return dash(page, "Object.fromEntries(d.snapshot.vehicles.map(v => [v.name, v.p_m]))")
 
 
-def test_switch_to_line_from_the_dashboard(dashboard_page):
-    page = dashboard_page
+def test_switch_to_line_from_the_dashboard(shared_dashboard, open_page):
+    """First of the module's tests on its one service (`shared_dashboard`): it needs the
+    paper's start, the square still to converge."""
+    page = open_page(shared_dashboard)
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
     try:
         _fly_and_switch_to_line(page)
@@ -172,14 +180,22 @@ def _fly_and_switch_to_line(page):
 
 # ---- issue 17: every form any number of times, refusals shown, the flight so far, saturation ----
 
-import json  # noqa: E402
-import urllib.request  # noqa: E402
-
 
 def api_get(base: str, path: str):
     """GET from the service as a script would (no Origin: the guard lets it through)."""
     with urllib.request.urlopen(base + path.lstrip("/"), timeout=5) as r:
         return json.loads(r.read().decode())
+
+
+def api_send(base: str, method: str, path: str, body: dict) -> tuple[int, dict]:
+    """A JSON request as a script sends it; (status, JSON answer), refusals included."""
+    req = urllib.request.Request(base + path.lstrip("/"), data=json.dumps(body).encode(), method=method,
+                                 headers={"Content-Type": "application/json"})
+    try:
+        with urllib.request.urlopen(req, timeout=10) as r:
+            return r.status, json.loads(r.read().decode())
+    except urllib.error.HTTPError as e:
+        return e.code, json.loads(e.read().decode())
 
 
 def clear_result(page, testid: str):
@@ -219,12 +235,52 @@ def offsets_close(a: dict, b: dict, tol: float) -> bool:
     return a.keys() == b.keys() and all(abs(x - y) <= tol for n in a for x, y in zip(a[n], b[n]))
 
 
-def test_presets_an_edited_table_and_a_reference_apply_one_after_another(start_dashboard, open_page):
+def test_a_page_opened_30_s_into_a_flight_shows_the_flight_so_far(shared_dashboard, open_page):
+    """The service has flown for at least 30 s before the page opens (the module's earlier
+    tests flew it; alone, this one waits); as soon as its history arrived, the plots (uPlot's
+    own data) already reach back over the flight so far, within the plots' window, not just the
+    seconds since the page opened."""
+    base = shared_dashboard
+    while api_get(base, "api/health")["uptime_s"] < 30.0:
+        time.sleep(0.5)
+    t_open = api_get(base, "api/state")["t_s"]
+    # What the plots can hold: the last PLOT_WINDOW_S of the flight.
+    window_start = max(0.0, t_open - PLOT_WINDOW_S)
+    page = open_page(base)
+    wait_for(page, "the history put in the plots", "d.history !== null", 15)
+    wait_for(page, "the plots drawn from the history",
+             f"d.plotData.ferr && d.plotData.ferr[0].length && d.plotData.ferr[0][0] < {t_open} - 5", 5)
+    history = dash(page, "d.history")
+    data = dash(page, "d.plotData")
+    t_read = dash(page, "d.snapshot.t_s")
+    assert "error" not in history, history
+    x = data["ferr"][0]
+    print(f"page opened at t = {t_open:.1f} s; read at {t_read:.1f} s; plots from {x[0]:.1f} s to {x[-1]:.1f} s, "
+          f"{len(x)} points, {history['samples']} from the history")
+    assert t_read - t_open < 10, f"the page took {t_read - t_open:.1f} s: live data alone could fill the plots"
+    assert x[0] <= window_start + 2.0 and x[-1] >= t_open, f"plots span {x[0]}..{x[-1]} s, the flight {t_open} s"
+    assert history["samples"] >= 0.8 * HISTORY_HZ * (t_open - window_start), history
+    earlier = [i for i, t in enumerate(x) if t < t_open - 1]
+    assert len(earlier) >= 0.8 * HISTORY_HZ * (t_open - 1 - window_start), f"{len(earlier)} points before the page opened"
+    # The flight shows in every plot before the page opened: the formation error once two
+    # neighbours flew (engaged ~5 s in), each vehicle's velocity error and thrust.
+    flown = [i for i in earlier if x[i] > max(10.0, window_start)]
+    assert flown, x[:10]
+    for chart, series in (("ferr", 1), ("verr", 4), ("thrust", 4), ("rates", 12)):
+        for s in range(1, series + 1):
+            col = data[chart][s]
+            assert len(col) == len(x), (chart, s)
+            have = sum(col[i] is not None for i in flown)
+            assert have >= 0.9 * len(flown), f"{chart} series {s}: {have} of {len(flown)} values before the page opened"
+    assert not page.errors, f"errors in the page: {page.errors}"
+
+
+def test_presets_an_edited_table_and_a_reference_apply_one_after_another(shared_dashboard, open_page):
     """Issue 17: after `circle` the table held 2.8284271247461903 in step=0.1 inputs and the
     browser refused every later submit. Three presets in a row (the second with a spacing off
     any 0.1 step), then an edited offset table, then a reference with a velocity off any 0.05
     step, each applied from the UI and each seen in GET /api/formation or /api/reference."""
-    base = start_dashboard("--hold-after-s", "100000")  # the demo must not change the reference itself
+    base = shared_dashboard
     page = open_page(base)
     try:
         _presets_table_reference(page, base)
@@ -316,11 +372,13 @@ def _presets_table_reference(page, base):
     assert ev["kind"] == "formation_changed" and set(ev["offsets_m"]) == {"uav1", "uav2", "uav3", "uav4"}, ev
 
 
-def test_a_transition_too_short_shows_the_services_refusal(start_dashboard, open_page):
+def test_a_transition_too_short_or_an_absurd_number_shows_the_services_refusal(shared_dashboard, open_page):
     """A formation change asked over 0.5 s while flying: the service's 422 (field, and the
     shortest it accepts) is in the form, and nothing changed. One longer than the published
-    max_transition_s is not sent, and the form says why with the service's number."""
-    base = start_dashboard("--hold-after-s", "100000")
+    max_transition_s is not sent, and the form says why with the service's number. An absurd
+    reference velocity (1e6 m/s) is sent, and the form shows the service's own reason, word for
+    word as a script asking the same gets it."""
+    base = shared_dashboard
     page = open_page(base)
     wait_flying(page)
     wait_no_transition(page, 30)
@@ -346,6 +404,25 @@ def test_a_transition_too_short_shows_the_services_refusal(start_dashboard, open
     assert f"{before['max_transition_s']:g} s (service.max_transition_s)" in r["text"], r
     assert api_get(base, "api/formation")["offsets_m"] == before["offsets_m"]
 
+    # An absurd number: the browser sends it (step="any", novalidate), the service refuses it.
+    ref_before = api_get(base, "api/reference")["reference"]
+    page.click("[data-testid=tab-reference]")
+    page.select_option("[data-testid=reference-kind]", "constant")
+    for i, x in enumerate(("1e6", "0", "0")):
+        page.fill(f"[data-testid=ref-velocity_mps-{i}]", x)
+    clear_result(page, "reference-result")
+    page.click("[data-testid=apply-reference]")
+    r = submitted(page, "reference-result")
+    status, body = api_send(base, "PUT", "api/reference", {"reference": {"kind": "constant", "velocity_mps": [1e6, 0, 0]}})
+    assert status == 422, (status, body)
+    reason = body["error"]["reason"]
+    print(f"refused: {r['text']}")
+    assert r["state"] == "refused" and r["status"] == "422" and r["field"] == body["error"]["field"], r
+    assert page.locator("[data-testid=reference-result] [data-testid=refusal-reason]").inner_text() == reason, (r, reason)
+    assert "1000000.00 m/s" in reason, reason
+    assert api_get(base, "api/reference")["reference"] == ref_before
+    page.click("[data-testid=tab-formation]")
+
     # The same form then applies a valid change (nothing stuck).
     page.fill("[data-testid=formation-transition]", "")
     clear_result(page, "formation-result")
@@ -356,41 +433,171 @@ def test_a_transition_too_short_shows_the_services_refusal(start_dashboard, open
     assert not page.errors, f"errors in the page: {page.errors}"
 
 
-def test_a_page_opened_30_s_into_a_flight_shows_the_flight_so_far(start_dashboard, open_page):
-    """The service flies for 30 s before the page opens; as soon as its history arrived, the
-    plots (uPlot's own data) already reach back over the flight so far, not just the seconds
-    since the page opened."""
-    base = start_dashboard("--hold-after-s", "100000")
-    while api_get(base, "api/health")["uptime_s"] < 30.0:
-        time.sleep(0.5)
-    t_open = api_get(base, "api/state")["t_s"]
+def visible(page, testid: str) -> bool:
+    return page.locator(f"[data-testid={testid}]").is_visible()
+
+
+def distance_m(a: dict, b: dict) -> float:
+    """Largest distance between two offset sets' vehicles."""
+    return max(norm(sub(a[n], b[n])) for n in a)
+
+
+def test_a_running_transition_is_cancelled_from_its_buttons(shared_dashboard, open_page):
+    """A 12 s formation change, stopped 40 % in with "stop here": the service holds offsets that
+    are neither the old nor the new (those of the cancel's answer), the blend ends, the buttons
+    go. Another, to a second preset, undone with "go back": the offsets come back to those held
+    before it. A reference blend stopped with its own "stop here" holds the velocity reached."""
+    base = shared_dashboard
     page = open_page(base)
-    wait_for(page, "the history put in the plots", "d.history !== null", 15)
-    wait_for(page, "the plots drawn from the history", "d.plotData.ferr && d.plotData.ferr[0].length && d.plotData.ferr[0][0] < 5", 5)
-    history = dash(page, "d.history")
-    data = dash(page, "d.plotData")
-    t_read = dash(page, "d.snapshot.t_s")
-    assert "error" not in history, history
-    x = data["ferr"][0]
-    print(f"page opened at t = {t_open:.1f} s; read at {t_read:.1f} s; plots from {x[0]:.1f} s to {x[-1]:.1f} s, "
-          f"{len(x)} points, {history['samples']} from the history")
-    assert t_read - t_open < 10, f"the page took {t_read - t_open:.1f} s: live data alone could fill the plots"
-    assert x[0] <= 2.0 and x[-1] >= t_open, f"plots span {x[0]}..{x[-1]} s, the flight {t_open} s"
-    assert history["samples"] >= 0.8 * 5 * t_open, history
-    earlier = [i for i, t in enumerate(x) if t < t_open - 1]
-    assert len(earlier) >= 0.8 * 5 * (t_open - 1), f"{len(earlier)} points before the page opened"
-    # The flight shows in every plot before the page opened: the formation error once two
-    # neighbours flew (engaged ~5 s in), each vehicle's velocity error and thrust.
-    flown = [i for i in earlier if x[i] > 10.0]
-    assert flown, x[:10]
-    for chart, series in (("ferr", 1), ("verr", 4), ("thrust", 4), ("rates", 12)):
-        for s in range(1, series + 1):
-            col = data[chart][s]
-            assert len(col) == len(x), (chart, s)
-            have = sum(col[i] is not None for i in flown)
-            assert have >= 0.9 * len(flown), f"{chart} series {s}: {have} of {len(flown)} values before the page opened"
+    try:
+        _cancel(page, base)
+    except BaseException:
+        ARTIFACTS.mkdir(parents=True, exist_ok=True)
+        page.screenshot(path=str(ARTIFACTS / "dashboard-cancel-failure.png"), full_page=True)
+        raise
     assert not page.errors, f"errors in the page: {page.errors}"
 
+
+def _start_change(page, preset: str, transition_s: str) -> dict:
+    page.click(f"[data-testid=preset-{preset}]")
+    page.fill("[data-testid=preset-spacing]", "")
+    page.fill("[data-testid=formation-transition]", transition_s)
+    clear_result(page, "formation-result")
+    page.click("[data-testid=apply-formation]")
+    r = submitted(page, "formation-result")
+    assert r["state"] == "ok", f"{preset}: {r}"
+    page.fill("[data-testid=formation-transition]", "")
+    page.locator("[data-testid=cancel-formation-hold]").wait_for(state="visible", timeout=10_000)
+    return dash(page, "d.lastFormationAnswer.answer")
+
+
+def _cancel(page, base):
+    wait_flying(page)
+    wait_no_transition(page, 90)
+    assert not visible(page, "cancel-formation-hold") and not visible(page, "cancel-formation-revert"), \
+        "cancel buttons shown with no transition under way"
+    old = api_get(base, "api/formation")["offsets_m"]
+
+    # "stop here", 40 % into a 12 s blend: the septic smoothstep has moved the offsets ~30 % of
+    # the way by then (at 10 % of the time it is still at 0.2 %, too close to tell).
+    target = _start_change(page, "circle", "12")["offsets_m"]
+    assert distance_m(old, target) > 1.0, "circle is too close to the current offsets to tell a cancel"
+    wait_for(page, "40 % of the change", "d.snapshot.formation_transition && d.snapshot.formation_transition.progress > 0.4", 10)
+    clear_result(page, "formation-result")
+    page.click("[data-testid=cancel-formation-hold]")
+    r = submitted(page, "formation-result")
+    assert r["state"] == "ok" and "cancelled: coming to rest where it was" in r["text"], r
+    print(f"cancel (hold): {r['text']}")
+    cancel = dash(page, "d.lastCancelAnswer")["formation"]
+    got = api_get(base, "api/formation")
+    assert got["offsets_m"] == cancel["offsets_m"], (got["offsets_m"], cancel)
+    held = got["offsets_m"]
+    assert distance_m(held, old) > 0.2 and distance_m(held, target) > 0.2, f"held {held}: old {old}, target {target}"
+    wait_for(page, "the cancel's blend to end", "d.snapshot.formation_transition === null", cancel["transition_s"] + 15)
+    assert api_get(base, "api/formation")["offsets_m"] == held
+    page.locator("[data-testid=cancel-formation-hold]").wait_for(state="hidden", timeout=5_000)
+    assert not visible(page, "cancel-formation-revert")
+
+    # "go back", 2 s into 30 s: back to `held`.
+    target = _start_change(page, "wedge", "30")["offsets_m"]
+    assert distance_m(held, target) > 1.0
+    time.sleep(2.0)
+    clear_result(page, "formation-result")
+    page.click("[data-testid=cancel-formation-revert]")
+    r = submitted(page, "formation-result")
+    assert r["state"] == "ok" and "cancelled: going back to what was held before" in r["text"], r
+    print(f"cancel (revert): {r['text']}")
+    cancel = dash(page, "d.lastCancelAnswer")["formation"]
+    assert offsets_close(api_get(base, "api/formation")["offsets_m"], held, 1e-9)
+    wait_for(page, "the revert's blend to end", "d.snapshot.formation_transition === null", cancel["transition_s"] + 15)
+    assert offsets_close(api_get(base, "api/formation")["offsets_m"], held, 1e-9)
+
+    # The reference: a 20 s blend to 0.8 m/s north, stopped 2 s in, holds a velocity short of it.
+    page.click("[data-testid=tab-reference]")
+    page.select_option("[data-testid=reference-kind]", "constant")
+    for i, x in enumerate(("0.8", "0", "0")):
+        page.fill(f"[data-testid=ref-velocity_mps-{i}]", x)
+    page.fill("[data-testid=reference-transition]", "20")
+    clear_result(page, "reference-result")
+    page.click("[data-testid=apply-reference]")
+    r = submitted(page, "reference-result")
+    page.fill("[data-testid=reference-transition]", "")
+    assert r["state"] == "ok", r
+    page.locator("[data-testid=cancel-reference-hold]").wait_for(state="visible", timeout=10_000)
+    time.sleep(2.0)
+    clear_result(page, "reference-result")
+    page.click("[data-testid=cancel-reference-hold]")
+    r = submitted(page, "reference-result")
+    assert r["state"] == "ok" and "reference transition cancelled" in r["text"], r
+    cancel = dash(page, "d.lastCancelAnswer")["reference"]
+    ref = api_get(base, "api/reference")["reference"]
+    assert ref == cancel["reference"] and ref["kind"] == "constant", (ref, cancel)
+    assert ref["velocity_mps"] != [0.8, 0.0, 0.0], f"the blend was not stopped: {ref}"
+    wait_for(page, "the reference cancel's blend to end", "d.snapshot.reference_transition === null", cancel["transition_s"] + 15)
+    page.locator("[data-testid=cancel-reference-hold]").wait_for(state="hidden", timeout=5_000)
+    page.click("[data-testid=tab-formation]")
+
+
+# After a fleet hold and resume the law re-engages from where PX4's Hold left the vehicles; the
+# paper scenario converges to ~0.01 m (see CONVERGED_M above).
+REFORMED_M = CONVERGED_M
+REFORM_BUDGET_S = 60.0
+
+
+def test_fleet_hold_then_resume_from_the_buttons_re_forms_the_formation(shared_dashboard, open_page):
+    """The fleet's hold button puts every vehicle in PX4 Hold (out of the law, "operator" shown
+    beside its phase); resume brings them back, and the formation error in GET /api/state comes
+    back below REFORMED_M (where it was before the hold) and stays there for CONVERGED_HOLD_S."""
+    base = shared_dashboard
+    page = open_page(base)
+    wait_flying(page)
+    wait_no_transition(page, 90)
+    names = [v["name"] for v in api_get(base, "api/vehicles")]
+    # In formation before the hold, so that the resume has one to come back to.
+    wait_for(page, f"the formation error below {REFORMED_M} m before the hold",
+             f"d.snapshot.formation_error_m !== null && d.snapshot.formation_error_m < {REFORMED_M}", CONVERGE_BUDGET_S)
+
+    clear_result(page, "command-result")
+    page.click("[data-testid=fleet-hold]")
+    r = submitted(page, "command-result")
+    assert r["state"] == "ok" and all(f"✓ {n} → holding" in r["text"] for n in names), r
+    vs = api_get(base, "api/vehicles")
+    assert all(v["phase"] == "holding" and v["hold"] == "operator" and not v["in_law"] for v in vs), vs
+    for n in names:
+        page.wait_for_function(f"() => document.querySelector('[data-testid=hold-{n}]').dataset.cause === 'operator'", timeout=5_000)
+        assert page.locator(f"[data-testid=hold-{n}]").inner_text().strip() == "(operator)"
+    time.sleep(2.0)  # held: the reference goes on, the vehicles stay in PX4 Hold
+    assert all(v["phase"] == "holding" for v in api_get(base, "api/vehicles"))
+
+    clear_result(page, "command-result")
+    page.click("[data-testid=fleet-resume]")
+    r = submitted(page, "command-result")
+    assert r["state"] == "ok" and all(f"✓ {n}" in r["text"] for n in names), r
+    print(f"resume: {r['text']}")
+    deadline = time.monotonic() + REFORM_BUDGET_S
+    below_since = None
+    worst = 0.0
+    while True:
+        s = api_get(base, "api/state")
+        e = s["formation_error_m"]
+        in_law = all(v["phase"] == "flying" and v["in_law"] for v in s["vehicles"])
+        if e is not None:
+            worst = max(worst, e)
+        if in_law and e is not None and e < REFORMED_M:
+            below_since = s["t_s"] if below_since is None else below_since
+            if s["t_s"] - below_since >= CONVERGED_HOLD_S:
+                break
+        else:
+            below_since = None
+        assert time.monotonic() < deadline, (
+            f"formation error not below {REFORMED_M} m for {CONVERGED_HOLD_S} s within {REFORM_BUDGET_S} s of the resume: "
+            f"{e}, phases {[(v['name'], v['phase'], v['in_law']) for v in s['vehicles']]}")
+        time.sleep(0.2)
+    print(f"re-formed after the resume: error {e:.4f} m (worst {worst:.4f} m)")
+    wait_for(page, "the page to show the vehicles flying again",
+             "d.snapshot.vehicles.every(v => v.phase === 'flying' && v.in_law)", 5)
+    assert all(not page.locator(f"[data-testid=hold-{n}]").is_visible() for n in names)
+    assert not page.errors, f"errors in the page: {page.errors}"
 
 # uav2 drags 3 N/(m/s) in 2 m/s of east wind: 6 N on 3 kg, 2 m/s² against the estimate's 1.5;
 # the others drag 1 N/(m/s) (0.67 m/s²). gcs/tests/saturation.rs is the lockstep version.
