@@ -15,7 +15,8 @@
 //   events         the events shown, oldest first
 //   lastFormationAnswer  the last accepted PUT /api/formation answer ({answer, request})
 //   lastCancelAnswer     the last accepted POST /api/transition/cancel answer
-//   scene          { ok, frames, vehicles: [names drawn] }
+//   scene          { ok, software (WebGL without a GPU: fewer, cheaper frames), frames,
+//                  vehicles: [names drawn] }
 
 import { GcsClient } from './api.js';
 import { SceneView } from './scene.js';
@@ -51,7 +52,7 @@ const dash = {
   get events() { return eventLog.events.slice(); },
   lastFormationAnswer: null,
   lastCancelAnswer: null,
-  get scene() { return { ok: scene.ok, frames: scene.frames, vehicles: [...scene.vehicles.keys()] }; },
+  get scene() { return { ok: scene.ok, software: scene.software, frames: scene.frames, vehicles: [...scene.vehicles.keys()] }; },
 };
 window.gcsDashboard = dash;
 

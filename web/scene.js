@@ -167,6 +167,25 @@ class Segments {
   }
 }
 
+const SOFTWARE_RENDERER = /swiftshader|llvmpipe|softpipe|software/i;
+const SOFTWARE_FPS = 10;
+
+/** The WebGL renderer's name (e.g. "ANGLE (Google, Vulkan 1.3.0 (SwiftShader Device …))"), from
+ *  a throwaway context; '' when WebGL or the name is unavailable. */
+function rendererName() {
+  try {
+    const gl = document.createElement('canvas').getContext('webgl2') || document.createElement('canvas').getContext('webgl');
+    if (!gl) return '';
+    const info = gl.getExtension('WEBGL_debug_renderer_info');
+    const name = String(gl.getParameter(info ? info.UNMASKED_RENDERER_WEBGL : gl.RENDERER) || '');
+    const lose = gl.getExtension('WEBGL_lose_context');
+    if (lose) lose.loseContext();
+    return name;
+  } catch (e) {
+    return '';
+  }
+}
+
 export class SceneView {
   constructor(container) {
     this.container = container;
@@ -179,15 +198,21 @@ export class SceneView {
     this.ok = false;
     this._followAt = null; // the formation centre the camera last followed (three coords)
     this._pending = false;
+    // Without a GPU (SwiftShader, llvmpipe) every frame is rasterised on the CPU the control loop
+    // may share: no multisampling, one pixel per CSS pixel, and at most SOFTWARE_FPS frames a
+    // second. With a GPU, a frame per snapshot.
+    this.software = SOFTWARE_RENDERER.test(rendererName());
+    this._minFrameMs = this.software ? 1000 / SOFTWARE_FPS : 0;
+    this._lastFrameMs = -Infinity;
     try {
-      this.renderer = new THREE.WebGLRenderer({ antialias: true });
+      this.renderer = new THREE.WebGLRenderer({ antialias: !this.software });
     } catch (e) {
       container.classList.add('no-webgl');
       container.textContent = `3-D view unavailable (${String(e.message || 'no WebGL here').replace(/[.\s]+$/, '')}); everything else works.`;
       return;
     }
     this.ok = true;
-    this.renderer.setPixelRatio(Math.min(window.devicePixelRatio || 1, 2));
+    this.renderer.setPixelRatio(this.software ? 1 : Math.min(window.devicePixelRatio || 1, 2));
     container.appendChild(this.renderer.domElement);
 
     this.scene = new THREE.Scene();
@@ -421,10 +446,13 @@ export class SceneView {
   requestRender() {
     if (!this.ok || this._pending) return;
     this._pending = true;
-    requestAnimationFrame(() => {
+    const wait = this._lastFrameMs + this._minFrameMs - performance.now();
+    const frame = () => requestAnimationFrame((now) => {
       this._pending = false;
+      this._lastFrameMs = now;
       this.renderer.render(this.scene, this.camera);
       this.frames++;
     });
+    if (wait > 0) setTimeout(frame, wait); else frame();
   }
 }

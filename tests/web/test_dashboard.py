@@ -28,6 +28,8 @@ TRANSITION_BOUND_M = 0.1
 # At the end: every vehicle within this of the line through the two outermost ones, and of its
 # slot (centroid + offset − mean offset).
 LINE_TOLERANCE_M = 0.15
+# web/scene.js: the 3-D view's frame rate cap without a GPU.
+SOFTWARE_FPS = 10
 # The plots' window (web/plots.js WINDOW_S) and the service's history rate (docs/api.md §4).
 PLOT_WINDOW_S = 60.0
 HISTORY_HZ = 5.0
@@ -152,7 +154,17 @@ def _fly_and_switch_to_line(page):
     wait_for(page, "a formation_changed event in the event log",
              f"d.events.some(e => e.kind === 'formation_changed' && e.t_s >= {t_click} - 1) && "
              "document.querySelector('[data-testid=event-log] [data-kind=formation_changed]')", 5)
-    time.sleep(1.0)  # a second of flight in the line, into the plotted window
+    # A second of flight in the line, into the plotted window. The 3-D view draws meanwhile: on
+    # software WebGL (no GPU here: SwiftShader) at most SOFTWARE_FPS frames a second, not one per
+    # 20 Hz snapshot.
+    f0, t0 = dash(page, "[d.scene.frames, performance.now()]")
+    time.sleep(1.0)
+    f1, t1, software = dash(page, "[d.scene.frames, performance.now(), d.scene.software]")
+    fps = (f1 - f0) / ((t1 - t0) / 1000)
+    print(f"3-D view: {fps:.1f} frames/s (software WebGL: {software})")
+    assert f1 > f0, "the 3-D view stopped drawing"
+    if software:
+        assert fps <= SOFTWARE_FPS + 2, f"{fps:.1f} frames/s on software WebGL"
 
     # The plotted error from the click on: never missing, always under the bound.
     flown = dash(page, f"d.series.formationError.filter(([t]) => t >= {t_click})")
