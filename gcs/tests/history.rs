@@ -110,8 +110,9 @@ async fn the_history_holds_the_flight_so_far_at_5_hz_with_the_snapshots_figures(
         assert!(v["disturbance_mps2"][last].is_null() && v["disturbance_fraction"][last].is_null());
     }
 
-    // The samples are the snapshots': positions and formation error as published.
-    let seen = seen.lock().unwrap();
+    // The samples are the snapshots': positions and formation error as published. A copy: the
+    // recorder task still holds the map, and the lock must not be held across the awaits below.
+    let seen = seen.lock().unwrap().clone();
     let ferr = f32s(&h["formation_error_m"]);
     let mut matched = 0;
     for (i, ts) in t.iter().enumerate() {
