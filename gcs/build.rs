@@ -25,7 +25,9 @@ fn walk(dir: &Path, root: &Path, out: &mut Vec<(String, PathBuf)>) {
 
 fn main() {
     let web = Path::new(env!("CARGO_MANIFEST_DIR")).join("../web");
-    println!("cargo:rerun-if-changed={}", web.display());
+    // Relative to the package, not absolute: a target directory shared by several checkouts
+    // (git worktrees) must watch this checkout's web/, not the one it was first built from.
+    println!("cargo:rerun-if-changed=../web");
     let mut files = Vec::new();
     walk(&web, &web, &mut files);
     let mut src = String::from("pub static ASSETS: &[(&str, &[u8])] = &[\n");
