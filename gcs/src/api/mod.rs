@@ -103,6 +103,7 @@ pub fn check_exposure(addr: Option<SocketAddr>, has_token: bool) -> anyhow::Resu
         routes::vehicle_command,
         routes::fleet_command,
         routes::events,
+        routes::history,
         openapi_json,
         ws::upgrade,
     )
@@ -162,6 +163,7 @@ pub fn router(
         .route("/api/gains", get(routes::gains).put(routes::set_gains))
         .route("/api/transition/cancel", post(routes::cancel_transition))
         .route("/api/events", get(routes::events))
+        .route("/api/history", get(routes::history))
         .route("/api/openapi.json", get(openapi_json))
         .route("/api/ws", get(ws::upgrade))
         .route("/api/{*rest}", axum::routing::any(api_not_found))
@@ -254,6 +256,7 @@ mod tests {
             "/api/gains",
             "/api/transition/cancel",
             "/api/events",
+            "/api/history",
             "/api/openapi.json",
             "/api/ws",
         ] {
