@@ -532,7 +532,13 @@ pub fn load_file(path: &Path) -> Result<ScenarioFile, String> {
 
 /// Parses the text of a scenario file.
 pub fn parse_file(text: &str) -> Result<ScenarioFile, String> {
-    let f: FileFields = toml::from_str(text).map_err(|e| e.to_string())?;
+    let f: FileFields = toml::from_str(text).map_err(|e| match e.span() {
+        // toml's own text names the line and the key.
+        Some(_) => e.to_string(),
+        // A problem of the document as a whole (nesting past toml's recursion limit): there is
+        // no line to name, so the file is named (found by fuzzing, fuzz/README.md).
+        None => format!("the file: {}", e.message().trim_end()),
+    })?;
     if f.vehicles.is_empty() {
         return Err("no [[vehicle]] entries".into());
     }
