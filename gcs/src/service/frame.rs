@@ -39,6 +39,12 @@ pub enum FrameError {
     BadPayload(u32),
     #[error("unsupported MAVLink 2 incompatibility flags {0:#04x}")]
     UnsupportedFlags(u8),
+    /// An intact MAVLink 1 frame whose payload is shorter than its message: MAVLink 1 never
+    /// truncates, so the missing fields would be read as zeros (a LOCAL_POSITION_NED of 4
+    /// bytes would be a position at the origin). The MAVLink C library refuses it too
+    /// (`MAVLINK_CHECK_MESSAGE_LENGTH`). Found by fuzzing (fuzz/README.md).
+    #[error("MAVLink 1 message id {id} with {len} payload bytes, shorter than its {needed}")]
+    ShortV1Payload { id: u32, len: usize, needed: usize },
 }
 
 /// Splits `datagram` into frames, calling `on` with each decoded frame and its exact bytes, or
@@ -99,7 +105,7 @@ pub fn parse_datagram(datagram: &[u8], mut on: impl FnMut(Result<(Frame, &[u8]),
             }
             // An intact frame whose payload does not decode still has a trustworthy length:
             // skip it whole rather than scan its payload for frames.
-            Err(e @ FrameError::BadPayload(_)) => {
+            Err(e @ (FrameError::BadPayload(_) | FrameError::ShortV1Payload { .. })) => {
                 on(Err(e));
                 i = start + frame_len;
             }
@@ -137,6 +143,14 @@ fn decode_v1(bytes: &[u8]) -> Result<Frame, FrameError> {
     if !raw.has_valid_crc::<MavMessage>() {
         return Err(crc_failure(msgid));
     }
+    let needed = v1_payload_len(msgid);
+    if raw.payload().len() < needed {
+        return Err(FrameError::ShortV1Payload {
+            id: msgid,
+            len: raw.payload().len(),
+            needed,
+        });
+    }
     let msg = parse_payload(MavlinkVersion::V1, msgid, raw.payload())?;
     Ok(Frame {
         header: MavHeader {
@@ -146,6 +160,15 @@ fn decode_v1(bytes: &[u8]) -> Result<Frame, FrameError> {
         },
         msg,
         version: MavlinkVersion::V1,
+    })
+}
+
+/// The MAVLink 1 payload length of a known message id (its fields without the MAVLink 2
+/// extensions): what rust-mavlink's encoder writes for it, which never truncates in MAVLink 1.
+fn v1_payload_len(msgid: u32) -> usize {
+    MavMessage::default_message_from_id(msgid).map_or(0, |m| {
+        let mut buf = [0u8; 255];
+        m.ser(MavlinkVersion::V1, &mut buf)
     })
 }
 
@@ -316,6 +339,46 @@ mod tests {
         let n = broken.len();
         broken[n - 2] ^= 0xFF;
         assert_eq!(collect(&broken).1[0], FrameError::BadCrc(0));
+    }
+
+    /// MAVLink 1 has no truncation: a payload shorter than the message is refused (with a CRC
+    /// made good over it, as a deliberate sender would), not read with zeros for what is
+    /// missing; the full frame after it survives.
+    #[test]
+    fn a_short_mavlink_1_payload_is_refused() {
+        use mavlink::dialects::common::LOCAL_POSITION_NED_DATA;
+        let pos = MavMessage::LOCAL_POSITION_NED(LOCAL_POSITION_NED_DATA {
+            time_boot_ms: 10,
+            x: 5.0,
+            ..Default::default()
+        });
+        let mut raw = MAVLinkV1MessageRaw::new();
+        raw.serialize_message(header(1), &pos);
+        let full = raw.raw_bytes().to_vec();
+        assert_eq!(full[1], 28);
+        // The same frame cut to its time_boot_ms, length and CRC fixed.
+        let mut short = full[..V1_HEADER_LEN + 4].to_vec();
+        short[1] = 4;
+        let crc = mavlink::calculate_crc(&short[1..], MavMessage::extra_crc(32));
+        short.extend_from_slice(&crc.to_le_bytes());
+        let mut d = short.clone();
+        d.extend_from_slice(&full);
+        let (mut ok, mut bad) = (Vec::new(), Vec::new());
+        parse_datagram(&d, |r| match r {
+            Ok((f, _)) => ok.push(f),
+            Err(e) => bad.push(e),
+        });
+        assert_eq!(
+            bad,
+            vec![FrameError::ShortV1Payload {
+                id: 32,
+                len: 4,
+                needed: 28
+            }]
+        );
+        assert_eq!(ok.len(), 1);
+        assert_eq!(ok[0].msg, pos);
+        assert_eq!(ok[0].version, MavlinkVersion::V1);
     }
 
     #[test]
