@@ -26,12 +26,15 @@ from pymavlink.dialects.v20 import common as mavlink2
 import gcstools as gt
 
 FLOOD_S = 30.0
-# The suite's bound (test_gcs_formation.BOUND_M): the formation has converged to it before the
-# flood and must stay within it throughout. Measured on a 2-core machine under load: the
-# largest error during the flood was ~0.01-0.02 m (as without it).
-BOUND_M = 0.2
+# The flood starts once the formation is in its steady state (Table I's square reaches ~0.01 m
+# 20 s into the flight: test_gcs_formation), so that what it measures is the flood's effect and
+# not the end of the convergence. STEADY_M held for HOLD_S, within CONVERGE_BUDGET_S of flight.
+STEADY_M = 0.05
 HOLD_S = 2.0
-CONVERGE_BUDGET_S = 40.0
+CONVERGE_BUDGET_S = 45.0
+# The bound during the flood, on the simulator's ground truth: measured without the flood the
+# steady error is ~0.01-0.02 m; with it, see FLOOD_BOUND_M's note in the report of this test.
+FLOOD_BOUND_M = 0.1
 INTRUDER = 77
 
 
@@ -167,14 +170,18 @@ def _sim_report(text: str) -> dict:
 
 
 def test_a_flood_of_bad_mavlink_at_every_port_changes_nothing_and_is_counted(flight, processes):
-    f = flight(name="flood", sim_args=["--report"])
+    # The formation is measured on the simulator's truth log (10 Hz): the flood also hits the
+    # simulator's GCS-link sockets, which (like PX4's) answer whoever sent last, so the
+    # monitoring link goes to the flood while it lasts.
+    f = flight(name="flood", sim_args=["--report"], truth_log=True, truth_log_every=25)
     m = f.monitor
     t_flying = f.wait_all_flying()
     assert f.api is not None
     f.api.wait_up(f.gcs)
-    m.wait_until(lambda mon: mon.converged(BOUND_M, HOLD_S, since_s=t_flying)
+    m.wait_until(lambda mon: mon.converged(STEADY_M, HOLD_S, since_s=t_flying)
                  or mon.sim_time_s > t_flying + CONVERGE_BUDGET_S, timeout_s=CONVERGE_BUDGET_S + 15.0)
-    assert m.converged(BOUND_M, HOLD_S, since_s=t_flying), f"no convergence before the flood{f.diag()}"
+    assert m.converged(STEADY_M, HOLD_S, since_s=t_flying), (
+        f"not within {STEADY_M} m for {HOLD_S} s before the flood: last {m.errors[-1:]}{f.diag()}")
     before = {v["name"]: v["dropped"] for v in f.api.json("GET", "/api/state")["vehicles"]}
 
     p = f.ports
@@ -198,21 +205,24 @@ def test_a_flood_of_bad_mavlink_at_every_port_changes_nothing_and_is_counted(fli
             except gt.ApiError as e:
                 api_failures.append((path, str(e)))
     flood.join()
-    t_sim_end = m.sim_time_s
+    t_wall_end = time.time()
     assert flood.error is None, f"flood failed: {flood.error!r}"
     total = sum(v for k, v in flood.sent.items() if k != "spoofed")
     # ~60 rounds/s x 12 ports x 16 datagrams x 30 s; a loaded machine manages less.
     assert total > 50_000, f"only {total} datagrams sent: {flood.sent}"
-
     assert f.gcs.poll() is None and f.sim.poll() is None, f"a binary died under the flood{f.diag()}"
     assert not api_failures, f"the API failed under the flood: {api_failures[:5]}"
     assert api_answers >= FLOOD_S, f"only {api_answers} API answers in {FLOOD_S} s"
-    during = [e for t, e in m.errors if t_sim_start <= t <= t_sim_end]
-    assert len(during) > 10 * FLOOD_S * 0.5, f"only {len(during)} formation samples during the flood"
-    worst = max(during)
-    print(f"flood: {total} datagrams ({flood.sent}), formation error max {worst:.4f} m during it, "
-          f"{api_answers} API answers")
-    assert worst < BOUND_M, f"formation error {worst:.3f} m during the flood (bound {BOUND_M} m){f.diag()}"
+
+    # The monitoring link takes the simulator's GCS links back with one HEARTBEAT each.
+    me = mavlink2.MAVLink(None, srcSystem=254, srcComponent=190)
+    hb = me.heartbeat_encode(6, 8, 0, 0, 4, 3).pack(me)
+    for i in range(4):
+        m.conn.port.sendto(hb, ("127.0.0.1", p.gcs_local + i))
+    back = m.wait_until(lambda mon: all((b := mon.last_beat(s)) is not None and b.t_wall > t_wall_end
+                                        for s in gt.SYSTEM_IDS), timeout_s=10.0)
+    assert back, f"the monitoring link did not come back after the flood{f.diag()}"
+    t_sim_end = m.sim_time_s
     assert m.all_flying_offboard(), f"not all flying offboard after the flood{f.diag()}"
 
     # The gcs counted them per vehicle.
@@ -230,6 +240,16 @@ def test_a_flood_of_bad_mavlink_at_every_port_changes_nothing_and_is_counted(fli
     code = processes.stop(f.sim)
     rep = _sim_report(processes.output(f.sim))
     print(f"vehicle-sim: {rep}")
+    steps = f.truth.read().window(t_sim_start, t_sim_end)
+    assert len(steps) > 10 * FLOOD_S * 0.5, f"only {len(steps)} truth steps during the flood"
+    during = [gt.formation_error({s: gt.TruthLog.position(v[s]) for s in gt.SYSTEM_IDS}) for _, v in steps]
+    worst = max(during)
+    t_worst = steps[during.index(worst)][0] - t_sim_start
+    print(f"flood: {total} datagrams ({flood.sent}), formation error {during[0]:.4f} m at its start, "
+          f"max {worst:.4f} m {t_worst:.1f} s in, over {t_sim_end - t_sim_start:.1f} s of flight, "
+          f"{api_answers} API answers")
+    assert worst < FLOOD_BOUND_M, (
+        f"formation error {worst:.3f} m {t_worst:.1f} s into the flood (bound {FLOOD_BOUND_M} m){f.diag()}")
     assert code == 0, f"vehicle-sim exited {code}"
     assert rep["bad_crc"] > 0 and rep["truncated"] > 0 and rep["unknown_id"] > 0, rep
     assert rep["junk_bytes"] > 0 and rep["not_for_us"] > 0, rep
