@@ -1204,7 +1204,8 @@ impl Machine {
         offboard: bool,
         out: &mut Vec<Action>,
     ) {
-        // R23.
+        // R23: a breach of the safety guard: held (or landed, `[safety] action`) with the rule
+        // and the values; only the operator brings it back.
         if !matches!(self.state, State::Flying { .. } | State::Ready) {
             return;
         }
@@ -1853,5 +1854,9 @@ mod tests {
             .unwrap();
         assert_eq!(answers(&out), [false]);
         assert_eq!(m.phase(), Phase::Landing);
+        // R25 takes a landing back: the operator's resume warms it up for OFFBOARD again.
+        m.on_operator(0.2, VehicleAction::Resume, false, &mut out)
+            .unwrap();
+        assert_eq!(m.phase(), Phase::Warmup);
     }
 }

@@ -135,10 +135,20 @@ impl ControlTask {
     }
 }
 
-/// Asks the scheduler to prefer the tick over the service's other threads (a lower nice
-/// value). Only a privileged process may; otherwise the tick runs at the normal priority,
-/// which the benchmark in docs/design.md §13.2 measures.
+/// Asks the scheduler to prefer the tick over the service's other threads: the real-time class,
+/// else a lower nice value. Only a privileged process may; otherwise the tick runs at the
+/// normal priority (docs/design.md §13.2 has what each measured).
 fn raise_priority() {
+    // The real-time class first (it needs CAP_SYS_NICE, as root has): woken at its deadline the
+    // thread preempts the API's workers at once, where a nice value still waits for the
+    // scheduler's next slice (1500 WebSocket clients took the jitter p99 to 8 ms at nice -10 on
+    // two cores). The thread sleeps between ticks, and Linux's real-time throttling keeps 5 % of
+    // each core for other threads even if it never did.
+    let param = libc::sched_param { sched_priority: 10 };
+    // SAFETY: pid 0 is the calling thread; `param` outlives the call.
+    if unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) } == 0 {
+        return;
+    }
     // SAFETY: gettid and setpriority take and return plain integers.
     let r = unsafe {
         let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
