@@ -452,7 +452,7 @@ impl Run {
                 }
             }
         };
-        let busiest = busiest_second(&self.f);
+        let busiest = self.f.busiest_second();
         if busiest > MAX_EVENTS_PER_S {
             self.fail(format!(
                 "{busiest} events about one vehicle within one second"
@@ -464,22 +464,6 @@ impl Run {
             reformed_s
         );
     }
-}
-
-/// The most events about one vehicle within any second.
-fn busiest_second(f: &LockstepFlight) -> usize {
-    let h = f.events.history();
-    let mut worst = 0;
-    for (i, e) in h.iter().enumerate() {
-        let Some(v) = &e.vehicle else { continue };
-        let n = h[i..]
-            .iter()
-            .take_while(|x| x.t_s < e.t_s + 1.0)
-            .filter(|x| x.vehicle.as_ref() == Some(v))
-            .count();
-        worst = worst.max(n);
-    }
-    worst
 }
 
 fn seeds() -> Vec<u64> {

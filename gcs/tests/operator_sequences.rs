@@ -71,22 +71,6 @@ fn reform(f: &mut LockstepFlight, seconds: f64, settle_s: f64) -> f64 {
     f.formation_error_m()
 }
 
-/// The most events about one vehicle within any second of the flight.
-fn busiest_second(f: &LockstepFlight) -> usize {
-    let h = f.events.history();
-    let mut worst = 0;
-    for (i, e) in h.iter().enumerate() {
-        let Some(v) = &e.vehicle else { continue };
-        let n = h[i..]
-            .iter()
-            .take_while(|x| x.t_s < e.t_s + 1.0)
-            .filter(|x| x.vehicle.as_ref() == Some(v))
-            .count();
-        worst = worst.max(n);
-    }
-    worst
-}
-
 fn lone_holds(f: &LockstepFlight, after_id: u64) -> usize {
     f.events
         .since(after_id, 10_000)
@@ -131,9 +115,9 @@ fn a_fleet_hold_then_resume_reforms_as_one() {
         "a resumed fleet came back one at a time"
     );
     assert!(
-        busiest_second(&f) <= 10,
+        f.busiest_second() <= 10,
         "{} events in a second",
-        busiest_second(&f)
+        f.busiest_second()
     );
 }
 

@@ -233,6 +233,23 @@ impl LockstepFlight {
         }
     }
 
+    /// The most events about one vehicle within any second of the flight (a vehicle that
+    /// retries in a loop shows here).
+    pub fn busiest_second(&self) -> usize {
+        let h = self.events.history();
+        let mut worst = 0;
+        for (i, e) in h.iter().enumerate() {
+            let Some(v) = &e.vehicle else { continue };
+            let n = h[i..]
+                .iter()
+                .take_while(|x| x.t_s < e.t_s + 1.0)
+                .filter(|x| x.vehicle.as_ref() == Some(v))
+                .count();
+            worst = worst.max(n);
+        }
+        worst
+    }
+
     /// The last frame the service delivered to vehicle `j`, as it went on the wire.
     pub fn last_delivered(&self, j: usize) -> Option<&[u8]> {
         self.last_delivered[j].as_deref()
