@@ -289,7 +289,7 @@ mod tests {
         assert!(round_offset_m(-1.11e-16).is_sign_positive());
         assert_eq!(round_offset_m(2.8284271247461903), 2.828427125);
         assert_eq!(round_offset_m(-2.0000000000000004), -2.0);
-        let j = serde_json::to_string(&round_offset_m(1.4142135623730951)).unwrap();
+        let j = serde_json::to_string(&round_offset_m(std::f64::consts::SQRT_2)).unwrap();
         assert_eq!(j, "1.414213562");
     }
 }
