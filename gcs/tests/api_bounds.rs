@@ -84,9 +84,7 @@ async fn a_transition_too_long_is_refused_and_one_under_way_can_be_cancelled() {
         )
         .await;
     assert_eq!(r.status, 200, "{:?}", r.body);
-    let since = api.get_ok("/api/events?tail=1").await["last_id"]
-        .as_u64()
-        .unwrap();
+    let since = api.last_event_id().await;
     tokio::time::sleep(Duration::from_secs(2)).await;
     let fm = api.get_ok("/api/formation").await;
     assert!(fm["transition"].is_object(), "{fm}");
@@ -142,9 +140,7 @@ async fn a_preset_that_changes_nothing_says_so_and_starts_nothing() {
     let api = serve_api(f.handle.clone(), None).await;
     api.until_all_flying().await;
     // The configured square is 4 m on a side: the square preset at 4 m is the same.
-    let since = api.get_ok("/api/events?tail=1").await["last_id"]
-        .as_u64()
-        .unwrap();
+    let since = api.last_event_id().await;
     let r = api
         .put(
             "/api/formation",
@@ -169,9 +165,7 @@ async fn a_stream_of_reference_changes_during_blends_never_holds_up_the_tick() {
     let f = start(demo_config_ephemeral(), |_| {}).await;
     let api = serve_api(f.handle.clone(), None).await;
     api.until_all_flying().await;
-    let since = api.get_ok("/api/events?tail=1").await["last_id"]
-        .as_u64()
-        .unwrap();
+    let since = api.last_event_id().await;
     let mut accepted = 0;
     for k in 0..150 {
         let v = if k % 2 == 0 { 0.3 } else { -0.3 };

@@ -111,11 +111,7 @@ impl Link {
             gcs_system_id,
             gcs_component_id,
             recorder,
-            // The link id is the vehicle's index: one stream per link, as the spec asks.
-            signer: v
-                .signing_key
-                .clone()
-                .map(|k| Signer::new(k, (index % 256) as u8)),
+            signer: link_signer(index, v),
             key: v.signing_key.clone(),
             counters: LinkCounters::default(),
         }))
@@ -218,6 +214,14 @@ impl Link {
             }
         }
     }
+}
+
+/// What signs vehicle `index`'s link, if it has a key. The link id is the vehicle's index: one
+/// stream per link, as the spec asks.
+pub fn link_signer(index: usize, v: &VehicleConfig) -> Option<Signer> {
+    v.signing_key
+        .clone()
+        .map(|k| Signer::new(k, (index % 256) as u8))
 }
 
 /// The receive path of one vehicle without its socket: every frame of a datagram is checked

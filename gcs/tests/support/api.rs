@@ -223,10 +223,15 @@ impl Api {
                     )
                 })
                 .collect(),
-            last_event_id: self.get_ok("/api/events?tail=1").await["last_id"]
-                .as_u64()
-                .unwrap(),
+            last_event_id: self.last_event_id().await,
         }
+    }
+
+    /// The newest event's id now: what `events_since` is given to see only what follows.
+    pub async fn last_event_id(&self) -> u64 {
+        self.get_ok("/api/events?tail=1").await["last_id"]
+            .as_u64()
+            .unwrap()
     }
 
     /// Events with an id above `since` (all of them, paging).

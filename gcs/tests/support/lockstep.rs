@@ -15,7 +15,7 @@ use gcs::service::events::Events;
 use gcs::service::fleet::{Fleet, Phase};
 use gcs::service::frame::{encode, parse_datagram};
 use gcs::service::handle::VehicleAction;
-use gcs::service::link::Ingest;
+use gcs::service::link::{link_signer, Ingest};
 use gcs::service::signing::Signer;
 use gcs::service::snapshot::{Snapshot, StatsView};
 use gcs::service::telemetry::{Store, VehicleSnapshot};
@@ -123,11 +123,7 @@ impl LockstepFlight {
             .vehicles
             .iter()
             .enumerate()
-            .map(|(j, v)| {
-                v.signing_key
-                    .clone()
-                    .map(|k| Signer::new(k, (j % 256) as u8))
-            })
+            .map(|(j, v)| link_signer(j, v))
             .collect();
         Self {
             sim,
