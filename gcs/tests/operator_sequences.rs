@@ -333,3 +333,42 @@ fn the_guard_holds_a_vehicle_that_leaves_the_geofence_and_only_the_operator_brin
         "held near the fence: {x} m"
     );
 }
+
+/// The model-based test's finding: a vehicle resumed far from its place (a landing left to
+/// run 30 s in the paper's groundless world while the others climb: 51 m below them) was engaged with its whole
+/// error in the formation sum, its `u` ran to 50 m/s within 0.3 s and (27)'s coupling turned it
+/// past 90°. Engaged with the error in `θ` (docs/design.md §8) it climbs back level, and the
+/// guard lets it return from below the floor it sank through.
+#[test]
+fn a_vehicle_resumed_fifty_metres_below_its_place_climbs_back_level_and_reforms() {
+    let mut f = converged();
+    f.command(1, VehicleAction::Land).unwrap();
+    f.run_for(30.0);
+    let formation_z = f.truth()[0].p_ned_m.z;
+    let below_m = f.truth()[1].p_ned_m.z - formation_z;
+    assert!(below_m > 18.0, "sank {below_m} m below the others");
+    f.command(1, VehicleAction::Resume).unwrap();
+    let mut worst_tilt_deg: f64 = 0.0;
+    let until = f.sim.t_s() + 60.0;
+    while f.sim.t_s() < until {
+        f.step();
+        let q = f.truth()[1].q;
+        worst_tilt_deg = worst_tilt_deg.max(
+            (q * nalgebra::Vector3::z())
+                .z
+                .clamp(-1.0, 1.0)
+                .acos()
+                .to_degrees(),
+        );
+    }
+    let fe = f.formation_error_m();
+    eprintln!("resumed {below_m:.1} m below: worst tilt {worst_tilt_deg:.1}°, formation error after 60 s {fe:.4} m");
+    assert!(
+        phases(&f).iter().all(|p| *p == Phase::Flying),
+        "{:?} {:?}",
+        phases(&f),
+        causes(&f)
+    );
+    assert!(worst_tilt_deg < 30.0, "tilted {worst_tilt_deg}°");
+    assert!(fe < 0.05, "formation error {fe} m");
+}

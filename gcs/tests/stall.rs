@@ -65,13 +65,22 @@ fn a_stall_under_a_second_re_engages_and_the_formation_recovers() {
     f.tick(0.8);
     assert_eq!(stalls(&f), 1, "a 0.8 s pause must be reported as a stall");
     assert!(f.controller.in_law().iter().all(|&x| x));
-    for s in f.controller.states() {
-        assert_eq!(
-            s.theta,
-            nalgebra::Vector3::zeros(),
-            "re-engaged states start at θ = 0"
-        );
+    // Re-engaged as a group (docs/design.md §8): ξ̂ = ψ = p − θ placed exactly in the
+    // formation's shape, each vehicle's error from it (here what is left of the converged
+    // flight's, millimetres) in θ, and the fit's θ summing to zero.
+    let t_law = f.t_law_s().unwrap();
+    let offsets = f.controller.plan().offsets.current(t_law);
+    let states = f.controller.states();
+    let mut sum = nalgebra::Vector3::zeros();
+    for (j, s) in states.iter().enumerate() {
+        assert_eq!(s.psi, s.xi_hat);
+        assert_eq!(s.theta_dot, nalgebra::Vector3::zeros());
+        assert!(s.theta.norm() < 0.01, "θ = {:?}", s.theta);
+        let shape = (s.xi_hat - states[0].xi_hat) - (offsets[j] - offsets[0]);
+        assert!(shape.norm() < 1e-9, "vehicle {j}: {shape:?}");
+        sum += s.theta;
     }
+    assert!(sum.norm() < 1e-9, "Σθ = {sum:?}");
     let t = f.t_law_s().unwrap();
     f.run_until(t + 20.0, |_| {});
     eprintln!(

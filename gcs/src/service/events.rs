@@ -166,6 +166,16 @@ impl Events {
         self.emit_at(self.start.elapsed().as_secs_f64(), vehicle, kind)
     }
 
+    /// [`Self::emit`] stamped at `at`, the instant the cause was seen (a datagram's arrival),
+    /// on the same clock as the control tick's (simulated time in a lockstep test).
+    pub fn emit_seen(&self, at: Instant, vehicle: Option<&str>, kind: EventKind) {
+        self.emit_at(
+            at.saturating_duration_since(self.start).as_secs_f64(),
+            vehicle,
+            kind,
+        )
+    }
+
     /// [`Self::emit`] stamped `t_s` after the start: the control tick's own clock, which a
     /// lockstep test runs on simulated time.
     pub fn emit_at(&self, t_s: f64, vehicle: Option<&str>, kind: EventKind) {

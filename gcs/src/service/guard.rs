@@ -9,6 +9,13 @@
 //! ceiling; its position inside the geofence box; and no two airborne vehicles closer than
 //! `min_separation_m`.
 //!
+//! A vehicle the operator resumes outside the altitude range or the geofence (a failsafe landing
+//! took it below the floor, say) would be held again at once, and could never come back. So the
+//! envelope judges a vehicle by where it entered the law: it may be out by what it was out then
+//! plus [`RETURN_SLACK_M`] (the momentum it entered with: one still sinking from a landing),
+//! less [`RETURN_MPS`] for every second since: it must come back, at least that fast, and may
+//! not go further out.
+//!
 //! Pure: the caller passes the time, the measurements and the states.
 
 use nalgebra::Vector3;
@@ -19,6 +26,12 @@ type V3 = Vector3<f64>;
 
 /// Positions this far apart in time give the speed estimate, s.
 pub const SPEED_WINDOW_S: f64 = 0.25;
+/// The slowest average return into the envelope allowed of a vehicle that entered the law
+/// outside it, m/s.
+pub const RETURN_MPS: f64 = 0.25;
+/// How much further out than where it entered the law a vehicle may swing (the momentum it
+/// entered with and the law's transient at engagement), m.
+pub const RETURN_SLACK_M: f64 = 1.0;
 
 /// The `[safety]` section.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -88,6 +101,14 @@ struct Track {
     samples: std::collections::VecDeque<(f64, V3)>,
     /// Since when each rule has been exceeded (index: [`RULES`]).
     exceeded_since_s: [Option<f64>; RULES.len()],
+    /// When it entered the law and how far outside the altitude range and the geofence it was
+    /// then, m.
+    entry: Option<(f64, [f64; 2])>,
+}
+
+/// How far outside `[lo, hi]` the value is, m (0 inside).
+fn outside(x: f64, [lo, hi]: [f64; 2]) -> f64 {
+    (lo - x).max(x - hi).max(0.0)
 }
 
 const RULES: [&str; 6] = [
@@ -150,6 +171,7 @@ impl Guard {
             if !v.in_law {
                 track.samples.clear();
                 track.exceeded_since_s = [None; RULES.len()];
+                track.entry = None;
                 continue;
             }
             if let Some(p) = v.p_m {
@@ -198,18 +220,40 @@ impl Guard {
             }
             if let Some(p) = v.p_m {
                 let alt = -p.z;
-                if alt < c.min_altitude_m || alt > c.max_altitude_m {
-                    e[3] = Some(format!(
-                        "altitude {alt:.2} m is outside [{}, {}] m (min_altitude_m, max_altitude_m)",
-                        c.min_altitude_m, c.max_altitude_m
-                    ));
-                }
-                let inside = |x: f64, r: [f64; 2]| x >= r[0] && x <= r[1];
-                if !(inside(p.x, c.north_m) && inside(p.y, c.east_m)) {
-                    e[4] = Some(format!(
-                        "position north {:.1} m, east {:.1} m is outside the geofence (north {:?} m, east {:?} m)",
-                        p.x, p.y, c.north_m, c.east_m
-                    ));
+                let out_m = [
+                    outside(alt, [c.min_altitude_m, c.max_altitude_m]),
+                    outside(p.x, c.north_m).hypot(outside(p.y, c.east_m)),
+                ];
+                let (t0, out0_m) = *self.tracks[j].entry.get_or_insert((now_s, out_m));
+                let e = &mut exceeded[j];
+                for (k, rule) in [3, 4].into_iter().enumerate() {
+                    let allowed_m =
+                        (out0_m[k] + RETURN_SLACK_M - RETURN_MPS * (now_s - t0)).max(0.0);
+                    if out_m[k] <= allowed_m {
+                        continue;
+                    }
+                    let what = if k == 0 {
+                        format!(
+                            "altitude {alt:.2} m is outside [{}, {}] m (min_altitude_m, max_altitude_m)",
+                            c.min_altitude_m, c.max_altitude_m
+                        )
+                    } else {
+                        format!(
+                            "position north {:.1} m, east {:.1} m is outside the geofence (north {:?} m, east {:?} m)",
+                            p.x, p.y, c.north_m, c.east_m
+                        )
+                    };
+                    e[rule] = Some(if out0_m[k] > 0.0 {
+                        format!(
+                            "{what} and not coming back: it entered the law {:.2} m outside {:.1} s ago, \
+                             {:.2} m is allowed now (a return of at least {RETURN_MPS} m/s)",
+                            out0_m[k],
+                            now_s - t0,
+                            allowed_m
+                        )
+                    } else {
+                        what
+                    });
                 }
             }
         }
@@ -386,6 +430,17 @@ mod tests {
         for (p, q, state, rule) in cases {
             let mut g = Guard::new(cfg, 1);
             let mut out = Vec::new();
+            // Entered the law inside the envelope, then beyond the limit.
+            let start = V3::new(0.0, 0.0, -10.0);
+            let first = [GuardInput {
+                in_law: true,
+                airborne: true,
+                p_m: Some(&start),
+                q: Some(&level()),
+                state: None,
+            }];
+            g.check(0.0, &first, &mut out);
+            assert!(out.is_empty());
             let input = [GuardInput {
                 in_law: true,
                 airborne: true,
@@ -393,15 +448,79 @@ mod tests {
                 q: Some(&q),
                 state: state.as_ref(),
             }];
+            // Long enough after the entry that its slack has gone.
             for k in 0..10 {
-                g.check(k as f64 * 0.02, &input, &mut out);
+                g.check(10.0 + k as f64 * 0.02, &input, &mut out);
                 if !out.is_empty() {
                     break;
                 }
             }
+            // The jump from the entry point is a speed too: only the rule under test counts.
+            out.retain(|b| b.rule != "speed" || rule == "speed");
             assert_eq!(out.len(), 1, "{rule}: {out:?}");
             assert_eq!(out[0].rule, rule, "{out:?}");
         }
+    }
+
+    /// A vehicle resumed 16 m below the floor (a failsafe landing in a world with no ground)
+    /// may climb back; one that stays there, or sinks further, is held.
+    #[test]
+    fn a_vehicle_resumed_outside_the_envelope_may_return_but_not_stay_or_go_further() {
+        let cfg = SafetyConfig {
+            min_altitude_m: -20.0,
+            ..SafetyConfig::default()
+        };
+        let q = level();
+        let fly = |z_of_t: &dyn Fn(f64) -> f64| {
+            let mut g = Guard::new(cfg, 1);
+            for k in 0..3000 {
+                let t = k as f64 * 0.02;
+                let out = run(&mut g, &[V3::new(0.0, 0.0, z_of_t(t))], &q, t);
+                if let Some(b) = out.first() {
+                    return Some((t, b.clone()));
+                }
+            }
+            None
+        };
+        // Climbing back at 1 m/s from 36 m below the origin to 11 m below it: no breach.
+        assert_eq!(fly(&|t| (36.0 - t).max(11.0)), None);
+        // Staying 16 m below the floor: held once the allowance has shrunk past it.
+        let (t, b) = fly(&|_| 36.0).expect("a vehicle that does not return is held");
+        assert_eq!(b.rule, "altitude");
+        assert!(
+            (t - RETURN_SLACK_M / RETURN_MPS).abs() < 0.2,
+            "held {t} s after entry"
+        );
+        assert!(b.detail.contains("not coming back"), "{}", b.detail);
+        // Sinking further: held within the slack.
+        let (t, b) = fly(&|t| 36.0 + 2.0 * t).expect("sinking further is held");
+        assert_eq!(b.rule, "altitude");
+        assert!(t < 1.0, "{t}");
+        // Entering just inside while still sinking at 0.7 m/s (a landing taken back): the law
+        // stops it 0.2 m past the floor; that is the slack's, not a breach.
+        let stop = |t: f64| 19.9 + 0.7 * t.min(0.43) - 0.35 * t.min(0.43).powi(2) / 0.43;
+        assert_eq!(fly(&|t| stop(t) - (t - 2.0).max(0.0)), None);
+        // The geofence the same way: 30 m beyond the north edge, coming back at 2 m/s.
+        let fence = SafetyConfig {
+            north_m: [-100.0, 100.0],
+            ..SafetyConfig::default()
+        };
+        let mut g = Guard::new(fence, 1);
+        for k in 0..1500 {
+            let t = k as f64 * 0.02;
+            let n = (130.0 - 2.0 * t).max(50.0);
+            assert!(
+                run(&mut g, &[V3::new(n, 0.0, -10.0)], &q, t).is_empty(),
+                "{t}"
+            );
+        }
+        let mut g = Guard::new(fence, 1);
+        let mut held = false;
+        for k in 0..1500 {
+            let t = k as f64 * 0.02;
+            held |= !run(&mut g, &[V3::new(130.0 + t, 0.0, -10.0)], &q, t).is_empty();
+        }
+        assert!(held, "flying further out of the fence is held");
     }
 
     #[test]

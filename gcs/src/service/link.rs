@@ -321,7 +321,7 @@ impl Ingest {
                     );
                     if !self.connected {
                         self.connected = true;
-                        events.emit(Some(&self.name), EventKind::Connected);
+                        events.emit_seen(now, Some(&self.name), EventKind::Connected);
                     }
                 }
                 MavMessage::LOCAL_POSITION_NED(d) if from_autopilot => {
@@ -346,7 +346,8 @@ impl Ingest {
                     let text = String::from_utf8_lossy(&d.text[..])
                         .trim_end_matches('\0')
                         .to_string();
-                    events.emit(
+                    events.emit_seen(
+                        now,
                         Some(&self.name),
                         EventKind::StatusText {
                             severity: d.severity as u8,

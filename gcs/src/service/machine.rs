@@ -310,6 +310,8 @@ const SETTLED_M: f64 = 0.03;
 const SETTLE_S: f64 = 0.5;
 /// How long a mode or arming change may take to show in the heartbeat, s.
 pub const CONFIRM_S: f64 = 3.0;
+/// A heartbeat that arrived this long after a mode switch's acceptance was sent after it, s.
+const AFTER_ACK_S: f64 = 0.3;
 /// Failed offboard switches or takeoffs before the sequence gives up.
 const ATTEMPTS: u32 = 3;
 /// PX4 disarms by itself after landing; the service asks only after this long, s.
@@ -452,6 +454,11 @@ pub struct Machine {
     troubled: bool,
     /// When the phase last changed, s.
     since_s: f64,
+    /// The PX4 (main, sub) mode the vehicle was in when the service began taking it into
+    /// OFFBOARD (warm-up and arming), or OFFBOARD once shown: any other mode then is a pilot's.
+    handover_mode: Option<(u8, u8)>,
+    /// The mode this machine last commanded, and when: its late arrival in a heartbeat is ours.
+    own_mode: Option<(Mode, f64)>,
 }
 
 /// The membership's word on a vehicle.
@@ -476,6 +483,8 @@ impl Machine {
             flown: false,
             troubled: false,
             since_s: 0.0,
+            handover_mode: None,
+            own_mode: None,
         }
     }
 
@@ -517,6 +526,9 @@ impl Machine {
         if to.phase() != self.state.phase() {
             self.since_s = now_s;
         }
+        if to.phase() == Phase::Warmup && !self.in_handover() {
+            self.handover_mode = None;
+        }
         self.flown |= to.phase() == Phase::Flying;
         self.troubled |= matches!(to.phase(), Phase::Lost | Phase::Failed);
         self.state = to;
@@ -528,9 +540,72 @@ impl Machine {
         }
     }
 
+    fn in_handover(&self) -> bool {
+        matches!(self.state, State::Warmup { .. } | State::Arming { .. })
+    }
+
+    fn set_mode(&mut self, now_s: f64, mode: Mode, out: &mut Vec<Action>) {
+        self.own_mode = Some((mode, now_s));
+        out.push(Action::Send(Command::SetMode(mode)));
+    }
+
+    /// R28: while the service takes a vehicle into OFFBOARD (warm-up and arming), a mode that is
+    /// neither the one it started from, nor OFFBOARD, nor one this machine asked for within
+    /// [`CONFIRM_S`] is a pilot's (or the vehicle's failsafe's) decision: held for the pilot, and
+    /// the switch is not retried over it. Returns whether it took the vehicle out.
+    fn pilot_took_handover(&mut self, now_s: f64, hb: &Heartbeat, out: &mut Vec<Action>) -> bool {
+        let mode = (hb.main_mode, hb.sub_mode);
+        let ours = self.ours(now_s, hb);
+        match self.handover_mode {
+            _ if hb.in_mode(Mode::Offboard) || ours => {
+                self.handover_mode = Some(mode);
+                false
+            }
+            None => {
+                self.handover_mode = Some(mode);
+                false
+            }
+            Some(m0) if m0 == mode => false,
+            Some(_) => {
+                let name = hb.mode_name;
+                out.push(Action::Emit(EventKind::Holding {
+                    reason: format!(
+                        "its mode was changed to {name} while the service was taking it into \
+                         OFFBOARD: held until the operator resumes it"
+                    ),
+                    cause: HoldCause::Pilot,
+                }));
+                self.answer(
+                    out,
+                    false,
+                    Some(format!(
+                        "the vehicle's mode was changed to {name} by a pilot or its failsafe"
+                    )),
+                );
+                self.hold(now_s, HoldCause::Pilot, false, out);
+                true
+            }
+        }
+    }
+
+    /// The heartbeat shows the mode this machine asked for within [`CONFIRM_S`].
+    fn ours(&self, now_s: f64, hb: &Heartbeat) -> bool {
+        self.own_mode.is_some_and(|(m, at_s)| {
+            m != Mode::Offboard && hb.in_mode(m) && now_s - at_s < CONFIRM_S
+        })
+    }
+
+    /// A switch out of OFFBOARD this machine asked for within [`CONFIRM_S`] that the heartbeat
+    /// does not show yet.
+    fn own_switch_pending(&self, now_s: f64, hb: &Heartbeat) -> bool {
+        self.own_mode.is_some_and(|(m, at_s)| {
+            m != Mode::Offboard && !hb.in_mode(m) && now_s - at_s < CONFIRM_S
+        })
+    }
+
     fn hold(&mut self, now_s: f64, cause: HoldCause, seen_offboard: bool, out: &mut Vec<Action>) {
         let step = if seen_offboard {
-            out.push(Action::Send(Command::SetMode(Mode::Hold)));
+            self.set_mode(now_s, Mode::Hold, out);
             HoldStep::SetMode
         } else {
             HoldStep::Held
@@ -590,6 +665,13 @@ impl Machine {
         let offboard = hb.is_some_and(|h| h.in_mode(Mode::Offboard));
         let offboard_armed = hb.is_some_and(|h| h.in_mode(Mode::Offboard) && h.armed);
         let armed = hb.is_some_and(|h| h.armed);
+        if self.in_handover() {
+            if let Some(h) = hb {
+                if self.pilot_took_handover(now, &h, out) {
+                    return;
+                }
+            }
+        }
         match self.state {
             // R1: the first heartbeat: ask for the streams.
             State::Connecting if seen.heartbeat.is_some() => {
@@ -639,8 +721,12 @@ impl Machine {
                 };
             }
             State::WaitingReady { .. } | State::Idle => {}
-            // R5: already armed in OFFBOARD (a vehicle brought back, or armed by hand): ready.
-            State::Warmup { .. } if offboard_armed => {
+            // R5: already armed in OFFBOARD (a vehicle brought back, or armed by hand): ready;
+            // unless its own switch out of OFFBOARD (a landing taken back at once) is still on
+            // its way, when the OFFBOARD shown is the past.
+            State::Warmup { .. }
+                if offboard_armed && !hb.is_some_and(|h| self.own_switch_pending(now, &h)) =>
+            {
                 self.attempts = 0;
                 self.go(now, State::Ready);
                 self.answer(out, true, None);
@@ -668,7 +754,7 @@ impl Machine {
                 if t.takeoff && seen.landed.is_none() && now - since_s < LANDED_STATE_WAIT_S => {}
             // R8: setpoints streamed long enough: switch to OFFBOARD.
             State::Warmup { since_s } if now - since_s >= t.warmup_s => {
-                out.push(Action::Send(Command::SetMode(Mode::Offboard)));
+                self.set_mode(now, Mode::Offboard, out);
                 self.go(
                     now,
                     State::Arming {
@@ -761,6 +847,28 @@ impl Machine {
                         out.push(Action::Send(Command::Arm));
                         self.state = State::Arming { step: ArmStep::Arm };
                     }
+                } else if let Some(h) =
+                    hb.filter(|h| now - h.age_s > until_s - CONFIRM_S + AFTER_ACK_S)
+                {
+                    // R28 too: PX4 switches before it acknowledges, so a heartbeat sent well
+                    // after the acceptance that shows another mode (the one it was in, say) is a
+                    // pilot's or its failsafe's switch back, not a slow one of ours.
+                    let name = h.mode_name;
+                    out.push(Action::Emit(EventKind::Holding {
+                        reason: format!(
+                            "OFFBOARD was accepted, then the vehicle showed {name}: a pilot or its \
+                             failsafe took it; held until the operator resumes it"
+                        ),
+                        cause: HoldCause::Pilot,
+                    }));
+                    self.answer(
+                        out,
+                        false,
+                        Some(format!(
+                            "the vehicle was switched to {name} by a pilot or its failsafe"
+                        )),
+                    );
+                    self.hold(now, HoldCause::Pilot, false, out);
                 } else if now >= until_s {
                     self.fail_attempt(
                         now,
@@ -792,7 +900,14 @@ impl Machine {
                 }));
                 self.go(now, State::Lost);
             }
-            // R12: out of OFFBOARD by a decision not ours: held for the pilot.
+            // R12: out of OFFBOARD by a decision not ours: held for the pilot. Its own earlier
+            // switch shown late (a hold, then a rejoin at once) is switched back instead, with
+            // no event of its own: the rejoin's already says why it flies again.
+            State::Ready | State::Flying { .. }
+                if hb.is_some_and(|h| !offboard && self.ours(now, &h)) =>
+            {
+                self.go(now, State::Warmup { since_s: now });
+            }
             State::Ready | State::Flying { .. } if hb.is_some() && !offboard => {
                 let mode = hb.map_or("-", |h| h.mode_name);
                 out.push(Action::Emit(EventKind::Holding {
@@ -1223,7 +1338,7 @@ impl Machine {
 
     fn start_landing(&mut self, now_s: f64, out: &mut Vec<Action>) {
         out.push(Action::Emit(EventKind::Landing));
-        out.push(Action::Send(Command::SetMode(Mode::Land)));
+        self.set_mode(now_s, Mode::Land, out);
         self.go(
             now_s,
             State::Landing {
@@ -1858,5 +1973,116 @@ mod tests {
         m.on_operator(0.2, VehicleAction::Resume, false, &mut out)
             .unwrap();
         assert_eq!(m.phase(), Phase::Warmup);
+    }
+
+    #[test]
+    fn r28_a_pilots_mode_change_during_the_handover_is_held_for_the_pilot_and_not_retried() {
+        let posctl = Heartbeat {
+            main_mode: 3,
+            sub_mode: 0,
+            armed: true,
+            age_s: 0.1,
+            mode_name: "POSCTL",
+        };
+        // The operator takes a landing back; a pilot switches to Hold after the OFFBOARD switch
+        // was accepted and before the heartbeat showed it.
+        let mut m = flying();
+        let mut out = Vec::new();
+        m.on_operator(0.0, VehicleAction::Land, true, &mut out)
+            .unwrap();
+        m.on_tick(&seen(0.5, Some(hb(Mode::Land, true))), &mut out);
+        m.on_operator(1.0, VehicleAction::Resume, false, &mut out)
+            .unwrap();
+        m.on_tick(&seen(1.1, Some(hb(Mode::Land, true))), &mut out);
+        m.on_tick(&seen(2.5, Some(hb(Mode::Land, true))), &mut out);
+        assert_eq!(m.phase(), Phase::Arming);
+        m.on_done(
+            2.6,
+            Command::SetMode(Mode::Offboard),
+            &Outcome::Accepted,
+            &mut out,
+        );
+        out.clear();
+        m.on_tick(&seen(2.7, Some(hb(Mode::Land, true))), &mut out);
+        assert_eq!(
+            m.phase(),
+            Phase::Arming,
+            "its mode before the switch is no one's change"
+        );
+        m.on_tick(&seen(2.8, Some(hb(Mode::Hold, true))), &mut out);
+        assert_eq!(m.hold_cause(), Some(HoldCause::Pilot));
+        assert_eq!(
+            answers(&out),
+            [false],
+            "the resume is answered: the pilot has it"
+        );
+        for k in 0..100 {
+            m.on_tick(
+                &seen(3.0 + 0.1 * k as f64, Some(hb(Mode::Hold, true))),
+                &mut out,
+            );
+        }
+        assert!(
+            sent(&out).is_empty(),
+            "nothing switched back over the pilot: {out:?}"
+        );
+        assert_eq!(m.hold_cause(), Some(HoldCause::Pilot));
+
+        // Once OFFBOARD was shown, leaving it while arming is the pilot's too.
+        let mut m = at(State::Warmup { since_s: 0.0 });
+        out.clear();
+        m.on_tick(&seen(1.5, Some(hb(Mode::Hold, false))), &mut out);
+        m.on_done(
+            1.6,
+            Command::SetMode(Mode::Offboard),
+            &Outcome::Accepted,
+            &mut out,
+        );
+        m.on_tick(&seen(1.7, Some(hb(Mode::Offboard, false))), &mut out);
+        assert_eq!(sent(&out).last(), Some(&Command::Arm));
+        m.on_tick(&seen(1.8, Some(hb(Mode::Hold, false))), &mut out);
+        assert_eq!(m.hold_cause(), Some(HoldCause::Pilot));
+
+        // During the warm-up, before any switch: the pilot's as well.
+        let mut m = at(State::Warmup { since_s: 0.0 });
+        out.clear();
+        m.on_tick(&seen(0.1, Some(hb(Mode::Hold, true))), &mut out);
+        m.on_tick(&seen(0.2, Some(posctl)), &mut out);
+        assert_eq!(m.hold_cause(), Some(HoldCause::Pilot));
+        assert!(sent(&out).is_empty());
+    }
+
+    #[test]
+    fn r28_the_late_arrival_of_its_own_hold_is_not_a_pilots_change() {
+        let mut m = flying();
+        let mut out = Vec::new();
+        m.on_membership(0.0, Membership::Lone, true, &mut out);
+        assert_eq!(sent(&out), [Command::SetMode(Mode::Hold)]);
+        m.on_membership(0.1, Membership::Rejoin, true, &mut out);
+        assert_eq!(m.phase(), Phase::Warmup);
+        m.on_tick(&seen(0.2, Some(hb(Mode::Offboard, true))), &mut out);
+        assert_eq!(
+            m.phase(),
+            Phase::Warmup,
+            "R5 does not take the OFFBOARD shown for ready while its own Hold is on its way"
+        );
+        m.on_tick(&seen(0.6, Some(hb(Mode::Hold, true))), &mut out);
+        assert_eq!(m.phase(), Phase::Warmup, "its own Hold, shown late");
+        assert_eq!(m.hold_cause(), None);
+        out.clear();
+        m.on_tick(&seen(1.6, Some(hb(Mode::Hold, true))), &mut out);
+        assert_eq!(m.phase(), Phase::Arming);
+        assert_eq!(sent(&out), [Command::SetMode(Mode::Offboard)]);
+
+        // Ready (the OFFBOARD shown was current), then its own earlier Hold shows: back to the
+        // warm-up, not held for a pilot.
+        let mut m = flying();
+        out.clear();
+        m.on_membership(0.0, Membership::Lone, true, &mut out);
+        m.on_membership(0.1, Membership::Rejoin, true, &mut out);
+        m.state = State::Ready;
+        m.on_tick(&seen(0.5, Some(hb(Mode::Hold, true))), &mut out);
+        assert_eq!(m.phase(), Phase::Warmup);
+        assert_eq!(m.hold_cause(), None);
     }
 }

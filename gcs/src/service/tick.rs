@@ -22,7 +22,7 @@ use super::commands::{command_message, CommandQueue};
 use super::config::Config;
 use super::events::{EventKind, Events};
 use super::fleet::Fleet;
-use super::guard::{Breach, Guard, GuardInput};
+use super::guard::{Breach, Guard, GuardInput, SafetyConfig};
 use super::handle::{CommandOutcome, CommandResult, ErrorKind, ServiceError, VehicleAction};
 use super::machine::{
     self, Action, Command, Heartbeat, Landed, Machine, Mode, Outcome, Phase, Seen, Timing,
@@ -77,6 +77,8 @@ pub struct Controller {
     pub(crate) tuning_version: u64,
     /// Ever flew in the law, per vehicle (for the benchmarks' self-check).
     flew: Vec<bool>,
+    /// When each vehicle last left the law, s (service time).
+    left_law_s: Vec<f64>,
     /// Ticks run so far (the snapshot's `seq`).
     pub(crate) ticks: u64,
     /// The law's velocity estimate per vehicle (see [`Self::estimate_velocities`]).
@@ -164,6 +166,7 @@ impl Controller {
             graph_version: 0,
             tuning_version: 0,
             flew: vec![false; n],
+            left_law_s: vec![f64::NEG_INFINITY; n],
             ticks: 0,
             v_est: vec![None; n],
             xi_hat_before: vec![V3::zeros(); n],
@@ -590,22 +593,91 @@ impl Controller {
     /// The law's active set follows the sequences: a vehicle entering Flying is engaged afresh
     /// from where it is (docs/design.md §8).
     fn sync_law(&mut self) {
-        for j in 0..self.machines.len() {
-            let flying = self.machines[j].in_law();
-            if flying && !self.in_law[j] {
-                let p = self.meas[j].p_m;
-                let mut s = CtrlState::engage(&p);
-                s.obs.v_hat = self.plan.vehicle_reference(j, self.t_law_s).v;
-                self.states[j] = s;
+        let engaging: Vec<usize> = (0..self.machines.len())
+            .filter(|&j| self.machines[j].in_law() && !self.in_law[j])
+            .collect();
+        if !engaging.is_empty() {
+            let first = !self.flew.iter().any(|f| *f);
+            let placed = self.in_law.clone();
+            self.engage_states(&engaging, &placed, first, self.t_law_s);
+            for &j in &engaging {
                 self.flew[j] = true;
             }
+        }
+        for j in 0..self.machines.len() {
+            let flying = self.machines[j].in_law();
             if flying != self.in_law[j] {
                 self.law.set_active(j, flying);
                 self.in_law[j] = flying;
                 if !flying {
                     self.v_est[j] = None;
+                    self.left_law_s[j] = self.now_s;
                 }
             }
+        }
+    }
+
+    /// Engagement states for `js` (docs/design.md §8). The formation's very first engagement
+    /// is the paper's: `θ = 0`, so the whole formation error drives `θ̈`. Any later one (a
+    /// rejoin, a fleet resume, a stall) puts the vehicle's error from its place in the
+    /// formation into `θ` instead, where the law's saturations bound what it asks for: with
+    /// `θ = 0`, a vehicle tens of metres from its place has a `θ̈`, and so a `u̇`, of hundreds
+    /// of m/s², and (27)'s coupling of `u` into the body rates tips it over. Its place is
+    /// where its neighbours already in the law (`placed`) put it, `ξ_k + δ_j − δ_k` weighted
+    /// by the edges; vehicles with no such neighbour are fitted to the formation as a group
+    /// (their mean position less offset).
+    /// `t` is the law time the states start at, s.
+    fn engage_states(&mut self, js: &[usize], placed: &[bool], first: bool, t: f64) {
+        let mut xi: Vec<Option<V3>> = (0..self.states.len())
+            .map(|k| placed[k].then(|| self.meas[k].p_m - self.states[k].theta))
+            .collect();
+        if !first {
+            let offsets = self.plan.offsets.current(t);
+            let graph = self.law.graph();
+            let mut progress = true;
+            while progress {
+                progress = false;
+                for &j in js {
+                    if xi[j].is_some() {
+                        continue;
+                    }
+                    let (mut sum, mut w) = (V3::zeros(), 0.0);
+                    for &(k, kjk) in graph.neighbours(j) {
+                        if let Some(xk) = xi[k] {
+                            sum += (xk + offsets[j] - offsets[k]) * kjk;
+                            w += kjk;
+                        }
+                    }
+                    if w > 0.0 {
+                        xi[j] = Some(sum / w);
+                        progress = true;
+                    }
+                }
+            }
+            let rest: Vec<usize> = js.iter().copied().filter(|&j| xi[j].is_none()).collect();
+            if !rest.is_empty() {
+                let mean = rest
+                    .iter()
+                    .map(|&k| self.meas[k].p_m - offsets[k])
+                    .sum::<V3>()
+                    / rest.len() as f64;
+                let slots: Vec<V3> = rest.iter().map(|&k| offsets[k]).collect();
+                let centre = inside_envelope(&self.cfg.safety, mean, &slots);
+                for &j in &rest {
+                    xi[j] = Some(centre + offsets[j]);
+                }
+            }
+        }
+        for &j in js {
+            let p = self.meas[j].p_m;
+            let mut s = CtrlState::engage(&p);
+            if let (false, Some(x)) = (first, xi[j]) {
+                s.theta = p - x;
+                s.psi = x;
+                s.xi_hat = x;
+            }
+            s.obs.v_hat = self.plan.vehicle_reference(j, t).v;
+            self.states[j] = s;
         }
     }
 
@@ -681,13 +753,9 @@ impl Controller {
     fn step_law(&mut self, t0: f64, h: f64, stalled: bool) -> bool {
         let period = 1.0 / self.cfg.rate_hz;
         if stalled && h > 0.0 {
-            for j in 0..self.states.len() {
-                if self.in_law[j] {
-                    let mut s = CtrlState::engage(&self.meas[j].p_m);
-                    s.obs.v_hat = self.plan.vehicle_reference(j, t0 + h).v;
-                    self.states[j] = s;
-                }
-            }
+            let all: Vec<usize> = (0..self.states.len()).filter(|&j| self.in_law[j]).collect();
+            let none = vec![false; self.states.len()];
+            self.engage_states(&all, &none, false, t0 + h);
             self.step_once(t0 + h, 0.0);
             return true;
         }
@@ -786,7 +854,9 @@ impl Controller {
             let (thrust_n, rates) = if in_law {
                 let e = &self.law.evals()[j];
                 (e.thrust_n, e.rate_sp)
-            } else if self.machines[j].phase().streams_hover() {
+            } else if self.machines[j].phase().streams_hover()
+                || self.now_s - self.left_law_s[j] < NEUTRAL_AFTER_LAW_S
+            {
                 (v.mass_kg * g, V3::zeros())
             } else {
                 self.outbox[j] = None;
@@ -880,6 +950,58 @@ impl Controller {
 }
 
 /// Phases in which a vehicle that has flown is in the air near the formation.
+/// How long a vehicle that left the law is sent zero body rates and hover thrust before the
+/// stream stops, s. PX4 flies the last setpoint it got until COM_OF_LOSS_T (1 s) has passed:
+/// had the stream stopped on the law's last one, a vehicle taken out while the law turned it
+/// at 1.5 rad/s would turn on for that second, 90° (a stale attitude at its engagement, in the
+/// model-based test). Zero rates stop it where it is; PX4's failsafe or the Hold sent then
+/// levels it.
+const NEUTRAL_AFTER_LAW_S: f64 = 0.2;
+
+/// How far inside the guard's envelope a formation fitted at engagement is placed, m.
+const ENGAGE_INSIDE_M: f64 = 2.0;
+
+/// `centre` moved, axis by axis, the least that puts every `centre + offset` at least
+/// [`ENGAGE_INSIDE_M`] inside the guard's altitude range and geofence (when it is on and that
+/// fits): vehicles scattered by their failsafes (one landed far below the others, say) fitted
+/// as a group would otherwise be sent to a formation outside it, and held for that.
+fn inside_envelope(safety: &SafetyConfig, centre: V3, offsets: &[V3]) -> V3 {
+    if !safety.enabled || offsets.is_empty() {
+        return centre;
+    }
+    let fit = |c: f64, lo: f64, hi: f64, axis: usize, sign: f64| -> f64 {
+        let (mut min, mut max) = (f64::INFINITY, f64::NEG_INFINITY);
+        for o in offsets {
+            let x = sign * (c + o[axis]);
+            min = min.min(x);
+            max = max.max(x);
+        }
+        let (lo, hi) = (lo + ENGAGE_INSIDE_M, hi - ENGAGE_INSIDE_M);
+        let shift = if max - min > hi - lo {
+            0.0
+        } else if min < lo {
+            lo - min
+        } else if max > hi {
+            hi - max
+        } else {
+            0.0
+        };
+        c + sign * shift
+    };
+    V3::new(
+        fit(centre.x, safety.north_m[0], safety.north_m[1], 0, 1.0),
+        fit(centre.y, safety.east_m[0], safety.east_m[1], 1, 1.0),
+        // Altitude is −z.
+        fit(
+            centre.z,
+            safety.min_altitude_m,
+            safety.max_altitude_m,
+            2,
+            -1.0,
+        ),
+    )
+}
+
 pub fn airborne_phase(p: Phase) -> bool {
     matches!(
         p,
@@ -914,5 +1036,41 @@ mod tests {
         assert_eq!(n, 15);
         assert!((h - 0.02).abs() < 1e-15);
         assert_eq!(sub_steps(0.0001, 0.02), (1, 0.0001));
+    }
+
+    #[test]
+    fn a_formation_fitted_below_the_floor_is_raised_inside_it_and_one_inside_is_left() {
+        let safety = SafetyConfig {
+            min_altitude_m: -20.0,
+            max_altitude_m: 500.0,
+            ..SafetyConfig::default()
+        };
+        let offsets = [
+            V3::new(2.0, 2.0, 0.0),
+            V3::new(-2.0, 2.0, 1.0),
+            V3::new(0.0, 0.0, -1.0),
+        ];
+        // The mean of vehicles scattered by their failsafes, 20.45 m below the origin.
+        let c = inside_envelope(&safety, V3::new(1.0, 2.0, 20.45), &offsets);
+        let lowest_alt = offsets
+            .iter()
+            .map(|o| -(c.z + o.z))
+            .fold(f64::INFINITY, f64::min);
+        assert!(
+            (lowest_alt - (-20.0 + ENGAGE_INSIDE_M)).abs() < 1e-12,
+            "{lowest_alt}"
+        );
+        assert_eq!((c.x, c.y), (1.0, 2.0));
+        let inside = V3::new(1.0, 2.0, -10.0);
+        assert_eq!(inside_envelope(&safety, inside, &offsets), inside);
+        // Beyond the geofence's north edge: moved back in; with the guard off: left.
+        let c = inside_envelope(&safety, V3::new(1500.0, 0.0, -10.0), &offsets);
+        assert!((c.x + 2.0 - (1000.0 - ENGAGE_INSIDE_M)).abs() < 1e-9, "{c}");
+        let off = SafetyConfig {
+            enabled: false,
+            ..safety
+        };
+        let far = V3::new(1500.0, 0.0, 30.0);
+        assert_eq!(inside_envelope(&off, far, &offsets), far);
     }
 }
