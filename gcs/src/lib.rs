@@ -10,6 +10,7 @@
 //! - [`service`]: the MAVLink ground-control service around the law (links, flight sequence,
 //!   control tick, recording).
 //! - [`api`]: the HTTP/WebSocket API and the embedded dashboard.
+//! - [`replay`]: `gcs replay`: a recording served through the same API, read-only.
 //! - [`cli`]: the `gcs` subcommands.
 
 pub mod api;
@@ -17,4 +18,5 @@ pub mod cli;
 pub use gcs_law as law;
 pub mod paper;
 pub mod plan;
+pub mod replay;
 pub mod service;

@@ -8,6 +8,8 @@
 //! - [`assets`]: the dashboard's files, embedded from `web/`.
 //! - [`schema`]: OpenAPI schemas of the law's types (the law has no HTTP dependency).
 //!
+//! `gcs replay` serves the same router over a recording: [`read_only`] refuses every change.
+//!
 //! Security (docs/api.md §2): loopback only unless a token is given ([`check_exposure`]); a
 //! `Host` that is not this service and a foreign `Origin` are refused with or without a token;
 //! with a token every `/api/` route but `/api/health` needs it; no CORS unless
@@ -104,6 +106,8 @@ pub fn check_exposure(addr: Option<SocketAddr>, has_token: bool) -> anyhow::Resu
         routes::fleet_command,
         routes::events,
         routes::history,
+        routes::replay,
+        routes::set_replay,
         openapi_json,
         ws::upgrade,
     )
@@ -125,6 +129,23 @@ async fn method_not_allowed(method: Method) -> ApiError {
         "method",
         format!("{method} is not allowed on this route (see GET /api/openapi.json)"),
     )
+}
+
+/// In a replay, every mutating request but the playback's (`PUT /api/replay`) is refused with
+/// the handle's reason before its body is read, whatever the route or the body.
+async fn read_only(
+    axum::extract::State(h): axum::extract::State<ServiceHandle>,
+    req: axum::extract::Request,
+    next: middleware::Next,
+) -> axum::response::Response {
+    use axum::response::IntoResponse;
+    let mutating = !matches!(*req.method(), Method::GET | Method::HEAD | Method::OPTIONS);
+    if mutating && req.uri().path() != "/api/replay" {
+        if let Err(e) = h.refuse_in_replay() {
+            return ApiError::from(e).into_response();
+        }
+    }
+    next.run(req).await
 }
 
 /// The whole application: API routes, the WebSocket, the dashboard, behind the guards, for
@@ -164,11 +185,13 @@ pub fn router(
         .route("/api/transition/cancel", post(routes::cancel_transition))
         .route("/api/events", get(routes::events))
         .route("/api/history", get(routes::history))
+        .route("/api/replay", get(routes::replay).put(routes::set_replay))
         .route("/api/openapi.json", get(openapi_json))
         .route("/api/ws", get(ws::upgrade))
         .route("/api/{*rest}", axum::routing::any(api_not_found))
         .fallback(get(assets::serve))
         .method_not_allowed_fallback(method_not_allowed)
+        .layer(middleware::from_fn_with_state(handle.clone(), read_only))
         .with_state(handle)
         .layer(Extension(hub))
         .layer(DefaultBodyLimit::max(BODY_LIMIT))
@@ -257,6 +280,7 @@ mod tests {
             "/api/transition/cancel",
             "/api/events",
             "/api/history",
+            "/api/replay",
             "/api/openapi.json",
             "/api/ws",
         ] {

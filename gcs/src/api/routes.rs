@@ -284,3 +284,37 @@ pub async fn history(
         .map_err(|e| ApiError::new(StatusCode::SERVICE_UNAVAILABLE, "history", e.to_string()))?;
     Ok(Json(page))
 }
+
+#[utoipa::path(
+    get,
+    path = "/api/replay",
+    responses(
+        (status = 200, body = crate::replay::ReplayState),
+        (status = 404, description = "a live service: no replay", body = ErrorBody)
+    )
+)]
+pub async fn replay(State(h): State<ServiceHandle>) -> ApiResult<crate::replay::ReplayState> {
+    Ok(Json(h.replay_state()?))
+}
+
+#[utoipa::path(
+    put,
+    path = "/api/replay",
+    request_body = crate::replay::player::ReplayPatch,
+    responses(
+        (status = 200, body = crate::replay::ReplayState),
+        (status = 400, body = ErrorBody),
+        (status = 404, description = "a live service: no replay", body = ErrorBody),
+        (status = 422, body = ErrorBody)
+    )
+)]
+pub async fn set_replay(
+    State(h): State<ServiceHandle>,
+    ApiJson(patch): ApiJson<crate::replay::player::ReplayPatch>,
+) -> ApiResult<crate::replay::ReplayState> {
+    // A seek makes the history again: a few milliseconds, off the runtime's worker.
+    let state = tokio::task::spawn_blocking(move || h.set_replay(&patch))
+        .await
+        .map_err(|e| ApiError::new(StatusCode::SERVICE_UNAVAILABLE, "replay", e.to_string()))??;
+    Ok(Json(state))
+}

@@ -7,6 +7,7 @@
 pub mod demo;
 pub mod gains;
 pub mod paper;
+pub mod replay;
 pub mod run;
 
 use std::net::SocketAddr;
@@ -32,7 +33,8 @@ use crate::service::Service;
         "(configuration, sockets, the law refused); 2 a command-line error; 3 a vehicle was ",
         "lost, failed or never flew (the others are down); 4 a landing was not confirmed ",
         "(timeout, or a second Ctrl-C). `gains`: 0 the configuration is accepted as `run` accepts it; ",
-        "1 it is refused (the key at fault and why are printed)."
+        "1 it is refused (the key at fault and why are printed). `replay`: 0 stopped by Ctrl-C; 1 the ",
+        "recording cannot be read or the API cannot listen."
     )
 )]
 pub struct Cli {
@@ -53,6 +55,10 @@ pub enum Command {
     /// Check a configuration's gains ((26), (16), (28), stability at its rate) and print the
     /// gain design for its vehicles with its trade-off table; resolves "auto" values.
     Gains(gains::GainsArgs),
+    /// Serve the dashboard from a recording (`--record DIR` of `run` or `demo`, or a PX4
+    /// flight's tlog) with play, pause, speed and a time slider; read-only: every request
+    /// that would change a flight is refused.
+    Replay(replay::ReplayArgs),
 }
 
 /// How a flight ended, as the process's exit status.
@@ -78,6 +84,7 @@ pub fn main() -> std::process::ExitCode {
         Command::Demo(args) => demo::main(args),
         Command::Paper(args) => paper::main(args).map(|()| Exit::Ok),
         Command::Gains(args) => gains::main(args),
+        Command::Replay(args) => replay::main(args),
     };
     match result {
         Ok(exit) => std::process::ExitCode::from(exit as u8),

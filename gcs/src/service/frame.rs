@@ -117,6 +117,61 @@ pub fn parse_datagram(datagram: &[u8], mut on: impl FnMut(Result<(Frame, &[u8]),
     }
 }
 
+/// Decodes the one frame that `bytes` starts with (a `.tlog` record's frame, which no datagram
+/// delimits): the frame and its length, or why there is none there.
+pub fn parse_frame_at(bytes: &[u8]) -> Result<(Frame, usize), FrameError> {
+    let Some(&stx) = bytes.first() else {
+        return Err(FrameError::Truncated {
+            needed: 1,
+            available: 0,
+        });
+    };
+    if stx != STX_V2 && stx != STX_V1 {
+        return Err(FrameError::Garbage(1));
+    }
+    let v2 = stx == STX_V2;
+    let header_len = if v2 { V2_HEADER_LEN } else { V1_HEADER_LEN };
+    if bytes.len() < 3 {
+        return Err(FrameError::Truncated {
+            needed: header_len,
+            available: bytes.len(),
+        });
+    }
+    if v2 && bytes[2] & !IFLAG_SIGNED != 0 {
+        return Err(FrameError::UnsupportedFlags(bytes[2]));
+    }
+    let signed = v2 && bytes[2] & IFLAG_SIGNED != 0;
+    let frame_len =
+        header_len + bytes[1] as usize + CRC_LEN + if signed { SIGNATURE_LEN } else { 0 };
+    if bytes.len() < frame_len {
+        return Err(FrameError::Truncated {
+            needed: frame_len,
+            available: bytes.len(),
+        });
+    }
+    let bytes = &bytes[..frame_len];
+    let frame = if v2 {
+        decode_v2(bytes)
+    } else {
+        decode_v1(bytes)
+    }?;
+    Ok((frame, frame_len))
+}
+
+/// The length a frame starting `bytes` declares (its header read, nothing checked), if the
+/// header is there.
+pub fn declared_frame_len(bytes: &[u8]) -> Option<usize> {
+    let v2 = match bytes.first()? {
+        &STX_V2 => true,
+        &STX_V1 => false,
+        _ => return None,
+    };
+    let len = *bytes.get(1)? as usize;
+    let signed = v2 && bytes.get(2)? & IFLAG_SIGNED != 0;
+    let header_len = if v2 { V2_HEADER_LEN } else { V1_HEADER_LEN };
+    Some(header_len + len + CRC_LEN + if signed { SIGNATURE_LEN } else { 0 })
+}
+
 fn decode_v2(bytes: &[u8]) -> Result<Frame, FrameError> {
     let mut raw = MAVLinkV2MessageRaw::new();
     raw.as_mut_slice()[..bytes.len()].copy_from_slice(bytes);

@@ -353,6 +353,10 @@ pub struct Health {
     pub vehicles: usize,
     pub flying: usize,
     pub t_law_s: Option<f64>,
+    /// `live` (a flight) or `replay` (`gcs replay`: nothing can be changed).
+    pub mode: String,
+    /// The recording's directory in a replay.
+    pub replay_of: Option<String>,
 }
 
 /// A formation change as the control task applies it: offsets in vehicle order.
@@ -438,6 +442,8 @@ pub struct ServiceInfo {
     pub command_wait: Duration,
     /// Set by the API when it serves with a token.
     pub auth_required: std::sync::atomic::AtomicBool,
+    /// `gcs replay`: the recording served instead of a flight.
+    pub replay: Option<Arc<crate::replay::Replay>>,
 }
 
 /// The handle.
@@ -504,6 +510,42 @@ impl ServiceHandle {
     /// The history itself: its capacity and bounds.
     pub fn history_store(&self) -> &History {
         &self.history
+    }
+
+    /// The replay served, in `gcs replay`.
+    pub fn replay(&self) -> Option<&Arc<crate::replay::Replay>> {
+        self.info.replay.as_ref()
+    }
+
+    /// Refuses any change in a replay: there is no flight to change (docs/api.md §10).
+    pub fn refuse_in_replay(&self) -> Result<(), ServiceError> {
+        match &self.info.replay {
+            Some(r) => Err(r.refusal()),
+            None => Ok(()),
+        }
+    }
+
+    /// `GET /api/replay`.
+    pub fn replay_state(&self) -> Result<crate::replay::ReplayState, ServiceError> {
+        Ok(self.replay_or_live()?.state())
+    }
+
+    /// `PUT /api/replay`: moves the playback cursor, the one thing a replay changes.
+    pub fn set_replay(
+        &self,
+        patch: &crate::replay::player::ReplayPatch,
+    ) -> Result<crate::replay::ReplayState, ServiceError> {
+        self.replay_or_live()?.set(patch)
+    }
+
+    fn replay_or_live(&self) -> Result<&Arc<crate::replay::Replay>, ServiceError> {
+        self.info.replay.as_ref().ok_or_else(|| {
+            ServiceError::new(
+                ErrorKind::NotFound,
+                "replay",
+                "this service flies live: there is no replay to control (see `gcs replay`)",
+            )
+        })
     }
 
     /// Asks every task to stop (the CLI then lands or exits).
@@ -576,6 +618,7 @@ impl ServiceHandle {
         &self,
         req: ReferenceRequest,
     ) -> Result<ReferenceAnswer, ServiceError> {
+        self.refuse_in_replay()?;
         self.plan_and_commit(
             move |view, t| super::checks::plan_reference(view, &req, t),
             |planned, reply| Request::CommitReference { planned, reply },
@@ -588,6 +631,7 @@ impl ServiceHandle {
         &self,
         req: CancelRequest,
     ) -> Result<CancelAnswer, ServiceError> {
+        self.refuse_in_replay()?;
         self.plan_and_commit(
             move |view, t| super::checks::plan_cancel(view, &req, t),
             |planned, reply| Request::CommitCancel { planned, reply },
@@ -596,18 +640,28 @@ impl ServiceHandle {
     }
 
     pub async fn reference(&self) -> Result<ReferenceState, ServiceError> {
+        if let Some(r) = &self.info.replay {
+            return Ok(r.reference(&self.snapshot()));
+        }
         self.ask(|reply| Request::GetReference { reply }).await
     }
 
     pub async fn formation(&self) -> Result<FormationState, ServiceError> {
+        if let Some(r) = &self.info.replay {
+            return Ok(r.formation(&self.snapshot()));
+        }
         self.ask(|reply| Request::GetFormation { reply }).await
     }
 
     pub async fn gains(&self) -> Result<GainsState, ServiceError> {
+        if let Some(r) = &self.info.replay {
+            return r.gains();
+        }
         self.ask(|reply| Request::GetGains { reply }).await
     }
 
     pub async fn set_gains(&self, patch: GainsPatch) -> Result<GainsState, ServiceError> {
+        self.refuse_in_replay()?;
         self.plan_and_commit(
             move |view, _| super::checks::plan_gains(view, &patch),
             |planned, reply| Request::CommitGains { planned, reply },
@@ -622,6 +676,7 @@ impl ServiceHandle {
         &self,
         req: FormationRequest,
     ) -> Result<FormationAnswer, ServiceError> {
+        self.refuse_in_replay()?;
         let (spec, preset) = req.to_spec(&self.info.names)?;
         self.plan_and_commit(
             move |view, t| {
@@ -645,6 +700,7 @@ impl ServiceHandle {
         name: &str,
         action: VehicleAction,
     ) -> Result<CommandOutcome, ServiceError> {
+        self.refuse_in_replay()?;
         let vehicle = self.vehicle_index(name)?;
         let pending = self
             .ask(|reply| Request::Vehicle {
@@ -685,6 +741,7 @@ impl ServiceHandle {
 
     /// The same for every vehicle the action applies to; the others are listed with the reason.
     pub async fn fleet_command(&self, action: VehicleAction) -> Result<FleetOutcome, ServiceError> {
+        self.refuse_in_replay()?;
         let per = self.ask(|reply| Request::Fleet { action, reply }).await?;
         let snap = self.snapshot();
         let waits = per.into_iter().map(|(j, r)| {
@@ -752,6 +809,13 @@ impl ServiceHandle {
                 .filter(|v| v.phase == Phase::Flying)
                 .count(),
             t_law_s: s.t_law_s,
+            mode: if self.info.replay.is_some() {
+                "replay"
+            } else {
+                "live"
+            }
+            .into(),
+            replay_of: self.info.replay.as_ref().map(|r| r.dir().to_string()),
         }
     }
 }

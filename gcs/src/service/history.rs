@@ -185,6 +185,13 @@ impl History {
         self.len() == 0
     }
 
+    /// Forgets every sample (a replay that seeks starts its history again).
+    pub fn clear(&self) {
+        let mut ring = self.lock();
+        ring.samples.clear();
+        ring.last_seq = None;
+    }
+
     /// Keeps `snap` unless it is the one kept last, or from before the first tick; the oldest
     /// sample goes when the ring is full (its buffer is reused).
     pub fn push(&self, snap: &Snapshot) {

@@ -205,6 +205,7 @@ impl Service {
                         },
                 ),
                 auth_required: Default::default(),
+                replay: None,
             }),
         };
         sup.spawn(
