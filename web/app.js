@@ -17,6 +17,9 @@
 //   lastCancelAnswer     the last accepted POST /api/transition/cancel answer
 //   scene          { ok, software (WebGL without a GPU: fewer, cheaper frames), frames,
 //                  vehicles: [names drawn] }
+//   mode           'live' or 'replay' (GET /api/health), null until it answered
+//   replay         in a replay, the last GET/PUT /api/replay answer ({playing, speed, t_s,
+//                  duration_s, dir, ...}); seek(t_s) moves the cursor as the slider does
 
 import { GcsClient } from './api.js';
 import { SceneView } from './scene.js';
@@ -24,6 +27,7 @@ import { Plots, SeriesStore } from './plots.js';
 import { FleetPanel } from './fleet.js';
 import { FormationControls, ReferenceControls, GainControls } from './controls.js';
 import { EventLog } from './eventlog.js';
+import { ReplayBar } from './replay.js';
 import { assignColours } from './palette.js';
 import { fmt, sig, vec, isNum } from './ui.js';
 import { WINDOW_S } from './plots.js';
@@ -53,6 +57,9 @@ const dash = {
   lastFormationAnswer: null,
   lastCancelAnswer: null,
   get scene() { return { ok: scene.ok, software: scene.software, frames: scene.frames, vehicles: [...scene.vehicles.keys()] }; },
+  mode: null,
+  get replay() { return replayBar.state; },
+  seek(t_s) { return replayBar.seek(t_s); },
 };
 window.gcsDashboard = dash;
 
@@ -67,6 +74,11 @@ const reference = new ReferenceControls(client, {
   progress: $('reference-progress'), cancelHold: $('reference-cancel-hold'), cancelRevert: $('reference-cancel-revert'),
   info: $('reference-info'), result: $('reference-result'),
 }, (answer) => { dash.lastCancelAnswer = answer; });
+// A seek jumps the clock: the plots and trails start again from the history before the cursor.
+const replayBar = new ReplayBar(client, {
+  bar: $('replay-bar'), play: $('replay-play'), speed: $('replay-speed'), slider: $('replay-slider'),
+  time: $('replay-time'), source: $('replay-source'), result: $('replay-result'),
+}, (state) => { store.reset(); scene.clearTrails(); plots.redrawSoon(); loadHistory(state.t_s); formation.load(); reference.load(); });
 const gains = new GainControls(client, { form: $('tab-gains'), fields: $('gain-fields'), report: $('gain-report'), reload: $('gains-reload'), result: $('gains-result') });
 
 // ---- vehicles and snapshots ----------------------------------------------------------------
@@ -91,6 +103,7 @@ function onSnapshot(snap) {
   formation.update(snap);
   reference.update(snap);
   header(snap);
+  replayBar.update(snap);
   if (!dash.ready) {
     // "Drawn": after the frame that shows it (the scene renders in the next animation frame).
     requestAnimationFrame(() => requestAnimationFrame(() => { dash.ready = true; document.body.dataset.ready = 'true'; }));
@@ -127,7 +140,7 @@ client.addEventListener('state', ({ detail }) => {
   const el = $('connection');
   el.dataset.state = detail.state;
   el.textContent = detail.state === 'retrying' && detail.retryInS !== null
-    ? `disconnected — retry in ${detail.retryInS.toFixed(1)} s${client.polling ? ' (polling state)' : ''}` : STATE_TEXT[detail.state] || detail.state;
+    ? `disconnected — retry in ${detail.retryInS.toFixed(1)} s${client.polling ? ' (polling state)' : ''}` : (detail.state === 'open' && dash.mode === 'replay' ? 'replay' : STATE_TEXT[detail.state] || detail.state);
   if (detail.state === 'open') {
     if (openedBefore) loadForms(); // a reconnect: the service may have changed, or restarted, meanwhile
     openedBefore = true;
@@ -237,3 +250,9 @@ client.get('api/state').then((snap) => { onSnapshot(snap); return loadHistory(sn
   .catch(() => { /* the socket's state says why */ });
 loadForms();
 client.connect();
+client.get('api/health').then((health) => {
+  dash.mode = health && health.mode === 'replay' ? 'replay' : 'live';
+  if (dash.mode !== 'replay') return null;
+  if (client.state === 'open') $('connection').textContent = 'replay';
+  return replayBar.start();
+}).catch(() => { /* the socket's state says why */ });

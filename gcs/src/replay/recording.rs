@@ -361,6 +361,7 @@ impl Recording {
                 e
             }
         };
+        let rate_hz = config.map_or_else(|| law_rate_hz(&tracks), |c| c.rate_hz);
         Self {
             dir: String::new(),
             start_unix_us: start,
@@ -368,13 +369,14 @@ impl Recording {
             tracks,
             edges,
             reference: config.map_or(ReferenceKind::Hold, |c| c.reference.clone()),
-            rate_hz: config.map_or(0.0, |c| c.rate_hz),
+            rate_hz,
             observer_max_mps2: config.and_then(|c| c.observer.map(|o| o.max_mps2)),
             has_disturbance,
             report,
         }
     }
 
+    /// The vehicles' names, in track order.
     pub fn names(&self) -> Vec<String> {
         self.tracks.iter().map(|t| t.name.clone()).collect()
     }
@@ -432,6 +434,21 @@ impl Recording {
         }
         out.formation_error_m = fe;
     }
+}
+
+/// The tick rate the law rows were written at (their median spacing), 0 without rows.
+fn law_rate_hz(tracks: &[Track]) -> f64 {
+    let Some(t) = tracks.iter().find(|t| t.law.len() > 1) else {
+        return 0.0;
+    };
+    let mut dt: Vec<f64> = t
+        .law
+        .windows(2)
+        .map(|w| w[1].1.t_law_s - w[0].1.t_law_s)
+        .filter(|d| *d > 0.0)
+        .collect();
+    dt.sort_by(f64::total_cmp);
+    dt.get(dt.len() / 2).map_or(0.0, |d| 1.0 / d)
 }
 
 fn fill_vehicle(rec: &Recording, tr: &Track, v: &mut VehicleView, t: u64) {
