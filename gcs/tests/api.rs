@@ -83,10 +83,18 @@ async fn every_endpoint_answers_on_a_flying_formation() {
             "uptime_s",
             "vehicles",
             "flying",
-            "t_law_s"
+            "t_law_s",
+            "mode",
+            "replay_of"
         ])
     );
     assert_eq!(h["status"], "ok");
+    assert_eq!(h["mode"], "live");
+    assert!(h["replay_of"].is_null());
+    // The replay's control exists only in `gcs replay`.
+    let r = api.get("/api/replay").await;
+    assert_eq!(r.status, StatusCode::NOT_FOUND, "{:?}", r.body);
+    assert_eq!(r.body["error"]["field"], "replay");
     assert_eq!(h["auth_required"], false);
     assert_eq!(h["version"], env!("CARGO_PKG_VERSION"));
     assert_eq!(h["vehicles"], 4);

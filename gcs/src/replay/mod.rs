@@ -1,5 +1,5 @@
 //! `gcs replay DIR`: the dashboard and the API served from a recording (`flight.tlog` and
-//! `law.csv`, what `--record DIR` writes) instead of a flight, read-only (docs/api.md §10).
+//! `law.csv`, what `--record DIR` writes) instead of a flight, read-only (docs/api.md §11).
 //!
 //! The replay builds the same [`Snapshot`]s the live tick publishes, from the recording at the
 //! playback cursor, and serves them through the same [`ServiceHandle`], routes and WebSocket, so

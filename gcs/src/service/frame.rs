@@ -161,9 +161,9 @@ pub fn parse_frame_at(bytes: &[u8]) -> Result<(Frame, usize), FrameError> {
 /// The length a frame starting `bytes` declares (its header read, nothing checked), if the
 /// header is there.
 pub fn declared_frame_len(bytes: &[u8]) -> Option<usize> {
-    let v2 = match bytes.first()? {
-        &STX_V2 => true,
-        &STX_V1 => false,
+    let v2 = match *bytes.first()? {
+        STX_V2 => true,
+        STX_V1 => false,
         _ => return None,
     };
     let len = *bytes.get(1)? as usize;

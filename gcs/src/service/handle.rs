@@ -517,7 +517,7 @@ impl ServiceHandle {
         self.info.replay.as_ref()
     }
 
-    /// Refuses any change in a replay: there is no flight to change (docs/api.md §10).
+    /// Refuses any change in a replay: there is no flight to change (docs/api.md §11).
     pub fn refuse_in_replay(&self) -> Result<(), ServiceError> {
         match &self.info.replay {
             Some(r) => Err(r.refusal()),
