@@ -218,6 +218,7 @@ fn validate(args: &[String]) -> Result<(), String> {
         Command::Run(a) => a.validate().map_err(|e| e.to_string()),
         Command::Demo(a) => a.validate().map_err(|e| e.to_string()),
         Command::Paper(a) => a.validate().map_err(|e| e.to_string()),
+        Command::Replay(a) => a.validate().map_err(|e| e.to_string()),
         // `gcs gains` takes a path and a flag: no number to check.
         Command::Gains(_) => Ok(()),
     }
@@ -225,7 +226,7 @@ fn validate(args: &[String]) -> Result<(), String> {
 
 #[test]
 fn every_numeric_cli_option_refuses_bad_numbers_by_name() {
-    let cases: [(&str, &[&str], &[&str]); 3] = [
+    let cases: [(&str, &[&str], &[&str]); 4] = [
         (
             "run",
             &[
@@ -244,6 +245,11 @@ fn every_numeric_cli_option_refuses_bad_numbers_by_name() {
             &[],
         ),
         ("paper", &["out"], &[]),
+        (
+            "replay",
+            &["config", "api", "api-token", "api-allow-host"],
+            &["rec"],
+        ),
     ];
     let mut tried = 0;
     for (sub, words, required) in cases {

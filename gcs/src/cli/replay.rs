@@ -45,9 +45,17 @@ pub struct ReplayArgs {
     pub paused: bool,
 }
 
+impl ReplayArgs {
+    /// The numbers' bounds, before anything is read.
+    pub fn validate(&self) -> anyhow::Result<()> {
+        check("--speed", self.speed, Range::closed(MIN_SPEED, MAX_SPEED))?;
+        Ok(())
+    }
+}
+
 pub fn main(args: ReplayArgs) -> anyhow::Result<Exit> {
     super::init_tracing();
-    check("--speed", args.speed, Range::closed(MIN_SPEED, MAX_SPEED))?;
+    args.validate()?;
     crate::api::check_exposure(Some(args.api), args.api_token.is_some())?;
     let config = match &args.config {
         Some(p) => Some(Config::load(p).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?),
