@@ -131,6 +131,25 @@ async fn the_websocket_says_hello_then_streams_snapshots_at_ws_rate_hz() {
         times.windows(2).all(|w| w[0] < w[1]),
         "t_s goes up: {times:?}"
     );
+
+    // A client that connects after a while with nobody connected gets the current snapshot
+    // first, not the last one serialised while someone listened (2 s old here, 52 s in a
+    // dashboard opened late: the README's review).
+    drop(ws);
+    tokio::time::sleep(Duration::from_secs(2)).await;
+    let before_s = number(&api.get_ok("/api/state").await["t_s"], "t_s");
+    let mut ws = connect(&api).await;
+    assert_eq!(next_msg(&mut ws, Duration::from_secs(5)).await.0, "hello");
+    let first_s = loop {
+        let (t, d) = next_msg(&mut ws, Duration::from_secs(2)).await;
+        if t == "snapshot" {
+            break number(&d["t_s"], "t_s");
+        }
+    };
+    assert!(
+        first_s >= before_s,
+        "the first snapshot is from t = {first_s:.2} s, older than the state at {before_s:.2} s"
+    );
     f.service.stop().await;
 }
 

@@ -372,3 +372,61 @@ fn a_vehicle_resumed_fifty_metres_below_its_place_climbs_back_level_and_reforms(
     assert!(worst_tilt_deg < 30.0, "tilted {worst_tilt_deg}°");
     assert!(fe < 0.05, "formation error {fe} m");
 }
+
+/// The model-based test's finding: with the whole fleet held, law time stands still, so a
+/// formation change asked for then started a transition that never ended, and every later
+/// formation, reference and gains change was refused as "a formation transition is under way
+/// until t_law = …" for as long as the fleet stayed held. It now ends at once on its target,
+/// with an event, and the fleet resumed re-forms on it.
+#[test]
+fn changes_while_the_whole_fleet_is_held_all_go_through_and_the_resumed_fleet_flies_the_last() {
+    let mut f = converged();
+    assert!(f.fleet(VehicleAction::Hold).is_empty());
+    f.run_for(4.0);
+    assert!(
+        phases(&f).iter().all(|p| *p == Phase::Holding),
+        "{:?}",
+        phases(&f)
+    );
+    let t = f.t_law_s().unwrap();
+    let spec = |f: &LockstepFlight, preset| {
+        let current = f.controller.plan().offsets.current(t);
+        FormationChangeSpec {
+            offsets_m: Some(gcs::plan::preset_offsets(preset, &current, Some(4.0)).0),
+            edges: None,
+            transition_s: None,
+            force: false,
+            assignment: None,
+        }
+    };
+    let line = spec(&f, gcs::plan::presets::Preset::Line);
+    f.controller.set_formation(line).expect("the first change");
+    f.run_for(0.5);
+    let ended = f
+        .events
+        .history()
+        .iter()
+        .any(|e| matches!(&e.kind, EventKind::TransitionDone { what } if what == "formation"));
+    assert!(ended, "the unflown transition ends, and says so");
+    let wedge = spec(&f, gcs::plan::presets::Preset::Wedge);
+    let target = wedge.offsets_m.clone().unwrap();
+    f.controller
+        .set_formation(wedge)
+        .expect("a second change while held is not refused as one under way");
+    f.controller
+        .set_gains(gcs::service::handle::GainsPatch {
+            l_p: Some(7.5),
+            ..Default::default()
+        })
+        .expect("nor is a gains change");
+    f.run_for(0.5);
+    assert_eq!(f.t_law_s().unwrap(), t, "law time stood still meanwhile");
+    assert!(f.fleet(VehicleAction::Resume).is_empty());
+    let err = reform(&mut f, 15.0, 25.0);
+    let flown = f.controller.plan().offsets.current(f.t_law_s().unwrap());
+    for (a, b) in flown.iter().zip(&target) {
+        assert!((a - b).norm() < 1e-9, "flies {a:?}, asked {b:?}");
+    }
+    eprintln!("changes while held, then resume: formation error 25 s after all flew {err:.4} m");
+    assert!(err < 0.05, "{err}");
+}

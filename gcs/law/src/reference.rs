@@ -738,6 +738,17 @@ impl ReferenceGenerator {
         window.max(self.target.sup_accel_mps2())
     }
 
+    /// Ends a blend at once on its target (the caller's reason: nothing flies it; law time
+    /// stands still while no vehicle is in the law, so the blend would never end).
+    pub fn finish(&mut self) {
+        self.program = Program {
+            shape: Shape::Steady(self.target.clone()),
+            prior: None,
+        };
+        self.held = self.target.clone();
+        self.revision += 1;
+    }
+
     /// Drops what no sample from `t_s` on can reach, so the program does not grow.
     pub fn prune(&mut self, t_s: f64) {
         if t_s >= self.program.shape.t0_s() {

@@ -121,6 +121,11 @@ async fn publish(hub: Arc<Hub>, h: ServiceHandle) {
             _ = h.shut_down() => break,
             _ = every.tick() => {
                 if hub.text.receiver_count() == 0 {
+                    // Nobody to serialise for; and the last text would be stale for the next
+                    // client to come (52 s old in a dashboard opened late).
+                    if !hub.text.borrow().is_empty() {
+                        hub.text.send_replace(Utf8Bytes::default());
+                    }
                     continue;
                 }
                 // The Arc is cloned and the channel let go of before serialising.
@@ -204,7 +209,8 @@ async fn client(mut socket: WebSocket, h: ServiceHandle, hub: Arc<Hub>, _slot: S
     let mut events = h.subscribe_events();
     let mut last_sent: Option<u64> = None;
     let mut snapshots = hub.text.subscribe();
-    // The current text at once, rather than a period later.
+    // The current text at once, rather than a period later (empty, and so skipped, when
+    // nobody listened before: then the next period's).
     snapshots.mark_changed();
     let mut close = None;
     loop {

@@ -301,6 +301,25 @@ impl FlightPlan {
         Ok(())
     }
 
+    /// Ends the transitions under way (or committed to start) at `t_s` on their targets, for
+    /// when no vehicle is in the law: law time stands still then, so they would never end and
+    /// every later change would be refused as one under way. Returns which ended (reference,
+    /// formation).
+    pub fn finish_transitions(&mut self, t_s: f64) -> (bool, bool) {
+        let reference = self.reference.is_blending(t_s);
+        let formation = self.offsets.is_moving(t_s) || self.offsets.pending_at(t_s).is_some();
+        if reference {
+            self.reference.finish();
+        }
+        if formation {
+            self.offsets.finish();
+        }
+        if reference || formation {
+            self.version += 1;
+        }
+        (reference, formation)
+    }
+
     /// Drops blends that ended before `t_s` (the plan from `t_s` on is unchanged, and so is the
     /// version).
     pub fn prune(&mut self, t_s: f64) {

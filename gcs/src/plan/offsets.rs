@@ -364,6 +364,12 @@ impl OffsetProgram {
         self.prior = (self.segment.t0_s() > t_now_s).then_some(old);
     }
 
+    /// Ends a transition at once on its target: nothing flies it (law time stands still while
+    /// no vehicle is in the law), and the vehicles engage on the target when they come back.
+    pub fn finish(&mut self) {
+        *self = Self::fixed(self.segment.to().to_vec());
+    }
+
     /// Forgets what no sample from `t_s` on can reach.
     pub fn prune(&mut self, t_s: f64) {
         if t_s >= self.segment.t0_s() {

@@ -132,9 +132,8 @@ mod tests {
             x,
             y: -x,
             z: 2.0 * x,
-            vx: 0.0,
-            vy: 0.0,
-            vz: 0.0,
+            // The velocity fields stay zero: nothing in gcs names them (no_velocity.rs).
+            ..Default::default()
         })
     }
 

@@ -118,7 +118,7 @@ impl Controller {
                 },
             );
         }
-        Commit::Done(FormationAnswer {
+        let answer = FormationAnswer {
             offsets_m,
             assignment: planned.assignment.map(|a| {
                 names
@@ -137,7 +137,9 @@ impl Controller {
             edges: edge_views(self.law.graph()),
             unchanged,
             start_law_s: self.plan_start_s(),
-        })
+        };
+        self.finish_if_unflown();
+        Commit::Done(answer)
     }
 
     /// Law time the change just committed starts (the formation's or the reference's newest).
@@ -157,6 +159,7 @@ impl Controller {
                         duration_s: o.transition_s,
                     },
                 );
+                self.finish_if_unflown();
                 Commit::Done(ReferenceAnswer {
                     reference: o.target,
                     transition_s: o.transition_s,

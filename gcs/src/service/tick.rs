@@ -351,6 +351,8 @@ impl Controller {
             self.t_law_s = t0 + h;
             self.note_transitions_done();
             self.plan.prune(self.t_law_s);
+        } else {
+            self.finish_if_unflown();
         }
         self.fill_outbox();
         self.watch_saturation();
@@ -818,6 +820,36 @@ impl Controller {
             }
         }
         false
+    }
+
+    /// With every vehicle out of the law after the formation engaged, law time stands still: a
+    /// transition under way would never end and would refuse every later change (issue 15's
+    /// model-based test: "a formation transition is under way until t_law = 27.12 s" for a
+    /// minute of a held fleet). It ends on its target at once, said so; the vehicles engage on
+    /// it when they come back, their error from it in `θ` (§8).
+    pub(crate) fn finish_if_unflown(&mut self) {
+        if self.flew.iter().any(|&f| f) && !self.in_law.iter().any(|&x| x) {
+            self.finish_unflown_transitions();
+        }
+    }
+
+    fn finish_unflown_transitions(&mut self) {
+        let (reference, formation) = self.plan.finish_transitions(self.t_law_s);
+        for (ended, what) in [(reference, "reference"), (formation, "formation")] {
+            if ended {
+                self.emit(
+                    None,
+                    EventKind::Info {
+                        text: format!(
+                            "no vehicle flies the {what} transition: it ends now on its target, \
+                             which the vehicles engage on when they come back"
+                        ),
+                    },
+                );
+                self.emit(None, EventKind::TransitionDone { what: what.into() });
+            }
+        }
+        self.was_blending = (false, false);
     }
 
     fn note_transitions_done(&mut self) {
