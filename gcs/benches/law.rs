@@ -107,7 +107,7 @@ fn bench_rate_step(c: &mut Criterion) {
         model: DisturbanceModel::Ramp,
         rate_feedforward: false,
     };
-    for &n in &[4usize, 100, 1000] {
+    for &n in &[4usize, 100, 1000, 2000] {
         for (name, random, observer) in [
             ("ring", false, None),
             ("random", true, None),

@@ -203,6 +203,12 @@ pub fn saturate_rate(d: &V3, d_dot: &V3, max_mps2: f64) -> V3 {
 #[inline]
 pub fn commanded_accel(g_mps2: f64, thrust_n: f64, mass_kg: f64, r_q: &M3) -> V3 {
     let z_body_in_ned = V3::new(r_q[(2, 0)], r_q[(2, 1)], r_q[(2, 2)]);
+    commanded_accel_z(g_mps2, thrust_n, mass_kg, &z_body_in_ned)
+}
+
+/// [`commanded_accel`] from `R(q)ᵀ e3` alone, the body z axis in NED, which is all it reads.
+#[inline]
+pub fn commanded_accel_z(g_mps2: f64, thrust_n: f64, mass_kg: f64, z_body_in_ned: &V3) -> V3 {
     V3::new(0.0, 0.0, g_mps2) - z_body_in_ned * (thrust_n / mass_kg)
 }
 

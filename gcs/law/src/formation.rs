@@ -12,7 +12,11 @@
 //! `p_j − δ_j(t)` with `v_dj = v_d + δ̇_j` (docs/design.md §12). With a [`ObserverConfig`] the
 //! intermediary control is realised as `F − sat(d̂)` (docs/disturbance.md).
 
+use std::sync::Arc;
+
 use nalgebra::{Matrix3, Vector3};
+use rayon::prelude::*;
+use rayon::ThreadPool;
 
 use super::attitude::{self, AttitudeError, BetaRates};
 use super::disturbance::{self, ObserverConfig, ObserverState};
@@ -305,6 +309,8 @@ pub enum LawError {
         "the disturbance estimate is available in rate mode only (its F̈ would need a velocity)"
     )]
     ObserverInTorqueMode,
+    #[error("the law's worker threads: {0}")]
+    Threads(String),
 }
 
 /// The formation law with its scratch space.
@@ -320,27 +326,44 @@ pub struct FormationLaw {
     chi_t_omega: Vec<V3>,
     /// `ẑ + L_v ξ̃` per vehicle (torque mode).
     z_lv: Vec<V3>,
-    k: [Vec<CtrlState>; 4],
+    /// `ξ` of every vehicle at the evaluation or RK4 stage under way.
+    xi: Vec<V3>,
+    /// `ξ` of the next RK4 stage.
+    xi_next: Vec<V3>,
+    /// `R(q)ᵀ e3` of every measured attitude, over a step.
+    z_body: Vec<V3>,
+    /// The state of the RK4 stage under way.
     stage: Vec<CtrlState>,
-    /// The states a step integrates into; committed only when every active vehicle succeeded.
-    next: Vec<CtrlState>,
+    /// The RK4 sum the step integrates into; committed only when every active vehicle succeeded.
+    acc: Vec<CtrlState>,
     refs: Vec<RefSample>,
     offsets: Vec<V3>,
     /// The thrust each vehicle flies until the next setpoint: the last committed evaluation's,
     /// clamped as it is sent (NaN before one). The disturbance estimate's model input.
     flown_thrust_n: Vec<f64>,
+    /// The worker threads of the multi-core path, none for the single-threaded one.
+    pool: Option<Arc<ThreadPool>>,
+    /// From how many vehicles on the pool is used.
+    parallel_min_vehicles: usize,
 }
 
-/// The per-vehicle inputs of one evaluation besides measurements and states.
-struct Inputs<'a> {
-    mode: OutputMode,
-    refs: &'a [RefSample],
-    offsets: &'a [V3],
-    flown_thrust_n: &'a [f64],
-    /// How far into the step this evaluation is, s (0 at a step's start).
-    elapsed_s: f64,
-    /// The step's length, s (0 for an evaluation alone).
-    step_s: f64,
+/// From how many vehicles on [`FormationLaw::set_threads`] takes effect unless
+/// [`FormationLaw::set_parallel_min_vehicles`] says otherwise: below it a pass over the vehicles
+/// costs less than handing it to the threads and back (docs/performance.md, "Law step").
+pub const PARALLEL_MIN_VEHICLES: usize = 128;
+
+/// Blocks per thread in a parallel pass: a few, so that work stealing evens out uneven degrees.
+const BLOCKS_PER_THREAD: usize = 4;
+
+/// The vehicles of one block of a parallel pass over `n` vehicles on `threads` threads.
+fn block_len(n: usize, threads: usize) -> usize {
+    n.div_ceil(threads.max(1) * BLOCKS_PER_THREAD).max(1)
+}
+
+/// The error a single pass would have returned: the one of the lowest failing block (each
+/// block stops at its lowest failing vehicle).
+fn lowest_error(e: Option<(usize, LawError)>) -> Result<(), LawError> {
+    e.map_or(Ok(()), |(_, e)| Err(e))
 }
 
 impl FormationLaw {
@@ -379,16 +402,59 @@ impl FormationLaw {
             evals: vec![Eval::default(); n],
             chi_t_omega: vec![V3::zeros(); n],
             z_lv: vec![V3::zeros(); n],
-            k: [blank(), blank(), blank(), blank()],
+            xi: vec![V3::zeros(); n],
+            xi_next: vec![V3::zeros(); n],
+            z_body: vec![V3::zeros(); n],
             stage: blank(),
-            next: blank(),
+            acc: blank(),
             refs: vec![RefSample::default(); n],
             flown_thrust_n: vec![f64::NAN; n],
+            pool: None,
+            parallel_min_vehicles: PARALLEL_MIN_VEHICLES,
         })
     }
 
     pub fn len(&self) -> usize {
         self.graph.len()
+    }
+
+    /// Spreads the evaluations over `threads` worker threads of the law's own pool (1: the
+    /// single-threaded path, the default) once the formation has at least
+    /// [`Self::parallel_min_vehicles`] vehicles. The results are the same to the bit: each
+    /// vehicle's evaluation reads only its own entries and its neighbours' values of the same
+    /// stage, and every sum keeps its order.
+    pub fn set_threads(&mut self, threads: usize) -> Result<(), LawError> {
+        if threads == 0 {
+            return Err(LawError::Threads(
+                "the number of threads must be at least 1".into(),
+            ));
+        }
+        self.pool = if threads == 1 {
+            None
+        } else {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .thread_name(|i| format!("law-{i}"))
+                .build()
+                .map_err(|e| LawError::Threads(e.to_string()))?;
+            Some(Arc::new(pool))
+        };
+        Ok(())
+    }
+
+    /// The worker threads [`Self::set_threads`] set (1: single-threaded).
+    pub fn threads(&self) -> usize {
+        self.pool.as_ref().map_or(1, |p| p.current_num_threads())
+    }
+
+    /// From how many vehicles on the worker threads are used ([`PARALLEL_MIN_VEHICLES`] unless
+    /// set).
+    pub fn set_parallel_min_vehicles(&mut self, vehicles: usize) {
+        self.parallel_min_vehicles = vehicles;
+    }
+
+    pub fn parallel_min_vehicles(&self) -> usize {
+        self.parallel_min_vehicles
     }
 
     pub fn is_empty(&self) -> bool {
@@ -558,26 +624,79 @@ impl FormationLaw {
         if mode == OutputMode::Torque && self.observer.is_some() {
             return Err(LawError::ObserverInTorqueMode);
         }
-        evaluate_into(
-            &self.graph,
-            &self.gains,
-            &self.models,
-            self.observer.as_ref(),
-            &self.active,
-            &Inputs {
-                mode,
-                refs: &self.refs,
-                offsets: &self.offsets,
-                flown_thrust_n: &self.flown_thrust_n,
-                elapsed_s,
-                step_s,
-            },
+        let ctx = Ctx {
+            graph: &self.graph,
+            gains: &self.gains,
+            models: &self.models,
+            observer: self.observer.as_ref(),
+            active: &self.active,
+            refs: &self.refs,
+            offsets: &self.offsets,
+            flown_thrust_n: &self.flown_thrust_n,
             meas,
-            states,
-            &mut self.evals,
-            &mut self.chi_t_omega,
-            &mut self.z_lv,
-        )
+            elapsed_s,
+            step_s,
+        };
+        for (j, xi) in self.xi.iter_mut().enumerate() {
+            if ctx.active[j] {
+                *xi = meas[j].p_m - states[j].theta;
+            }
+        }
+        let pool = match &self.pool {
+            Some(p) if self.graph.len() >= self.parallel_min_vehicles => Some(p),
+            _ => None,
+        };
+        let Some(pool) = pool else {
+            evaluate_block(
+                &ctx,
+                mode,
+                states,
+                &self.xi,
+                0,
+                &mut self.evals,
+                &mut self.chi_t_omega,
+                &mut self.z_lv,
+            )?;
+            if mode == OutputMode::Torque {
+                coupling_block(
+                    &ctx,
+                    states,
+                    &self.chi_t_omega,
+                    &self.z_lv,
+                    0,
+                    &mut self.evals,
+                );
+            }
+            return Ok(());
+        };
+        let b = block_len(self.graph.len(), pool.current_num_threads());
+        let xi = &self.xi;
+        let (evals, chi_t_omega, z_lv) = (&mut self.evals, &mut self.chi_t_omega, &mut self.z_lv);
+        pool.install(|| {
+            lowest_error(
+                evals
+                    .par_chunks_mut(b)
+                    .zip(chi_t_omega.par_chunks_mut(b))
+                    .zip(z_lv.par_chunks_mut(b))
+                    .enumerate()
+                    .filter_map(|(bi, ((e, c), z))| {
+                        evaluate_block(&ctx, mode, states, xi, bi * b, e, c, z)
+                            .err()
+                            .map(|err| (bi, err))
+                    })
+                    .min_by_key(|(bi, _)| *bi),
+            )
+        })?;
+        if mode == OutputMode::Torque {
+            let (chi_t_omega, z_lv) = (&self.chi_t_omega, &self.z_lv);
+            pool.install(|| {
+                evals
+                    .par_chunks_mut(b)
+                    .enumerate()
+                    .for_each(|(bi, e)| coupling_block(&ctx, states, chi_t_omega, z_lv, bi * b, e))
+            });
+        }
+        Ok(())
     }
 
     /// Advances the controller state of every active vehicle by `dt_s` from law time `t_s` with
@@ -588,6 +707,11 @@ impl FormationLaw {
     /// Atomic: the step integrates into scratch space and `states` changes only if every active
     /// vehicle succeeded, so a caller that takes a failing vehicle out can retry from the same
     /// `t_s` without integrating the others twice.
+    ///
+    /// The four stages compute only the state derivative (in rate mode nothing of (21) needs
+    /// `Ξ(F)`, `q̃`, `β` or `Ψ2`), fold it into the sum `x + h/6 k1 + h/3 k2 + h/3 k3 + h/6 k4`
+    /// as it comes, in that order, and form the next stage's state at once: the same operations
+    /// in the same order as four full evaluations would do, so the same bits (docs/performance.md).
     pub fn step_rate<P: Plan + ?Sized>(
         &mut self,
         t_s: f64,
@@ -597,246 +721,439 @@ impl FormationLaw {
         states: &mut [CtrlState],
     ) -> Result<(), LawError> {
         self.check_lengths(meas, states)?;
-        let n = self.len();
         let h = dt_s;
         let stage_times = [t_s, t_s + 0.5 * h, t_s + 0.5 * h, t_s + h];
         let stage_scales = [0.0, 0.5 * h, 0.5 * h, h];
+        let weights = [h / 6.0, h / 3.0, h / 3.0, h / 6.0];
+        self.acc.copy_from_slice(states);
+        self.stage.copy_from_slice(states);
+        for (j, m) in meas.iter().enumerate() {
+            // R(q)ᵀ e3, the third row of R(q): all the stages need of the measured attitude.
+            self.z_body[j] = m.q.rot().row(2).transpose();
+            if self.active[j] {
+                self.xi[j] = m.p_m - states[j].theta;
+            }
+        }
+        let pool = match &self.pool {
+            Some(p) if self.graph.len() >= self.parallel_min_vehicles => Some(p.clone()),
+            _ => None,
+        };
+        let pool = pool.as_deref();
         for s in 0..4 {
             // Stages 2 and 3 share their instant: sample the plan once for both.
             if s != 2 {
                 self.sample_plan(plan, stage_times[s]);
             }
-            if s == 0 {
-                self.stage.copy_from_slice(states);
-            } else {
-                let (prev, scale) = (&self.k[s - 1], stage_scales[s]);
-                for j in 0..n {
-                    self.stage[j] = states[j].add_scaled(&prev[j], scale);
+            let ctx = Ctx {
+                graph: &self.graph,
+                gains: &self.gains,
+                models: &self.models,
+                observer: self.observer.as_ref(),
+                active: &self.active,
+                refs: &self.refs,
+                offsets: &self.offsets,
+                flown_thrust_n: &self.flown_thrust_n,
+                meas,
+                elapsed_s: stage_scales[s],
+                step_s: h,
+            };
+            let rk = RkStage {
+                states,
+                xi: &self.xi,
+                z_body: &self.z_body,
+                weight: weights[s],
+                next_scale: stage_scales.get(s + 1).copied(),
+            };
+            match pool {
+                None => rk_stage_block(
+                    &ctx,
+                    &rk,
+                    0,
+                    &mut self.acc,
+                    &mut self.stage,
+                    &mut self.xi_next,
+                )?,
+                Some(pool) => {
+                    let b = block_len(self.graph.len(), pool.current_num_threads());
+                    let (acc, stage, xi_next) = (&mut self.acc, &mut self.stage, &mut self.xi_next);
+                    pool.install(|| {
+                        lowest_error(
+                            acc.par_chunks_mut(b)
+                                .zip(stage.par_chunks_mut(b))
+                                .zip(xi_next.par_chunks_mut(b))
+                                .enumerate()
+                                .filter_map(|(bi, ((a, st), xn))| {
+                                    rk_stage_block(&ctx, &rk, bi * b, a, st, xn)
+                                        .err()
+                                        .map(|err| (bi, err))
+                                })
+                                .min_by_key(|(bi, _)| *bi),
+                        )
+                    })?;
                 }
             }
-            let stage = std::mem::take(&mut self.stage);
-            let r = self.evaluate_at(OutputMode::Rate, meas, &stage, stage_scales[s], h);
-            self.stage = stage;
-            r?;
-            for j in 0..n {
-                self.k[s][j] = self.evals[j].state_dot(&self.stage[j]);
-            }
+            std::mem::swap(&mut self.xi, &mut self.xi_next);
         }
-        for j in 0..n {
-            let x = &states[j];
-            if !self.active[j] {
-                self.next[j] = *x;
-                continue;
-            }
-            let [k1, k2, k3, k4] = [&self.k[0][j], &self.k[1][j], &self.k[2][j], &self.k[3][j]];
-            let next = x
-                .add_scaled(k1, h / 6.0)
-                .add_scaled(k2, h / 3.0)
-                .add_scaled(k3, h / 3.0)
-                .add_scaled(k4, h / 6.0);
-            if !next.is_finite() {
+        for (j, next) in self.acc.iter().enumerate() {
+            if self.active[j] && !next.is_finite() {
                 return Err(LawError::NonFinite { vehicle: j });
             }
-            self.next[j] = next;
         }
-        let next = std::mem::take(&mut self.next);
+        let next = std::mem::take(&mut self.acc);
         let r = self.evaluate_at(OutputMode::Rate, meas, &next, h, h);
         if r.is_ok() {
             states.copy_from_slice(&next);
             self.note_flown_thrust();
         }
-        self.next = next;
+        self.acc = next;
         r
     }
 }
 
-/// The evaluation itself, on borrowed parts so that [`FormationLaw::step_rate`] can reuse its
-/// buffers.
+/// What every vehicle's evaluation at one instant reads besides its own state.
+struct Ctx<'a> {
+    graph: &'a FormationGraph,
+    gains: &'a Gains,
+    models: &'a [VehicleModel],
+    observer: Option<&'a ObserverConfig>,
+    active: &'a [bool],
+    refs: &'a [RefSample],
+    offsets: &'a [V3],
+    flown_thrust_n: &'a [f64],
+    meas: &'a [Measurement],
+    /// How far into the step this evaluation is, s (0 at a step's start).
+    elapsed_s: f64,
+    /// The step's length, s (0 for an evaluation alone).
+    step_s: f64,
+}
+
+impl Ctx<'_> {
+    /// `Σ_k kjk (ξ_jk − δ_jk)` over the active neighbours of `j`, eq. (13).
+    #[inline(always)]
+    fn formation_sum(&self, j: usize, xi: &V3, xi_all: &[V3]) -> V3 {
+        let mut sum = V3::zeros();
+        for &(k, kjk) in self.graph.neighbours(j) {
+            if self.active[k] {
+                let delta_jk = self.offsets[j] - self.offsets[k];
+                sum += (xi - xi_all[k] - delta_jk) * kjk;
+            }
+        }
+        sum
+    }
+}
+
+/// What both the state derivative and the full evaluation need of one vehicle.
+struct Core {
+    sat: tr::Saturations,
+    f: V3,
+    theta_ddot: V3,
+    psi_dot: V3,
+    /// `d̂ + ℓ e3` before saturation.
+    raw_d: V3,
+    d_comp: V3,
+    f_cmd: V3,
+    ex: Extraction,
+    xi_tilde: V3,
+    z_hat: V3,
+    f_att: V3,
+    phi: V3,
+    obs_dot: ObserverState,
+}
+
+impl Core {
+    /// `u̇` of (21) in rate mode (`Ω = 0`).
+    #[inline(always)]
+    fn rate_u_dot(&self, g: &Gains) -> V3 {
+        // The coupling χᵀΩ terms are exactly +0 in rate mode; adding them keeps a −0 of Φ at
+        // +0 as the torque mode's form does, so that both modes share the same bits.
+        self.phi + V3::zeros() - self.xi_tilde * (g.l_v * g.l_v)
+    }
+
+    /// The controller state's derivative in rate mode, as [`Eval::state_dot`] gives it.
+    #[inline(always)]
+    fn rate_state_dot(&self, g: &Gains, s: &CtrlState) -> CtrlState {
+        CtrlState {
+            theta: s.theta_dot,
+            theta_dot: self.theta_ddot,
+            psi: self.psi_dot,
+            xi_hat: self.z_hat,
+            u: self.rate_u_dot(g),
+            obs: self.obs_dot,
+        }
+    }
+}
+
+/// The stages of the law up to `Φ` and the observer's derivative for vehicle `j` at state `s`:
+/// (13)-(14), the realised control, (6)-(7), `f(q, q_d)` (4), `ξ̃`, `ẑ` and `Φ` of (21).
+/// `z_body` is `R(q)ᵀ e3` of the measured attitude.
+#[inline(always)]
+fn core(
+    ctx: &Ctx<'_>,
+    j: usize,
+    s: &CtrlState,
+    xi: &V3,
+    formation_sum: &V3,
+    z_body: &V3,
+) -> Result<Core, LawError> {
+    let g = ctx.gains;
+    let model = &ctx.models[j];
+    let r = &ctx.refs[j];
+    let m = &ctx.meas[j];
+    let sat = tr::Saturations::new(&s.theta, &s.theta_dot);
+    let big_theta = tr::big_theta(g.k_theta1, g.k_theta2, &sat);
+    let f = tr::intermediary_f(&r.v_dot, &big_theta);
+    let theta_ddot = tr::theta_ddot(&big_theta, g.k_d, xi, &s.psi, formation_sum);
+    let psi_dot = tr::psi_dot(&r.v, g.lambda, xi, &s.psi);
+    // The realised control: F − sat(d̂ + ℓ e3) (docs/disturbance.md §3).
+    let (raw_d, d_comp, f_cmd) = match ctx.observer {
+        Some(o) => {
+            let raw = s.obs.d_hat + V3::new(0.0, 0.0, s.obs.tilt_loss_mps2);
+            let d_comp = disturbance::saturate(&raw, o.max_mps2);
+            (raw, d_comp, f - d_comp)
+        }
+        None => (V3::zeros(), V3::zeros(), f),
+    };
+    let ex = extraction::extract(&f_cmd, model.mass_kg, g.g_mps2)
+        .map_err(|source| LawError::Extraction { vehicle: j, source })?;
+    let xi_tilde = s.xi_hat - xi;
+    let z_hat = s.u - xi_tilde * g.l_p;
+    // f(q, q_d) = (R(q)ᵀ − R(q_d)ᵀ) e3, eq. (4).
+    let f_att = z_body - ex.q_d.rot_t_e3();
+    // Φ keeps the designed F: the plant sees F_cmd + d ≈ F once d̂ = d.
+    let phi = f - theta_ddot - f_att * (ex.thrust_n / model.mass_kg);
+    let obs_dot = match ctx.observer {
+        Some(o) => {
+            // The thrust the vehicle flies over this step is the one sent after the last
+            // (clamped as sent), not this stage's: matching them removes a tick of model
+            // error from d̂ (docs/disturbance.md §3).
+            let flown = ctx.flown_thrust_n[j];
+            let thrust_n = if flown.is_finite() {
+                flown
+            } else {
+                ex.thrust_n.clamp(0.0, model.thrust_max_n)
+            };
+            let a_c = disturbance::commanded_accel_z(g.g_mps2, thrust_n, model.mass_kg, z_body);
+            // How old the sample is at this evaluation's instant.
+            let held_s = match m.position_age_s {
+                Some(age_s) => ctx.elapsed_s - ctx.step_s + age_s,
+                None => ctx.elapsed_s,
+            };
+            let mut d = disturbance::state_dot(o, &s.obs, &m.p_m, held_s, &a_c);
+            d.tilt_loss_mps2 = disturbance::tilt_loss_dot(
+                s.obs.tilt_loss_mps2,
+                ex.thrust_n / model.mass_kg,
+                &f_att,
+            );
+            d
+        }
+        None => ObserverState::default(),
+    };
+    Ok(Core {
+        sat,
+        f,
+        theta_ddot,
+        psi_dot,
+        raw_d,
+        d_comp,
+        f_cmd,
+        ex,
+        xi_tilde,
+        z_hat,
+        f_att,
+        phi,
+        obs_dot,
+    })
+}
+
+/// What one RK4 stage reads besides [`Ctx`].
+struct RkStage<'a> {
+    /// The states at the step's start.
+    states: &'a [CtrlState],
+    /// `ξ` of this stage's states.
+    xi: &'a [V3],
+    /// `R(q)ᵀ e3` of every measured attitude.
+    z_body: &'a [V3],
+    /// This stage's weight in the RK4 sum.
+    weight: f64,
+    /// The next stage's offset from the step's start in units of its derivative, none after
+    /// the last.
+    next_scale: Option<f64>,
+}
+
+/// One RK4 stage for the vehicles `j0..j0 + acc.len()`: their state derivative at `stage`,
+/// added to `acc` with the stage's weight, and the next stage's state and `ξ` from it. Reads
+/// only the vehicle's own entries and its neighbours' `ξ` of this stage.
+fn rk_stage_block(
+    ctx: &Ctx<'_>,
+    rk: &RkStage<'_>,
+    j0: usize,
+    acc: &mut [CtrlState],
+    stage: &mut [CtrlState],
+    xi_next: &mut [V3],
+) -> Result<(), LawError> {
+    let g = ctx.gains;
+    for (i, ((a, st), xn)) in acc
+        .iter_mut()
+        .zip(stage.iter_mut())
+        .zip(xi_next.iter_mut())
+        .enumerate()
+    {
+        let j = j0 + i;
+        if !ctx.active[j] {
+            continue;
+        }
+        let xi = rk.xi[j];
+        let formation_sum = ctx.formation_sum(j, &xi, rk.xi);
+        let c = core(ctx, j, st, &xi, &formation_sum, &rk.z_body[j])?;
+        let k = c.rate_state_dot(g, st);
+        *a = a.add_scaled(&k, rk.weight);
+        if let Some(scale) = rk.next_scale {
+            *st = rk.states[j].add_scaled(&k, scale);
+            *xn = ctx.meas[j].p_m - st.theta;
+        }
+    }
+    Ok(())
+}
+
+/// The full evaluation of the vehicles `j0..j0 + evals.len()` given every vehicle's `ξ`; in
+/// torque mode it leaves `u̇` and the torque to [`coupling_block`], which needs every vehicle's
+/// `χᵀΩ` and `ẑ + L_v ξ̃` (written here).
 #[allow(clippy::too_many_arguments)]
-fn evaluate_into(
-    graph: &FormationGraph,
-    gains: &Gains,
-    models: &[VehicleModel],
-    observer: Option<&ObserverConfig>,
-    active: &[bool],
-    inputs: &Inputs<'_>,
-    meas: &[Measurement],
+fn evaluate_block(
+    ctx: &Ctx<'_>,
+    mode: OutputMode,
     states: &[CtrlState],
+    xi_all: &[V3],
+    j0: usize,
     evals: &mut [Eval],
     chi_t_omega: &mut [V3],
     z_lv: &mut [V3],
 ) -> Result<(), LawError> {
-    let g = gains;
-    let n = graph.len();
-    let mode = inputs.mode;
-    for j in 0..n {
-        if active[j] {
-            evals[j].xi = meas[j].p_m - states[j].theta;
-        }
-    }
-    for j in 0..n {
-        if !active[j] {
+    let g = ctx.gains;
+    for (i, e) in evals.iter_mut().enumerate() {
+        let j = j0 + i;
+        if !ctx.active[j] {
             continue;
         }
         let s = &states[j];
-        let m = &meas[j];
-        let model = &models[j];
-        let r = &inputs.refs[j];
-        let xi = evals[j].xi;
-        let mut formation_sum = V3::zeros();
-        for &(k, kjk) in graph.neighbours(j) {
-            if active[k] {
-                let delta_jk = inputs.offsets[j] - inputs.offsets[k];
-                formation_sum += (xi - evals[k].xi - delta_jk) * kjk;
-            }
-        }
-        let sat = tr::Saturations::new(&s.theta, &s.theta_dot);
-        let big_theta = tr::big_theta(g.k_theta1, g.k_theta2, &sat);
-        let f = tr::intermediary_f(&r.v_dot, &big_theta);
-        let theta_ddot = tr::theta_ddot(&big_theta, g.k_d, &xi, &s.psi, &formation_sum);
-        let psi_dot = tr::psi_dot(&r.v, g.lambda, &xi, &s.psi);
+        let m = &ctx.meas[j];
+        let model = &ctx.models[j];
+        let r = &ctx.refs[j];
+        let xi = xi_all[j];
+        let formation_sum = ctx.formation_sum(j, &xi, xi_all);
+        let r_q = m.q.rot();
+        let c = core(ctx, j, s, &xi, &formation_sum, &r_q.row(2).transpose())?;
         let f_dot = tr::f_dot(
             &r.v_ddot,
             g.k_theta1,
             g.k_theta2,
-            &sat,
+            &c.sat,
             &s.theta_dot,
-            &theta_ddot,
+            &c.theta_ddot,
         );
-        // The realised control: F − sat(d̂ + ℓ e3). Its rate takes from the estimate at most ŝ,
-        // the ramp model's own estimate of ḋ: the rest of d̂̇ is the observer's innovation, which
-        // the held measurement (a tick and a latency older than p̂) biases with the speed, and
-        // fed forward as a body rate that tilts the vehicle. Without ŝ the compensation reaches
-        // the attitude only through the attitude loop's feedback, late by its lag; with it, a
-        // noisy estimate's noise reaches the attitude too, hence the option
-        // (docs/disturbance.md §3).
-        let (d_comp, f_cmd, f_cmd_dot) = match observer {
-            Some(o) => {
-                let raw = s.obs.d_hat + V3::new(0.0, 0.0, s.obs.tilt_loss_mps2);
-                let d_comp = disturbance::saturate(&raw, o.max_mps2);
-                let f_cmd_dot = if o.rate_feedforward {
-                    f_dot - disturbance::saturate_rate(&raw, &s.obs.s_hat, o.max_mps2)
-                } else {
-                    f_dot
-                };
-                (d_comp, f - d_comp, f_cmd_dot)
+        // The rate of F_cmd takes from the estimate at most ŝ, the ramp model's own estimate
+        // of ḋ: the rest of d̂̇ is the observer's innovation, which the held measurement (a tick
+        // and a latency older than p̂) biases with the speed, and fed forward as a body rate
+        // that tilts the vehicle. Without ŝ the compensation reaches the attitude only through
+        // the attitude loop's feedback, late by its lag; with it, a noisy estimate's noise
+        // reaches the attitude too, hence the option (docs/disturbance.md §3).
+        let f_cmd_dot = match ctx.observer {
+            Some(o) if o.rate_feedforward => {
+                f_dot - disturbance::saturate_rate(&c.raw_d, &s.obs.s_hat, o.max_mps2)
             }
-            None => (V3::zeros(), f, f_dot),
+            _ => f_dot,
         };
-        let ex = extraction::extract(&f_cmd, model.mass_kg, g.g_mps2)
-            .map_err(|source| LawError::Extraction { vehicle: j, source })?;
-        let xi_mat = extraction::xi(&f_cmd, &ex);
+        let xi_mat = extraction::xi(&c.f_cmd, &c.ex);
         let omega_d = xi_mat * f_cmd_dot;
-        let att = attitude::attitude_error(&ex.q_d, &m.q, &m.omega_radps, &omega_d);
-        let r_q = m.q.rot();
+        let att = attitude::attitude_error(&c.ex.q_d, &m.q, &m.omega_radps, &omega_d);
         let beta = attitude::beta(
             g.k_beta,
             g.k_q,
             model.mass_kg,
-            ex.thrust_n,
+            c.ex.thrust_n,
             &att,
             &r_q,
             &s.u,
             &r.v,
         );
         let omega_err = att.omega_tilde - beta;
-        let xi_tilde = s.xi_hat - xi;
-        let z_hat = s.u - xi_tilde * g.l_p;
-        let f_att = attitude::f_attitude(&r_q, &ex.q_d);
-        // Φ keeps the designed F: the plant sees F_cmd + d ≈ F once d̂ = d.
-        let phi = f - theta_ddot - f_att * (ex.thrust_n / model.mass_kg);
-        let psi2 = attitude::psi2(g.k_theta2, &xi_mat, &sat.h_theta_dot);
-        let obs_dot = match observer {
-            Some(o) => {
-                // The thrust the vehicle flies over this step is the one sent after the last
-                // (clamped as sent), not this stage's: matching them removes a tick of model
-                // error from d̂ (docs/disturbance.md §3).
-                let flown = inputs.flown_thrust_n[j];
-                let thrust_n = if flown.is_finite() {
-                    flown
-                } else {
-                    ex.thrust_n.clamp(0.0, model.thrust_max_n)
-                };
-                let a_c = disturbance::commanded_accel(g.g_mps2, thrust_n, model.mass_kg, &r_q);
-                // How old the sample is at this evaluation's instant.
-                let held_s = match m.position_age_s {
-                    Some(age_s) => inputs.elapsed_s - inputs.step_s + age_s,
-                    None => inputs.elapsed_s,
-                };
-                let mut d = disturbance::state_dot(o, &s.obs, &m.p_m, held_s, &a_c);
-                d.tilt_loss_mps2 = disturbance::tilt_loss_dot(
-                    s.obs.tilt_loss_mps2,
-                    ex.thrust_n / model.mass_kg,
-                    &f_att,
-                );
-                d
-            }
-            None => ObserverState::default(),
-        };
-        let e = &mut evals[j];
-        e.f = f;
+        let psi2 = attitude::psi2(g.k_theta2, &xi_mat, &c.sat.h_theta_dot);
+        e.xi = xi;
+        e.f = c.f;
         e.f_dot = f_dot;
-        e.d_comp = d_comp;
-        e.f_cmd = f_cmd;
-        e.obs_dot = obs_dot;
-        e.thrust_n = ex.thrust_n;
-        e.q_d = ex.q_d;
+        e.d_comp = c.d_comp;
+        e.f_cmd = c.f_cmd;
+        e.obs_dot = c.obs_dot;
+        e.thrust_n = c.ex.thrust_n;
+        e.q_d = c.ex.q_d;
         e.xi_mat = xi_mat;
         e.omega_d = omega_d;
         e.att = att;
         e.beta = beta;
         e.omega_err = omega_err;
-        e.theta_ddot = theta_ddot;
-        e.psi_dot = psi_dot;
-        e.xi_tilde = xi_tilde;
-        e.z_hat = z_hat;
-        e.f_att = f_att;
-        e.phi = phi;
+        e.theta_ddot = c.theta_ddot;
+        e.psi_dot = c.psi_dot;
+        e.xi_tilde = c.xi_tilde;
+        e.z_hat = c.z_hat;
+        e.f_att = c.f_att;
+        e.phi = c.phi;
         e.psi2 = psi2;
-        e.extraction = ex;
-        e.sat = sat;
+        e.extraction = c.ex;
+        e.sat = c.sat;
         e.r_q = r_q;
-        if mode == OutputMode::Rate {
-            e.rate_sp = att.r_tilde * omega_d + beta;
-        }
-        // Eq. (21) with Ω = 0 in rate mode (docs/design.md §7).
-        chi_t_omega[j] = match mode {
-            OutputMode::Torque => {
-                attitude::chi_t_mul(&model.inertia_kgm2, &att.r_tilde, &psi2, &omega_err)
+        match mode {
+            OutputMode::Rate => {
+                e.rate_sp = att.r_tilde * omega_d + beta;
+                // Eq. (21) with Ω = 0 (docs/design.md §7): no neighbour term.
+                e.u_dot = c.rate_u_dot(g);
             }
-            OutputMode::Rate => V3::zeros(),
-        };
-        z_lv[j] = z_hat + xi_tilde * g.l_v;
+            OutputMode::Torque => {
+                chi_t_omega[i] =
+                    attitude::chi_t_mul(&model.inertia_kgm2, &att.r_tilde, &psi2, &omega_err);
+                z_lv[i] = c.z_hat + c.xi_tilde * g.l_v;
+            }
+        }
     }
-    for j in 0..n {
-        if !active[j] {
+    Ok(())
+}
+
+/// Torque mode: `u̇` of (21) with the neighbours' `χᵀΩ`, and the torque (24), for the vehicles
+/// `j0..j0 + evals.len()`.
+fn coupling_block(
+    ctx: &Ctx<'_>,
+    states: &[CtrlState],
+    chi_t_omega: &[V3],
+    z_lv: &[V3],
+    j0: usize,
+    evals: &mut [Eval],
+) {
+    let g = ctx.gains;
+    for (i, e) in evals.iter_mut().enumerate() {
+        let j = j0 + i;
+        if !ctx.active[j] {
             continue;
         }
         let mut coupling = chi_t_omega[j] * g.k_d;
         let mut formation_term = V3::zeros();
-        for &(k, kjk) in graph.neighbours(j) {
-            if active[k] {
+        for &(k, kjk) in ctx.graph.neighbours(j) {
+            if ctx.active[k] {
                 coupling += (chi_t_omega[j] - chi_t_omega[k]) * kjk;
                 formation_term += (z_lv[j] - z_lv[k]) * kjk;
             }
         }
-        let e = &mut evals[j];
         // Eq. (21).
         e.u_dot = e.phi + coupling - e.xi_tilde * (g.l_v * g.l_v);
-        if mode == OutputMode::Torque {
-            torque_stage(
-                g,
-                &models[j],
-                &inputs.refs[j],
-                &meas[j],
-                &states[j],
-                e,
-                &z_lv[j],
-                &formation_term,
-            );
-        }
+        torque_stage(
+            g,
+            &ctx.models[j],
+            &ctx.refs[j],
+            &ctx.meas[j],
+            &states[j],
+            e,
+            &z_lv[j],
+            &formation_term,
+        );
     }
-    Ok(())
 }
 
 /// `Ψ1`, `β̇`, `H` and `τ` (24) for one vehicle whose other quantities are already in `e`.
