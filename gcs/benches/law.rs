@@ -1,7 +1,9 @@
 //! One rate-mode law step (RK4 of the controller state plus the setpoint evaluation, what the
 //! service does every tick) for N vehicles on ring and random connected graphs, and on the ring
-//! with the disturbance estimate's ramp model (what `config/px4-sitl.toml` flies).
-//! Target: under 2 µs per vehicle per step. Run: `cargo bench -p gcs --bench law`.
+//! with the disturbance estimate's ramp model (what `config/px4-sitl.toml` flies), and on ring and
+//! random graphs over two worker threads (`FormationLaw::set_threads`, taken at every N here so
+//! that the crossover shows). Target: 0.3 µs per vehicle per step at N = 1000 (issue 18).
+//! Run: `cargo bench -p gcs --bench law`; docs/performance.md has the figures.
 //!
 //! Before a configuration is timed it is validated: every vehicle must be active in the law, and
 //! over a warm-up of [`WARMUP_STEPS`] steps (from the same state the timing then continues) every
@@ -108,10 +110,12 @@ fn bench_rate_step(c: &mut Criterion) {
         rate_feedforward: false,
     };
     for &n in &[4usize, 100, 1000, 2000] {
-        for (name, random, observer) in [
-            ("ring", false, None),
-            ("random", true, None),
-            ("ring_ramp_estimate", false, Some(ramp)),
+        for (name, random, observer, threads) in [
+            ("ring", false, None, 1),
+            ("random", true, None, 1),
+            ("ring_ramp_estimate", false, Some(ramp), 1),
+            ("ring_2_threads", false, None, 2),
+            ("random_2_threads", true, None, 2),
         ] {
             let mut rng = Lcg(42);
             let g = graph(n, random, &mut rng);
@@ -122,6 +126,9 @@ fn bench_rate_step(c: &mut Criterion) {
             };
             let mut law = FormationLaw::new(g, Gains::paper(), vec![model; n]).unwrap();
             law.set_observer(observer).unwrap();
+            // The multi-core variants take their path at every N, to show where it pays.
+            law.set_threads(threads).unwrap();
+            law.set_parallel_min_vehicles(1);
             let meas: Vec<Measurement> = (0..n)
                 .map(|_| Measurement {
                     p_m: Vector3::new(

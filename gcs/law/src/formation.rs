@@ -210,6 +210,9 @@ pub struct Eval {
     pub rate_sp: V3,
     extraction: Extraction,
     sat: tr::Saturations,
+    /// The `θ, θ̇` that `sat` was computed from: the next step starts from the state this
+    /// evaluation was made at, and its first stage takes `sat` instead of six `tanh` again.
+    sat_of: Option<[V3; 2]>,
     r_q: M3,
 }
 
@@ -256,6 +259,7 @@ impl Default for Eval {
                 gamma2: 0.0,
             },
             sat: tr::Saturations::default(),
+            sat_of: None,
             r_q: M3::identity(),
         }
     }
@@ -763,6 +767,7 @@ impl FormationLaw {
                 z_body: &self.z_body,
                 weight: weights[s],
                 next_scale: stage_scales.get(s + 1).copied(),
+                last: if s == 0 { Some(&self.evals) } else { None },
             };
             match pool {
                 None => rk_stage_block(
@@ -842,8 +847,9 @@ impl Ctx<'_> {
     }
 }
 
-/// What both the state derivative and the full evaluation need of one vehicle.
-struct Core {
+/// The stages of the law before the extraction for vehicle `j` at state `s`: (13)-(14) and the
+/// realised control `F − sat(d̂ + ℓ e3)` (docs/disturbance.md §3).
+struct Pre {
     sat: tr::Saturations,
     f: V3,
     theta_ddot: V3,
@@ -852,6 +858,61 @@ struct Core {
     raw_d: V3,
     d_comp: V3,
     f_cmd: V3,
+}
+
+#[inline(always)]
+fn pre(
+    ctx: &Ctx<'_>,
+    j: usize,
+    s: &CtrlState,
+    xi: &V3,
+    formation_sum: &V3,
+    last: Option<&Eval>,
+) -> Pre {
+    let g = ctx.gains;
+    let r = &ctx.refs[j];
+    let same_bits = |a: &V3, b: &V3| a.iter().zip(b.iter()).all(|(x, y)| x.to_bits() == y.to_bits());
+    let sat = match last {
+        Some(Eval {
+            sat,
+            sat_of: Some([theta, theta_dot]),
+            ..
+        }) if same_bits(theta, &s.theta) && same_bits(theta_dot, &s.theta_dot) => *sat,
+        _ => tr::Saturations::new(&s.theta, &s.theta_dot),
+    };
+    let big_theta = tr::big_theta(g.k_theta1, g.k_theta2, &sat);
+    let f = tr::intermediary_f(&r.v_dot, &big_theta);
+    let theta_ddot = tr::theta_ddot(&big_theta, g.k_d, xi, &s.psi, formation_sum);
+    let psi_dot = tr::psi_dot(&r.v, g.lambda, xi, &s.psi);
+    let (raw_d, d_comp, f_cmd) = match ctx.observer {
+        Some(o) => {
+            let raw = s.obs.d_hat + V3::new(0.0, 0.0, s.obs.tilt_loss_mps2);
+            let d_comp = disturbance::saturate(&raw, o.max_mps2);
+            (raw, d_comp, f - d_comp)
+        }
+        None => (V3::zeros(), V3::zeros(), f),
+    };
+    Pre {
+        sat,
+        f,
+        theta_ddot,
+        psi_dot,
+        raw_d,
+        d_comp,
+        f_cmd,
+    }
+}
+
+/// Thrust and desired attitude (6)-(7) of vehicle `j` from its realised control.
+#[inline(always)]
+fn extract(ctx: &Ctx<'_>, j: usize, f_cmd: &V3) -> Result<Extraction, LawError> {
+    extraction::extract(f_cmd, ctx.models[j].mass_kg, ctx.gains.g_mps2)
+        .map_err(|source| LawError::Extraction { vehicle: j, source })
+}
+
+/// What both the state derivative and the full evaluation need of one vehicle.
+struct Core {
+    pre: Pre,
     ex: Extraction,
     xi_tilde: V3,
     z_hat: V3,
@@ -874,8 +935,8 @@ impl Core {
     fn rate_state_dot(&self, g: &Gains, s: &CtrlState) -> CtrlState {
         CtrlState {
             theta: s.theta_dot,
-            theta_dot: self.theta_ddot,
-            psi: self.psi_dot,
+            theta_dot: self.pre.theta_ddot,
+            psi: self.pre.psi_dot,
             xi_hat: self.z_hat,
             u: self.rate_u_dot(g),
             obs: self.obs_dot,
@@ -883,44 +944,28 @@ impl Core {
     }
 }
 
-/// The stages of the law up to `Φ` and the observer's derivative for vehicle `j` at state `s`:
-/// (13)-(14), the realised control, (6)-(7), `f(q, q_d)` (4), `ξ̃`, `ẑ` and `Φ` of (21).
-/// `z_body` is `R(q)ᵀ e3` of the measured attitude.
+/// The stages after the extraction up to `Φ` and the observer's derivative for vehicle `j` at
+/// state `s`: `f(q, q_d)` (4), `ξ̃`, `ẑ` and `Φ` of (21). `z_body` is `R(q)ᵀ e3` of the measured
+/// attitude.
 #[inline(always)]
-fn core(
+fn post(
     ctx: &Ctx<'_>,
     j: usize,
     s: &CtrlState,
     xi: &V3,
-    formation_sum: &V3,
+    pre: Pre,
+    ex: Extraction,
     z_body: &V3,
-) -> Result<Core, LawError> {
+) -> Core {
     let g = ctx.gains;
     let model = &ctx.models[j];
-    let r = &ctx.refs[j];
     let m = &ctx.meas[j];
-    let sat = tr::Saturations::new(&s.theta, &s.theta_dot);
-    let big_theta = tr::big_theta(g.k_theta1, g.k_theta2, &sat);
-    let f = tr::intermediary_f(&r.v_dot, &big_theta);
-    let theta_ddot = tr::theta_ddot(&big_theta, g.k_d, xi, &s.psi, formation_sum);
-    let psi_dot = tr::psi_dot(&r.v, g.lambda, xi, &s.psi);
-    // The realised control: F − sat(d̂ + ℓ e3) (docs/disturbance.md §3).
-    let (raw_d, d_comp, f_cmd) = match ctx.observer {
-        Some(o) => {
-            let raw = s.obs.d_hat + V3::new(0.0, 0.0, s.obs.tilt_loss_mps2);
-            let d_comp = disturbance::saturate(&raw, o.max_mps2);
-            (raw, d_comp, f - d_comp)
-        }
-        None => (V3::zeros(), V3::zeros(), f),
-    };
-    let ex = extraction::extract(&f_cmd, model.mass_kg, g.g_mps2)
-        .map_err(|source| LawError::Extraction { vehicle: j, source })?;
     let xi_tilde = s.xi_hat - xi;
     let z_hat = s.u - xi_tilde * g.l_p;
     // f(q, q_d) = (R(q)ᵀ − R(q_d)ᵀ) e3, eq. (4).
     let f_att = z_body - ex.q_d.rot_t_e3();
     // Φ keeps the designed F: the plant sees F_cmd + d ≈ F once d̂ = d.
-    let phi = f - theta_ddot - f_att * (ex.thrust_n / model.mass_kg);
+    let phi = pre.f - pre.theta_ddot - f_att * (ex.thrust_n / model.mass_kg);
     let obs_dot = match ctx.observer {
         Some(o) => {
             // The thrust the vehicle flies over this step is the one sent after the last
@@ -932,7 +977,8 @@ fn core(
             } else {
                 ex.thrust_n.clamp(0.0, model.thrust_max_n)
             };
-            let a_c = disturbance::commanded_accel_z(g.g_mps2, thrust_n, model.mass_kg, z_body);
+            let a_c =
+                disturbance::commanded_accel_z(g.g_mps2, thrust_n, model.mass_kg, z_body);
             // How old the sample is at this evaluation's instant.
             let held_s = match m.position_age_s {
                 Some(age_s) => ctx.elapsed_s - ctx.step_s + age_s,
@@ -948,21 +994,15 @@ fn core(
         }
         None => ObserverState::default(),
     };
-    Ok(Core {
-        sat,
-        f,
-        theta_ddot,
-        psi_dot,
-        raw_d,
-        d_comp,
-        f_cmd,
+    Core {
+        pre,
         ex,
         xi_tilde,
         z_hat,
         f_att,
         phi,
         obs_dot,
-    })
+    }
 }
 
 /// What one RK4 stage reads besides [`Ctx`].
@@ -978,11 +1018,19 @@ struct RkStage<'a> {
     /// The next stage's offset from the step's start in units of its derivative, none after
     /// the last.
     next_scale: Option<f64>,
+    /// The last evaluation of every vehicle, for the first stage (see [`Eval`]'s `sat_of`).
+    last: Option<&'a [Eval]>,
 }
+
+/// Vehicles a stage takes through each phase together: the extraction's chain of square roots
+/// and divisions is long, and with several vehicles' chains side by side the core overlaps
+/// them instead of waiting on each (docs/performance.md).
+const BATCH: usize = 8;
 
 /// One RK4 stage for the vehicles `j0..j0 + acc.len()`: their state derivative at `stage`,
 /// added to `acc` with the stage's weight, and the next stage's state and `ξ` from it. Reads
-/// only the vehicle's own entries and its neighbours' `ξ` of this stage.
+/// only the vehicle's own entries and its neighbours' `ξ` of this stage; stops at the lowest
+/// vehicle whose extraction fails.
 fn rk_stage_block(
     ctx: &Ctx<'_>,
     rk: &RkStage<'_>,
@@ -992,25 +1040,41 @@ fn rk_stage_block(
     xi_next: &mut [V3],
 ) -> Result<(), LawError> {
     let g = ctx.gains;
-    for (i, ((a, st), xn)) in acc
-        .iter_mut()
-        .zip(stage.iter_mut())
-        .zip(xi_next.iter_mut())
-        .enumerate()
-    {
-        let j = j0 + i;
-        if !ctx.active[j] {
-            continue;
+    let n = acc.len();
+    let mut b0 = 0;
+    while b0 < n {
+        let b1 = (b0 + BATCH).min(n);
+        let mut pres: [Option<Pre>; BATCH] = Default::default();
+        for i in b0..b1 {
+            let j = j0 + i;
+            if ctx.active[j] {
+                let xi = rk.xi[j];
+                let formation_sum = ctx.formation_sum(j, &xi, rk.xi);
+                let last = rk.last.map(|e| &e[j]);
+                pres[i - b0] = Some(pre(ctx, j, &stage[i], &xi, &formation_sum, last));
+            }
         }
-        let xi = rk.xi[j];
-        let formation_sum = ctx.formation_sum(j, &xi, rk.xi);
-        let c = core(ctx, j, st, &xi, &formation_sum, &rk.z_body[j])?;
-        let k = c.rate_state_dot(g, st);
-        *a = a.add_scaled(&k, rk.weight);
-        if let Some(scale) = rk.next_scale {
-            *st = rk.states[j].add_scaled(&k, scale);
-            *xn = ctx.meas[j].p_m - st.theta;
+        let mut exs: [Option<Extraction>; BATCH] = [None; BATCH];
+        for i in b0..b1 {
+            if let Some(p) = &pres[i - b0] {
+                exs[i - b0] = Some(extract(ctx, j0 + i, &p.f_cmd)?);
+            }
         }
+        for i in b0..b1 {
+            let (Some(p), Some(ex)) = (pres[i - b0].take(), exs[i - b0]) else {
+                continue;
+            };
+            let j = j0 + i;
+            let st = &mut stage[i];
+            let c = post(ctx, j, st, &rk.xi[j], p, ex, &rk.z_body[j]);
+            let k = c.rate_state_dot(g, st);
+            acc[i] = acc[i].add_scaled(&k, rk.weight);
+            if let Some(scale) = rk.next_scale {
+                *st = rk.states[j].add_scaled(&k, scale);
+                xi_next[i] = ctx.meas[j].p_m - st.theta;
+            }
+        }
+        b0 = b1;
     }
     Ok(())
 }
@@ -1042,14 +1106,16 @@ fn evaluate_block(
         let xi = xi_all[j];
         let formation_sum = ctx.formation_sum(j, &xi, xi_all);
         let r_q = m.q.rot();
-        let c = core(ctx, j, s, &xi, &formation_sum, &r_q.row(2).transpose())?;
+        let p = pre(ctx, j, s, &xi, &formation_sum, None);
+        let ex = extract(ctx, j, &p.f_cmd)?;
+        let c = post(ctx, j, s, &xi, p, ex, &r_q.row(2).transpose());
         let f_dot = tr::f_dot(
             &r.v_ddot,
             g.k_theta1,
             g.k_theta2,
-            &c.sat,
+            &c.pre.sat,
             &s.theta_dot,
-            &c.theta_ddot,
+            &c.pre.theta_ddot,
         );
         // The rate of F_cmd takes from the estimate at most ŝ, the ramp model's own estimate
         // of ḋ: the rest of d̂̇ is the observer's innovation, which the held measurement (a tick
@@ -1059,11 +1125,11 @@ fn evaluate_block(
         // reaches the attitude too, hence the option (docs/disturbance.md §3).
         let f_cmd_dot = match ctx.observer {
             Some(o) if o.rate_feedforward => {
-                f_dot - disturbance::saturate_rate(&c.raw_d, &s.obs.s_hat, o.max_mps2)
+                f_dot - disturbance::saturate_rate(&c.pre.raw_d, &s.obs.s_hat, o.max_mps2)
             }
             _ => f_dot,
         };
-        let xi_mat = extraction::xi(&c.f_cmd, &c.ex);
+        let xi_mat = extraction::xi(&c.pre.f_cmd, &c.ex);
         let omega_d = xi_mat * f_cmd_dot;
         let att = attitude::attitude_error(&c.ex.q_d, &m.q, &m.omega_radps, &omega_d);
         let beta = attitude::beta(
@@ -1077,12 +1143,12 @@ fn evaluate_block(
             &r.v,
         );
         let omega_err = att.omega_tilde - beta;
-        let psi2 = attitude::psi2(g.k_theta2, &xi_mat, &c.sat.h_theta_dot);
+        let psi2 = attitude::psi2(g.k_theta2, &xi_mat, &c.pre.sat.h_theta_dot);
         e.xi = xi;
-        e.f = c.f;
+        e.f = c.pre.f;
         e.f_dot = f_dot;
-        e.d_comp = c.d_comp;
-        e.f_cmd = c.f_cmd;
+        e.d_comp = c.pre.d_comp;
+        e.f_cmd = c.pre.f_cmd;
         e.obs_dot = c.obs_dot;
         e.thrust_n = c.ex.thrust_n;
         e.q_d = c.ex.q_d;
@@ -1091,15 +1157,16 @@ fn evaluate_block(
         e.att = att;
         e.beta = beta;
         e.omega_err = omega_err;
-        e.theta_ddot = c.theta_ddot;
-        e.psi_dot = c.psi_dot;
+        e.theta_ddot = c.pre.theta_ddot;
+        e.psi_dot = c.pre.psi_dot;
         e.xi_tilde = c.xi_tilde;
         e.z_hat = c.z_hat;
         e.f_att = c.f_att;
         e.phi = c.phi;
         e.psi2 = psi2;
         e.extraction = c.ex;
-        e.sat = c.sat;
+        e.sat = c.pre.sat;
+        e.sat_of = Some([s.theta, s.theta_dot]);
         e.r_q = r_q;
         match mode {
             OutputMode::Rate => {
