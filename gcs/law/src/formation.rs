@@ -729,8 +729,6 @@ impl FormationLaw {
         let stage_times = [t_s, t_s + 0.5 * h, t_s + 0.5 * h, t_s + h];
         let stage_scales = [0.0, 0.5 * h, 0.5 * h, h];
         let weights = [h / 6.0, h / 3.0, h / 3.0, h / 6.0];
-        self.acc.copy_from_slice(states);
-        self.stage.copy_from_slice(states);
         for (j, m) in meas.iter().enumerate() {
             // R(q)ᵀ e3, the third row of R(q): all the stages need of the measured attitude.
             self.z_body[j] = m.q.rot().row(2).transpose();
@@ -1018,7 +1016,8 @@ struct RkStage<'a> {
     /// The next stage's offset from the step's start in units of its derivative, none after
     /// the last.
     next_scale: Option<f64>,
-    /// The last evaluation of every vehicle, for the first stage (see [`Eval`]'s `sat_of`).
+    /// The last evaluation of every vehicle, given for the first stage only (see [`Eval`]'s
+    /// `sat_of`).
     last: Option<&'a [Eval]>,
 }
 
@@ -1041,6 +1040,9 @@ fn rk_stage_block(
 ) -> Result<(), LawError> {
     let g = ctx.gains;
     let n = acc.len();
+    // The first stage is at the step's start: it reads the states themselves and starts the sum
+    // from them, instead of copies made for it.
+    let first = rk.last.is_some();
     let mut b0 = 0;
     while b0 < n {
         let b1 = (b0 + BATCH).min(n);
@@ -1051,7 +1053,11 @@ fn rk_stage_block(
                 let xi = rk.xi[j];
                 let formation_sum = ctx.formation_sum(j, &xi, rk.xi);
                 let last = rk.last.map(|e| &e[j]);
-                pres[i - b0] = Some(pre(ctx, j, &stage[i], &xi, &formation_sum, last));
+                let st = if first { &rk.states[j] } else { &stage[i] };
+                pres[i - b0] = Some(pre(ctx, j, st, &xi, &formation_sum, last));
+            } else if first {
+                // An inactive vehicle's state is committed as it is.
+                acc[i] = rk.states[j];
             }
         }
         let mut exs: [Option<Extraction>; BATCH] = [None; BATCH];
@@ -1065,13 +1071,13 @@ fn rk_stage_block(
                 continue;
             };
             let j = j0 + i;
-            let st = &mut stage[i];
+            let st = if first { &rk.states[j] } else { &stage[i] };
             let c = post(ctx, j, st, &rk.xi[j], p, ex, &rk.z_body[j]);
             let k = c.rate_state_dot(g, st);
-            acc[i] = acc[i].add_scaled(&k, rk.weight);
+            acc[i] = if first { st } else { &acc[i] }.add_scaled(&k, rk.weight);
             if let Some(scale) = rk.next_scale {
-                *st = rk.states[j].add_scaled(&k, scale);
-                xi_next[i] = ctx.meas[j].p_m - st.theta;
+                stage[i] = rk.states[j].add_scaled(&k, scale);
+                xi_next[i] = ctx.meas[j].p_m - stage[i].theta;
             }
         }
         b0 = b1;
