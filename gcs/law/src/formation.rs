@@ -342,6 +342,9 @@ pub struct FormationLaw {
     acc: Vec<CtrlState>,
     refs: Vec<RefSample>,
     offsets: Vec<V3>,
+    /// The plan at a step's start and middle (`refs`/`offsets` hold its end).
+    stage_refs: [Vec<RefSample>; 2],
+    stage_offsets: [Vec<V3>; 2],
     /// The thrust each vehicle flies until the next setpoint: the last committed evaluation's,
     /// clamped as it is sent (NaN before one). The disturbance estimate's model input.
     flown_thrust_n: Vec<f64>,
@@ -412,6 +415,8 @@ impl FormationLaw {
             stage: blank(),
             acc: blank(),
             refs: vec![RefSample::default(); n],
+            stage_refs: [vec![RefSample::default(); n], vec![RefSample::default(); n]],
+            stage_offsets: [vec![V3::zeros(); n], vec![V3::zeros(); n]],
             flown_thrust_n: vec![f64::NAN; n],
             pool: None,
             parallel_min_vehicles: PARALLEL_MIN_VEHICLES,
@@ -726,7 +731,35 @@ impl FormationLaw {
     ) -> Result<(), LawError> {
         self.check_lengths(meas, states)?;
         let h = dt_s;
-        let stage_times = [t_s, t_s + 0.5 * h, t_s + 0.5 * h, t_s + h];
+        // The plan at the stages' three instants, in order, before any work: the stages may run
+        // on the worker threads, which the plan need not be shareable with. Stages 2 and 3 share
+        // their instant; the step's end stays in `refs`/`offsets` for the final evaluation.
+        for (i, t) in [t_s, t_s + 0.5 * h].into_iter().enumerate() {
+            self.stage_offsets[i].copy_from_slice(self.graph.offsets());
+            plan.sample_into(t, &mut self.stage_refs[i], &mut self.stage_offsets[i]);
+        }
+        self.sample_plan(plan, t_s + h);
+        let pool = match &self.pool {
+            Some(p) if self.graph.len() >= self.parallel_min_vehicles => Some(p.clone()),
+            _ => None,
+        };
+        match pool {
+            // One hand-over to the pool for the whole step: the passes inside it then split
+            // among threads already awake.
+            Some(pool) => pool.install(|| self.integrate(Some(&pool), h, meas, states)),
+            None => self.integrate(None, h, meas, states),
+        }
+    }
+
+    /// The four stages of [`Self::step_rate`], its checks, the final evaluation and the commit,
+    /// with the plan already sampled.
+    fn integrate(
+        &mut self,
+        pool: Option<&ThreadPool>,
+        h: f64,
+        meas: &[Measurement],
+        states: &mut [CtrlState],
+    ) -> Result<(), LawError> {
         let stage_scales = [0.0, 0.5 * h, 0.5 * h, h];
         let weights = [h / 6.0, h / 3.0, h / 3.0, h / 6.0];
         for (j, m) in meas.iter().enumerate() {
@@ -736,24 +769,20 @@ impl FormationLaw {
                 self.xi[j] = m.p_m - states[j].theta;
             }
         }
-        let pool = match &self.pool {
-            Some(p) if self.graph.len() >= self.parallel_min_vehicles => Some(p.clone()),
-            _ => None,
-        };
-        let pool = pool.as_deref();
         for s in 0..4 {
-            // Stages 2 and 3 share their instant: sample the plan once for both.
-            if s != 2 {
-                self.sample_plan(plan, stage_times[s]);
-            }
+            let (refs, offsets) = match s {
+                0 => (&self.stage_refs[0], &self.stage_offsets[0]),
+                1 | 2 => (&self.stage_refs[1], &self.stage_offsets[1]),
+                _ => (&self.refs, &self.offsets),
+            };
             let ctx = Ctx {
                 graph: &self.graph,
                 gains: &self.gains,
                 models: &self.models,
                 observer: self.observer.as_ref(),
                 active: &self.active,
-                refs: &self.refs,
-                offsets: &self.offsets,
+                refs,
+                offsets,
                 flown_thrust_n: &self.flown_thrust_n,
                 meas,
                 elapsed_s: stage_scales[s],
@@ -869,7 +898,11 @@ fn pre(
 ) -> Pre {
     let g = ctx.gains;
     let r = &ctx.refs[j];
-    let same_bits = |a: &V3, b: &V3| a.iter().zip(b.iter()).all(|(x, y)| x.to_bits() == y.to_bits());
+    let same_bits = |a: &V3, b: &V3| {
+        a.iter()
+            .zip(b.iter())
+            .all(|(x, y)| x.to_bits() == y.to_bits())
+    };
     let sat = match last {
         Some(Eval {
             sat,
@@ -975,8 +1008,7 @@ fn post(
             } else {
                 ex.thrust_n.clamp(0.0, model.thrust_max_n)
             };
-            let a_c =
-                disturbance::commanded_accel_z(g.g_mps2, thrust_n, model.mass_kg, z_body);
+            let a_c = disturbance::commanded_accel_z(g.g_mps2, thrust_n, model.mass_kg, z_body);
             // How old the sample is at this evaluation's instant.
             let held_s = match m.position_age_s {
                 Some(age_s) => ctx.elapsed_s - ctx.step_s + age_s,
