@@ -7,6 +7,11 @@
 //! while the per-stage math lives in the stateless sibling modules. Inputs are positions,
 //! attitudes and body rates only; there is no velocity anywhere in its signature.
 //!
+//! A rate-mode step computes only the state derivative at its RK4 stages and the full
+//! evaluation once, at the new state; with [`FormationLaw::set_threads`] its passes over the
+//! vehicles are split among worker threads with the same results to the bit
+//! (docs/performance.md, "Law step").
+//!
 //! Every vehicle may fly its own reference `v_dj` with moving offsets `δ_j(t)` (a [`Plan`]): a
 //! formation change blended over time is the paper's closed loop in the coordinates
 //! `p_j − δ_j(t)` with `v_dj = v_d + δ̇_j` (docs/design.md §12). With a [`ObserverConfig`] the
