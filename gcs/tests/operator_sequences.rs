@@ -71,6 +71,17 @@ fn reform(f: &mut LockstepFlight, seconds: f64, settle_s: f64) -> f64 {
     f.formation_error_m()
 }
 
+/// The fleet's hold, as the dashboard's button sends it, and 4 s for every vehicle to hold.
+fn hold_fleet(f: &mut LockstepFlight) {
+    assert!(f.fleet(VehicleAction::Hold).is_empty());
+    f.run_for(4.0);
+    assert!(
+        phases(f).iter().all(|p| *p == Phase::Holding),
+        "{:?}",
+        phases(f)
+    );
+}
+
 fn lone_holds(f: &LockstepFlight, after_id: u64) -> usize {
     f.events
         .since(after_id, 10_000)
@@ -92,13 +103,7 @@ fn lone_holds(f: &LockstepFlight, after_id: u64) -> usize {
 #[test]
 fn a_fleet_hold_then_resume_reforms_as_one() {
     let mut f = converged();
-    assert!(f.fleet(VehicleAction::Hold).is_empty());
-    f.run_for(4.0);
-    assert!(
-        phases(&f).iter().all(|p| *p == Phase::Holding),
-        "{:?}",
-        phases(&f)
-    );
+    hold_fleet(&mut f);
     assert!(causes(&f).iter().all(|c| *c == Some(HoldCause::Operator)));
     assert!(
         f.truth().iter().all(|t| t.main_mode != OFFBOARD),
@@ -381,13 +386,7 @@ fn a_vehicle_resumed_fifty_metres_below_its_place_climbs_back_level_and_reforms(
 #[test]
 fn changes_while_the_whole_fleet_is_held_all_go_through_and_the_resumed_fleet_flies_the_last() {
     let mut f = converged();
-    assert!(f.fleet(VehicleAction::Hold).is_empty());
-    f.run_for(4.0);
-    assert!(
-        phases(&f).iter().all(|p| *p == Phase::Holding),
-        "{:?}",
-        phases(&f)
-    );
+    hold_fleet(&mut f);
     let t = f.t_law_s().unwrap();
     let spec = |f: &LockstepFlight, preset| {
         let current = f.controller.plan().offsets.current(t);

@@ -555,52 +555,61 @@ impl Machine {
     /// the switch is not retried over it. Returns whether it took the vehicle out.
     fn pilot_took_handover(&mut self, now_s: f64, hb: &Heartbeat, out: &mut Vec<Action>) -> bool {
         let mode = (hb.main_mode, hb.sub_mode);
-        let ours = self.ours(now_s, hb);
-        match self.handover_mode {
-            _ if hb.in_mode(Mode::Offboard) || ours => {
-                self.handover_mode = Some(mode);
-                false
-            }
-            None => {
-                self.handover_mode = Some(mode);
-                false
-            }
-            Some(m0) if m0 == mode => false,
-            Some(_) => {
-                let name = hb.mode_name;
-                out.push(Action::Emit(EventKind::Holding {
-                    reason: format!(
-                        "its mode was changed to {name} while the service was taking it into \
-                         OFFBOARD: held until the operator resumes it"
-                    ),
-                    cause: HoldCause::Pilot,
-                }));
-                self.answer(
-                    out,
-                    false,
-                    Some(format!(
-                        "the vehicle's mode was changed to {name} by a pilot or its failsafe"
-                    )),
-                );
-                self.hold(now_s, HoldCause::Pilot, false, out);
-                true
-            }
+        if self.handover_mode.is_none() || hb.in_mode(Mode::Offboard) || self.ours(now_s, hb) {
+            self.handover_mode = Some(mode);
+            return false;
         }
+        if self.handover_mode == Some(mode) {
+            return false;
+        }
+        let name = hb.mode_name;
+        self.held_for_pilot(
+            now_s,
+            format!(
+                "its mode was changed to {name} while the service was taking it into OFFBOARD: \
+                 held until the operator resumes it"
+            ),
+            Some(format!(
+                "the vehicle's mode was changed to {name} by a pilot or its failsafe"
+            )),
+            out,
+        );
+        true
     }
 
-    /// The heartbeat shows the mode this machine asked for within [`CONFIRM_S`].
+    /// Held for the pilot, with the event's reason and, to an order waiting, `answer`.
+    fn held_for_pilot(
+        &mut self,
+        now_s: f64,
+        reason: String,
+        answer: Option<String>,
+        out: &mut Vec<Action>,
+    ) {
+        out.push(Action::Emit(EventKind::Holding {
+            reason,
+            cause: HoldCause::Pilot,
+        }));
+        if answer.is_some() {
+            self.answer(out, false, answer);
+        }
+        self.hold(now_s, HoldCause::Pilot, false, out);
+    }
+
+    /// The switch out of OFFBOARD this machine asked for within [`CONFIRM_S`], if any.
+    fn own_switch(&self, now_s: f64) -> Option<Mode> {
+        self.own_mode
+            .filter(|&(m, at_s)| m != Mode::Offboard && now_s - at_s < CONFIRM_S)
+            .map(|(m, _)| m)
+    }
+
+    /// The heartbeat shows that switch.
     fn ours(&self, now_s: f64, hb: &Heartbeat) -> bool {
-        self.own_mode.is_some_and(|(m, at_s)| {
-            m != Mode::Offboard && hb.in_mode(m) && now_s - at_s < CONFIRM_S
-        })
+        self.own_switch(now_s).is_some_and(|m| hb.in_mode(m))
     }
 
-    /// A switch out of OFFBOARD this machine asked for within [`CONFIRM_S`] that the heartbeat
-    /// does not show yet.
+    /// That switch is not shown yet.
     fn own_switch_pending(&self, now_s: f64, hb: &Heartbeat) -> bool {
-        self.own_mode.is_some_and(|(m, at_s)| {
-            m != Mode::Offboard && !hb.in_mode(m) && now_s - at_s < CONFIRM_S
-        })
+        self.own_switch(now_s).is_some_and(|m| !hb.in_mode(m))
     }
 
     fn hold(&mut self, now_s: f64, cause: HoldCause, seen_offboard: bool, out: &mut Vec<Action>) {
@@ -854,21 +863,17 @@ impl Machine {
                     // after the acceptance that shows another mode (the one it was in, say) is a
                     // pilot's or its failsafe's switch back, not a slow one of ours.
                     let name = h.mode_name;
-                    out.push(Action::Emit(EventKind::Holding {
-                        reason: format!(
+                    self.held_for_pilot(
+                        now,
+                        format!(
                             "OFFBOARD was accepted, then the vehicle showed {name}: a pilot or its \
                              failsafe took it; held until the operator resumes it"
                         ),
-                        cause: HoldCause::Pilot,
-                    }));
-                    self.answer(
-                        out,
-                        false,
                         Some(format!(
                             "the vehicle was switched to {name} by a pilot or its failsafe"
                         )),
+                        out,
                     );
-                    self.hold(now, HoldCause::Pilot, false, out);
                 } else if now >= until_s {
                     self.fail_attempt(
                         now,
@@ -910,17 +915,13 @@ impl Machine {
             }
             State::Ready | State::Flying { .. } if hb.is_some() && !offboard => {
                 let mode = hb.map_or("-", |h| h.mode_name);
-                out.push(Action::Emit(EventKind::Holding {
-                    reason: format!(
+                self.held_for_pilot(
+                    now,
+                    format!(
                         "left OFFBOARD: the vehicle is in {mode}; held until the operator resumes it"
                     ),
-                    cause: HoldCause::Pilot,
-                }));
-                self.hold(now, HoldCause::Pilot, false, out);
-                self.answer(
-                    out,
-                    false,
                     Some(format!("the vehicle left OFFBOARD ({mode})")),
+                    out,
                 );
             }
             State::Flying { since_s } => {
@@ -938,14 +939,15 @@ impl Machine {
             State::Lost if fresh && hb.is_some() => {
                 let mode = hb.map_or("-", |h| h.mode_name);
                 out.push(Action::Emit(EventKind::Back));
-                out.push(Action::Emit(EventKind::Holding {
-                    reason: format!(
+                self.held_for_pilot(
+                    now,
+                    format!(
                         "came back out of OFFBOARD (in {mode}: its failsafe or a pilot took it); \
                          held until the operator resumes it"
                     ),
-                    cause: HoldCause::Pilot,
-                }));
-                self.hold(now, HoldCause::Pilot, false, out);
+                    None,
+                    out,
+                );
             }
             State::Lost => {}
             State::Holding {
