@@ -26,8 +26,12 @@ use vehicle_sim::SimConfig;
 
 const FLIGHT_S: f64 = 20.0;
 
+/// A directory of its own per call: the tests run in parallel threads of one process, and a
+/// key file shared between them could be read while another rewrites it (empty, seen once).
 fn temp_dir(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("gcs-signing-{name}-{}", std::process::id()));
+    static NEXT: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+    let k = NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let dir = std::env::temp_dir().join(format!("gcs-signing-{name}-{}-{k}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     dir
 }
