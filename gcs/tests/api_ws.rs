@@ -23,6 +23,12 @@ type Ws =
 
 const NAMES: [&str; 4] = ["uav1", "uav2", "uav3", "uav4"];
 
+/// The tick-jitter test measures the control tick against a baseline of itself, so it flies
+/// alone: the other flights of this file (one with stuck clients of its own at 100 Hz) take
+/// this shared, the jitter test exclusively. Run beside them, their load during its window B
+/// and not during A or A' moved its p99 from about 1 ms to 4.6 ms in CI.
+static QUIET: tokio::sync::RwLock<()> = tokio::sync::RwLock::const_new(());
+
 async fn connect(api: &Api) -> Ws {
     let (ws, resp) = tokio_tungstenite::connect_async(format!("ws://{}/api/ws", api.addr))
         .await
@@ -73,6 +79,7 @@ async fn until_event(ws: &mut Ws, kind: &str, timeout: Duration, last_id: &mut u
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_websocket_says_hello_then_streams_snapshots_at_ws_rate_hz() {
+    let _machine = QUIET.read().await;
     let mut cfg = demo_config_ephemeral();
     cfg.ws_rate_hz = 20.0;
     let f = start(cfg, |_| {}).await;
@@ -155,6 +162,7 @@ async fn the_websocket_says_hello_then_streams_snapshots_at_ws_rate_hz() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn changes_made_over_http_arrive_on_the_websocket_as_events() {
+    let _machine = QUIET.read().await;
     let mut cfg = demo_config_ephemeral();
     cfg.ws_rate_hz = 10.0;
     let f = start(cfg, |_| {}).await;
@@ -414,6 +422,7 @@ impl Drop for Sampler {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn clients_that_never_read_do_not_delay_the_control_tick() {
+    let _alone = QUIET.write().await;
     let mut cfg = demo_config_ephemeral();
     // The fastest accepted: the stuck clients' queues fill (about 1.6 MB of kernel buffers on
     // loopback) within the window, so the window covers their sends blocking, not just queueing.
@@ -507,6 +516,7 @@ async fn clients_that_never_read_do_not_delay_the_control_tick() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_client_whose_send_stays_blocked_over_2_s_is_disconnected() {
+    let _machine = QUIET.read().await;
     const RATE_HZ: f64 = 100.0;
     let mut cfg = demo_config_ephemeral();
     // At 100 Hz a stuck client's kernel buffers (about 1.6 MB on loopback) fill in seconds.

@@ -61,6 +61,73 @@ fn real_and_nan_velocity_fields_fly_identical_trajectories_in_lockstep() {
     assert!(fe_real < 0.05, "formation error {fe_real} m");
 }
 
+/// Over a lossy link the vehicles reach OFFBOARD seconds apart (a lost command is retried), and
+/// the paper's vehicles, released from Table I's start when they enter OFFBOARD, drift with
+/// Table I's velocities until the last one is there and the formation engages. Engaged then
+/// with `θ = 0`, the whole error drove `θ̈` and tipped uav2 to 84° here within a second, and
+/// past 90° over UDP with loss (the guard held it and left uav4 alone:
+/// `converges_with_ten_percent_loss…` failed about half its runs when its arming went so). Every engagement now starts with each vehicle's error in
+/// `θ` (docs/design.md §8): no vehicle tilts past the guard's default 60°, and the formation
+/// forms.
+#[test]
+fn a_fleet_that_enters_offboard_seconds_apart_engages_without_tipping_over() {
+    let mut sim = SimConfig::paper(4).unwrap();
+    sim.ready_delay_s = 0.2;
+    let mut f = LockstepFlight::new(demo_config_ephemeral(), sim);
+    while !(0..4).all(|j| f.controller.phase(j) == Phase::Warmup) {
+        assert!(f.sim.t_s() < 10.0, "{:?}", f.controller.phases());
+        f.step();
+    }
+    let arm_at = |f: &mut LockstepFlight, j: usize| {
+        f.sim
+            .arm_offboard(j)
+            .expect("warmed up: OFFBOARD is available");
+    };
+    for _ in 0..10 {
+        f.step();
+    }
+    arm_at(&mut f, 1);
+    arm_at(&mut f, 2);
+    let late = f.sim.t_s() + 3.0;
+    while f.sim.t_s() < late {
+        f.step();
+    }
+    arm_at(&mut f, 0);
+    arm_at(&mut f, 3);
+    while !f.controller.phases().iter().all(|p| *p == Phase::Flying) {
+        assert!(f.sim.t_s() < late + 5.0, "{:?}", f.controller.phases());
+        f.step();
+    }
+    let fe_engaged = f.formation_error_m();
+    let mut worst = (0.0f64, 0usize);
+    f.run_until(30.0, |f| {
+        for (j, t) in f.truth().iter().enumerate() {
+            let tilt = (t.q * nalgebra::Vector3::z())
+                .z
+                .clamp(-1.0, 1.0)
+                .acos()
+                .to_degrees();
+            if tilt > worst.0 {
+                worst = (tilt, j);
+            }
+        }
+    });
+    let fe = f.formation_error_m();
+    eprintln!(
+        "engaged {:.1} m from the formation; largest tilt {:.1}° (uav{}); formation error at 30 s {fe:.4} m",
+        fe_engaged,
+        worst.0,
+        worst.1 + 1
+    );
+    assert!(worst.0 < 60.0, "uav{} tilted {:.1}°", worst.1 + 1, worst.0);
+    assert!(
+        f.controller.phases().iter().all(|p| *p == Phase::Flying),
+        "{:?}",
+        f.controller.phases()
+    );
+    assert!(fe < 0.05, "formation error {fe} m");
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn paper_scenario_converges_over_udp_in_real_time() {
     let cfg = demo_config_ephemeral();
@@ -93,8 +160,15 @@ async fn converges_with_ten_percent_loss_and_20_ms_latency_each_way() {
     let (fe, ve) = final_errors(&s, &ALL);
     eprintln!("10 % loss, 20 ms each way: formation {fe:.4} m, velocity {ve:.4} m/s");
     // Looser than the clean run: 40 ms of round-trip delay and lost setpoints cost some accuracy.
-    assert!(fe < 0.15, "formation error {fe} m");
-    assert!(ve < 0.15, "velocity error {ve} m/s");
+    let why = || {
+        format!(
+            "phases {:?}; events {:#?}",
+            f.service.phases(),
+            f.service.shared.events.history()
+        )
+    };
+    assert!(fe < 0.15, "formation error {fe} m: {}", why());
+    assert!(ve < 0.15, "velocity error {ve} m/s: {}", why());
     f.service.stop().await;
 }
 

@@ -403,8 +403,12 @@ fn with_uniform_edges(cfg: &mut Config, k: f64) {
 }
 
 /// config/demo.toml (Table I, 50 Hz) against the paper airframe with every edge at `k`, from
-/// Table I's initial positions: the worst formation error over law time 30-60 s (an unstable
-/// formation mode grows into bursts of metres that the thrust and rate limits cut short).
+/// Table I's initial positions, kicked at law time 10 s by a 1 m jump of uav2's position
+/// estimate for 0.5 s (the service engages with each vehicle's error in `θ`, docs/design.md §8,
+/// so the start alone barely excites the formation modes): the worst formation error over law
+/// time 30-60 s. A stable formation is back on the reference's floor by then; an unstable mode
+/// grows from the kick until the thrust and rate limits cut it short, into an oscillation that
+/// does not decay.
 fn fly_paper_square(k: f64) -> f64 {
     let mut cfg = support::demo_config_ephemeral();
     with_uniform_edges(&mut cfg, k);
@@ -412,6 +416,10 @@ fn fly_paper_square(k: f64) -> f64 {
     sim.ready_delay_s = 0.2;
     let mut f = support::lockstep::LockstepFlight::new(cfg, sim);
     f.engage(5.0);
+    f.run_until(10.0, |_| {});
+    f.downlink.position_jump_m[1] = nalgebra::Vector3::new(1.0, 0.0, 0.0);
+    f.run_until(10.5, |_| {});
+    f.downlink.position_jump_m[1] = nalgebra::Vector3::zeros();
     let mut worst: f64 = 0.0;
     f.run_until(60.0, |f| {
         if f.t_law_s().unwrap() > 30.0 {
@@ -423,11 +431,12 @@ fn fly_paper_square(k: f64) -> f64 {
 
 /// With Table I's gains at 50 Hz the formation modes of Table I's graph (couplings k, 3k and 4k
 /// for every edge at k) go unstable where the linearisation with the paper airframe's own plant
-/// says (k ≈ 16): 15 % below, the flight converges; 15 % above, it diverges. The service's check,
+/// says (k ≈ 16): 15 % below, a kicked flight settles back; 15 % above, the kick grows into an
+/// oscillation the saturations bound. The service's check,
 /// with its own plant (PX4 SIH's, slower) and margin, accepts a third of that, and what it
 /// accepts flies.
 #[test]
-fn edge_weights_converge_below_the_predicted_onset_and_diverge_above_it() {
+fn edge_weights_settle_below_the_predicted_onset_and_oscillate_above_it() {
     let cfg = support::demo_config_ephemeral();
     let spec = &vehicle_sim::SimConfig::paper(N).unwrap().vehicles[0];
     let plant = sim_plant(spec, 0.5, 0.7);
@@ -452,7 +461,12 @@ fn edge_weights_converge_below_the_predicted_onset_and_diverge_above_it() {
         inside < 0.05,
         "below the onset the square holds: {inside} m"
     );
-    assert!(outside > 1.0, "above the onset it diverges: {outside} m");
+    // Above, the kick grows into an oscillation several times the stable flight's floor (about
+    // 0.1 m against 0.017 m when measured); it is bounded by the saturations, not by decay.
+    assert!(
+        outside > 4.0 * inside,
+        "above the onset the kick does not die out: {outside} m against {inside} m below"
+    );
 
     // The check: every edge scaled together, the bound it names passes and 2 % more does not.
     let mut strong = cfg.clone();

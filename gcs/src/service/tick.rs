@@ -599,9 +599,8 @@ impl Controller {
             .filter(|&j| self.machines[j].in_law() && !self.in_law[j])
             .collect();
         if !engaging.is_empty() {
-            let first = !self.flew.iter().any(|f| *f);
             let placed = self.in_law.clone();
-            self.engage_states(&engaging, &placed, first, self.t_law_s);
+            self.engage_states(&engaging, &placed, self.t_law_s);
             for &j in &engaging {
                 self.flew[j] = true;
             }
@@ -619,65 +618,62 @@ impl Controller {
         }
     }
 
-    /// Engagement states for `js` (docs/design.md §8). The formation's very first engagement
-    /// is the paper's: `θ = 0`, so the whole formation error drives `θ̈`. Any later one (a
-    /// rejoin, a fleet resume, a stall) puts the vehicle's error from its place in the
-    /// formation into `θ` instead, where the law's saturations bound what it asks for: with
-    /// `θ = 0`, a vehicle tens of metres from its place has a `θ̈`, and so a `u̇`, of hundreds
-    /// of m/s², and (27)'s coupling of `u` into the body rates tips it over. Its place is
-    /// where its neighbours already in the law (`placed`) put it, `ξ_k + δ_j − δ_k` weighted
-    /// by the edges; vehicles with no such neighbour are fitted to the formation as a group
-    /// (their mean position less offset).
-    /// `t` is the law time the states start at, s.
-    fn engage_states(&mut self, js: &[usize], placed: &[bool], first: bool, t: f64) {
+    /// Engagement states for `js` (docs/design.md §8). Every engagement, the formation's first
+    /// included, puts the vehicle's error from its place in the formation into `θ`, where the
+    /// law's saturations bound what it asks for: with `θ = 0` the whole formation error drives
+    /// `θ̈` through the formation sum, a vehicle metres from its place gets a `u̇` of tens to
+    /// hundreds of m/s², and (27)'s coupling of `u` into the body rates tips it over (Table I's
+    /// start over a lossy link: uav2 past 90° within a second). Its place is where its
+    /// neighbours already in the law (`placed`) put it, `ξ_k + δ_j − δ_k` weighted by the
+    /// edges; vehicles with no such neighbour are fitted to the formation as a group (their
+    /// mean position less offset).
+    fn engage_states(&mut self, js: &[usize], placed: &[bool], t: f64) {
         let mut xi: Vec<Option<V3>> = (0..self.states.len())
             .map(|k| placed[k].then(|| self.meas[k].p_m - self.states[k].theta))
             .collect();
-        if !first {
-            let offsets = self.plan.offsets.current(t);
-            let graph = self.law.graph();
-            let mut progress = true;
-            while progress {
-                progress = false;
-                for &j in js {
-                    if xi[j].is_some() {
-                        continue;
+        let offsets = self.plan.offsets.current(t);
+        let graph = self.law.graph();
+        let mut progress = true;
+        while progress {
+            progress = false;
+            for &j in js {
+                if xi[j].is_some() {
+                    continue;
+                }
+                let (mut sum, mut w) = (V3::zeros(), 0.0);
+                for &(k, kjk) in graph.neighbours(j) {
+                    if let Some(xk) = xi[k] {
+                        sum += (xk + offsets[j] - offsets[k]) * kjk;
+                        w += kjk;
                     }
-                    let (mut sum, mut w) = (V3::zeros(), 0.0);
-                    for &(k, kjk) in graph.neighbours(j) {
-                        if let Some(xk) = xi[k] {
-                            sum += (xk + offsets[j] - offsets[k]) * kjk;
-                            w += kjk;
-                        }
-                    }
-                    if w > 0.0 {
-                        xi[j] = Some(sum / w);
-                        progress = true;
-                    }
+                }
+                if w > 0.0 {
+                    xi[j] = Some(sum / w);
+                    progress = true;
                 }
             }
-            let rest: Vec<usize> = js.iter().copied().filter(|&j| xi[j].is_none()).collect();
-            if !rest.is_empty() {
-                let mean = rest
-                    .iter()
-                    .map(|&k| self.meas[k].p_m - offsets[k])
-                    .sum::<V3>()
-                    / rest.len() as f64;
-                let slots: Vec<V3> = rest.iter().map(|&k| offsets[k]).collect();
-                let centre = inside_envelope(&self.cfg.safety, mean, &slots);
-                for &j in &rest {
-                    xi[j] = Some(centre + offsets[j]);
-                }
+        }
+        let rest: Vec<usize> = js.iter().copied().filter(|&j| xi[j].is_none()).collect();
+        if !rest.is_empty() {
+            let mean = rest
+                .iter()
+                .map(|&k| self.meas[k].p_m - offsets[k])
+                .sum::<V3>()
+                / rest.len() as f64;
+            let slots: Vec<V3> = rest.iter().map(|&k| offsets[k]).collect();
+            let centre = inside_envelope(&self.cfg.safety, mean, &slots);
+            for &j in &rest {
+                xi[j] = Some(centre + offsets[j]);
             }
         }
         for &j in js {
             let p = self.meas[j].p_m;
+            // Every vehicle engaging has a place by now: from its neighbours, or the group's.
+            let x = xi[j].unwrap_or(p);
             let mut s = CtrlState::engage(&p);
-            if let (false, Some(x)) = (first, xi[j]) {
-                s.theta = p - x;
-                s.psi = x;
-                s.xi_hat = x;
-            }
+            s.theta = p - x;
+            s.psi = x;
+            s.xi_hat = x;
             s.obs.v_hat = self.plan.vehicle_reference(j, t).v;
             self.states[j] = s;
         }
@@ -757,7 +753,7 @@ impl Controller {
         if stalled && h > 0.0 {
             let all: Vec<usize> = (0..self.states.len()).filter(|&j| self.in_law[j]).collect();
             let none = vec![false; self.states.len()];
-            self.engage_states(&all, &none, false, t0 + h);
+            self.engage_states(&all, &none, t0 + h);
             self.step_once(t0 + h, 0.0);
             return true;
         }
