@@ -26,14 +26,30 @@ use vehicle_sim::SimConfig;
 
 const FLIGHT_S: f64 = 20.0;
 
-/// A directory of its own per call: the tests run in parallel threads of one process, and a
-/// key file shared between them could be read while another rewrites it (empty, seen once).
-fn temp_dir(name: &str) -> PathBuf {
+/// A directory of its own per call, removed when dropped: the tests run in parallel threads of
+/// one process, and a key file shared between them could be read while another rewrites it
+/// (empty, seen once).
+struct TempDir(PathBuf);
+
+impl std::ops::Deref for TempDir {
+    type Target = std::path::Path;
+    fn deref(&self) -> &std::path::Path {
+        &self.0
+    }
+}
+
+impl Drop for TempDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+fn temp_dir(name: &str) -> TempDir {
     static NEXT: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
     let k = NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
     let dir = std::env::temp_dir().join(format!("gcs-signing-{name}-{}-{k}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
-    dir
+    TempDir(dir)
 }
 
 /// A key file of `key` (64 hex digits) in `dir` that only its owner may read, as both sides
@@ -56,13 +72,17 @@ fn flight(key: Option<&SigningKey>) -> LockstepFlight {
     let mut cfg: Config = demo_config_ephemeral();
     let mut sim = SimConfig::paper(4).unwrap();
     sim.ready_delay_s = 0.2;
-    if let Some(k) = key {
+    let dir = key.map(|k| {
         for v in &mut cfg.vehicles {
             v.signing_key = Some(k.clone());
         }
-        sim.signing.key_file = Some(key_file_in(&temp_dir("flight"), "fleet.key", k));
-    }
+        let dir = temp_dir("flight");
+        sim.signing.key_file = Some(key_file_in(&dir, "fleet.key", k));
+        dir
+    });
     let mut f = LockstepFlight::new(cfg, sim);
+    // The simulator read its key when it was built.
+    drop(dir);
     f.engage(5.0);
     f
 }
