@@ -1,12 +1,14 @@
 //! The comparison of docs/stability.md §4: where the linearisation of `gcs::law::stability`
 //! puts the onsets of instability, with vehicle-sim's own plants and with the check's, against
 //! lockstep flights on either side. Run:
-//! `cargo run --release -p gcs --example stability_flights` (about two minutes).
+//! `cargo run --release -p gcs --example stability_flights` (a few seconds).
 //!
 //! Each flight is the service's control tick in lockstep with vehicle-sim
 //! (gcs/tests/support/lockstep.rs): Table I's square from its initial positions on the paper
 //! airframe at 50 Hz (config/demo.toml), or config/px4-sitl.toml's formation hovering on the
-//! px4-sih airframe, for 60 s of law time.
+//! px4-sih airframe, for 60 s of law time, kicked at 10 s by a 1 m jump of uav2's position
+//! estimate for 0.5 s: the service engages with each vehicle's error in `θ`
+//! (docs/design.md §8), which excites the formation modes far less than a kick does.
 
 #[path = "../tests/support/mod.rs"]
 mod support;
@@ -77,6 +79,10 @@ fn uniform(cfg: &mut Config, k: f64) {
 fn fly(cfg: Config, sim: SimConfig) -> (f64, f64) {
     let mut f = LockstepFlight::new(cfg, sim);
     f.engage(5.0);
+    f.run_until(10.0, |_| {});
+    f.downlink.position_jump_m[1] = nalgebra::Vector3::new(1.0, 0.0, 0.0);
+    f.run_until(10.5, |_| {});
+    f.downlink.position_jump_m[1] = nalgebra::Vector3::zeros();
     let (mut fe, mut yaw): (f64, f64) = (0.0, 0.0);
     f.run_until(60.0, |f| {
         let t = f.t_law_s().unwrap();
