@@ -320,6 +320,8 @@ pub enum LawError {
     ObserverInTorqueMode,
     #[error("the law's worker threads: {0}")]
     Threads(String),
+    #[error("vehicle {vehicle} is not in the law, or its step is not under way")]
+    NotStepped { vehicle: usize },
 }
 
 /// The formation law with its scratch space.
@@ -357,6 +359,8 @@ pub struct FormationLaw {
     pool: Option<Arc<ThreadPool>>,
     /// From how many vehicles on the pool is used.
     parallel_min_vehicles: usize,
+    /// The length of the per-vehicle step under way, s.
+    step_s: f64,
 }
 
 /// From how many vehicles on [`FormationLaw::set_threads`] takes effect unless
@@ -425,6 +429,7 @@ impl FormationLaw {
             flown_thrust_n: vec![f64::NAN; n],
             pool: None,
             parallel_min_vehicles: PARALLEL_MIN_VEHICLES,
+            step_s: 0.0,
         })
     }
 
@@ -844,6 +849,208 @@ impl FormationLaw {
         }
         self.acc = next;
         r
+    }
+}
+
+/// A rate-mode step of one vehicle alone ([`FormationLaw::begin_vehicle_step`]): how far it is.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct VehicleStep {
+    vehicle: usize,
+    /// RK4 stages integrated (0..=4); 5 once the new state is committed.
+    done: usize,
+}
+
+impl VehicleStep {
+    pub fn vehicle(&self) -> usize {
+        self.vehicle
+    }
+
+    /// Exchanges of `ξ` the step still needs: one per RK4 stage, then the new state's.
+    pub fn remaining_exchanges(&self) -> usize {
+        VEHICLE_STEP_EXCHANGES - self.done
+    }
+}
+
+/// Exchanges of `ξ` with the neighbours in one per-vehicle step: each of the four RK4 stages
+/// reads the neighbours' `ξ` of the same stage in (13), and the evaluation at the new state
+/// reads theirs at the new state.
+pub const VEHICLE_STEP_EXCHANGES: usize = 5;
+
+/// The per-vehicle form of [`FormationLaw::step_rate`] for the decentralised mode: vehicle `j`
+/// steps from its own measurement and state and its neighbours' `ξ_k` only, which is all the
+/// paper's law (13) couples it by in rate mode. The formation step is one RK4 over the whole
+/// formation, so each of its stages reads the neighbours' `ξ` of that same stage; a per-vehicle
+/// step gives the same bits only if it gets those, hence [`VEHICLE_STEP_EXCHANGES`] exchanges
+/// per step. A neighbour whose `ξ` is missing at an exchange is left out of that stage's sum,
+/// as an inactive neighbour is.
+///
+/// Only entry `j` of `meas` and `states` is read or written; the other entries may hold
+/// anything. The law's other vehicles' scratch entries are left as they are.
+impl FormationLaw {
+    /// Starts a step of vehicle `j` by `dt_s` from law time `t_s`: samples the plan and returns
+    /// `ξ_j` of the first RK4 stage, to be sent to the neighbours.
+    pub fn begin_vehicle_step<P: Plan + ?Sized>(
+        &mut self,
+        j: usize,
+        t_s: f64,
+        dt_s: f64,
+        plan: &P,
+        meas: &[Measurement],
+        states: &[CtrlState],
+    ) -> Result<(VehicleStep, V3), LawError> {
+        self.check_lengths(meas, states)?;
+        if j >= self.len() || !self.active[j] {
+            return Err(LawError::NotStepped { vehicle: j });
+        }
+        self.step_s = dt_s;
+        for (i, t) in [t_s, t_s + 0.5 * dt_s].into_iter().enumerate() {
+            self.stage_offsets[i].copy_from_slice(self.graph.offsets());
+            plan.sample_into(t, &mut self.stage_refs[i], &mut self.stage_offsets[i]);
+        }
+        self.sample_plan(plan, t_s + dt_s);
+        self.z_body[j] = meas[j].q.rot().row(2).transpose();
+        self.xi[j] = meas[j].p_m - states[j].theta;
+        Ok((VehicleStep { vehicle: j, done: 0 }, self.xi[j]))
+    }
+
+    /// One exchange of `step`: `neighbour_xi[i]` is the `ξ` of the `i`-th neighbour of
+    /// [`FormationGraph::neighbours`] at this exchange (`None`: not received). Returns `ξ_j` for
+    /// the next exchange, or `None` once the step is done: `states[j]` then holds the new state
+    /// and [`Self::evals`]`[j]` the setpoints for `t_s + dt_s`. Atomic as the formation step:
+    /// `states[j]` changes only when the last exchange succeeds.
+    pub fn advance_vehicle_step(
+        &mut self,
+        step: &mut VehicleStep,
+        meas: &[Measurement],
+        states: &mut [CtrlState],
+        neighbour_xi: &[Option<V3>],
+    ) -> Result<Option<V3>, LawError> {
+        self.check_lengths(meas, states)?;
+        let j = step.vehicle;
+        let degree = self.graph.neighbours(j).len();
+        if neighbour_xi.len() != degree {
+            return Err(LawError::Length {
+                what: "neighbour ξ",
+                expected: degree,
+                got: neighbour_xi.len(),
+            });
+        }
+        if step.done >= VEHICLE_STEP_EXCHANGES {
+            return Err(LawError::NotStepped { vehicle: j });
+        }
+        // The neighbours' ξ where the formation step would read them; a missing one is out of
+        // this exchange's sums, and the mask is restored before returning.
+        let mask: Vec<bool> = self
+            .graph
+            .neighbours(j)
+            .iter()
+            .map(|&(k, _)| self.active[k])
+            .collect();
+        for (&(k, _), xi) in self.graph.neighbours(j).iter().zip(neighbour_xi) {
+            match xi {
+                Some(xi) => self.xi[k] = *xi,
+                None => self.active[k] = false,
+            }
+        }
+        let r = self.vehicle_exchange(step, meas, states);
+        for (&(k, _), was) in self.graph.neighbours(j).iter().zip(mask.iter()) {
+            self.active[k] = *was;
+        }
+        r
+    }
+
+    fn vehicle_exchange(
+        &mut self,
+        step: &mut VehicleStep,
+        meas: &[Measurement],
+        states: &mut [CtrlState],
+    ) -> Result<Option<V3>, LawError> {
+        let j = step.vehicle;
+        let h = self.step_s;
+        let one = j..j + 1;
+        if step.done < 4 {
+            let s = step.done;
+            let stage_scales = [0.0, 0.5 * h, 0.5 * h, h];
+            let weights = [h / 6.0, h / 3.0, h / 3.0, h / 6.0];
+            let (refs, offsets) = match s {
+                0 => (&self.stage_refs[0], &self.stage_offsets[0]),
+                1 | 2 => (&self.stage_refs[1], &self.stage_offsets[1]),
+                _ => (&self.refs, &self.offsets),
+            };
+            let ctx = Ctx {
+                graph: &self.graph,
+                gains: &self.gains,
+                models: &self.models,
+                observer: self.observer.as_ref(),
+                active: &self.active,
+                refs,
+                offsets,
+                flown_thrust_n: &self.flown_thrust_n,
+                meas,
+                elapsed_s: stage_scales[s],
+                step_s: h,
+            };
+            let rk = RkStage {
+                states,
+                xi: &self.xi,
+                z_body: &self.z_body,
+                weight: weights[s],
+                next_scale: stage_scales.get(s + 1).copied(),
+                last: if s == 0 { Some(&self.evals) } else { None },
+            };
+            rk_stage_block(
+                &ctx,
+                &rk,
+                j,
+                &mut self.acc[one.clone()],
+                &mut self.stage[one.clone()],
+                &mut self.xi_next[one],
+            )?;
+            step.done += 1;
+            if step.done < 4 {
+                self.xi[j] = self.xi_next[j];
+                return Ok(Some(self.xi[j]));
+            }
+            if !self.acc[j].is_finite() {
+                return Err(LawError::NonFinite { vehicle: j });
+            }
+            self.xi[j] = meas[j].p_m - self.acc[j].theta;
+            return Ok(Some(self.xi[j]));
+        }
+        let old = states[j];
+        states[j] = self.acc[j];
+        let ctx = Ctx {
+            graph: &self.graph,
+            gains: &self.gains,
+            models: &self.models,
+            observer: self.observer.as_ref(),
+            active: &self.active,
+            refs: &self.refs,
+            offsets: &self.offsets,
+            flown_thrust_n: &self.flown_thrust_n,
+            meas,
+            elapsed_s: h,
+            step_s: h,
+        };
+        let r = evaluate_block(
+            &ctx,
+            OutputMode::Rate,
+            states,
+            &self.xi,
+            j,
+            &mut self.evals[one.clone()],
+            &mut self.chi_t_omega[one.clone()],
+            &mut self.z_lv[one],
+        );
+        if let Err(e) = r {
+            states[j] = old;
+            return Err(e);
+        }
+        self.flown_thrust_n[j] = self.evals[j]
+            .thrust_n
+            .clamp(0.0, self.models[j].thrust_max_n);
+        step.done = VEHICLE_STEP_EXCHANGES;
+        Ok(None)
     }
 }
 

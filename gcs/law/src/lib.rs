@@ -29,6 +29,7 @@ pub mod translational;
 pub use disturbance::{DisturbanceModel, ObserverConfig, ObserverState};
 pub use formation::{
     Common, CtrlState, Eval, FormationLaw, LawError, Measurement, OutputMode, Plan, VehicleModel,
+    VehicleStep, VEHICLE_STEP_EXCHANGES,
 };
 pub use gains::{GainReport, Gains};
 pub use graph::{Edge, FormationGraph, GraphError};
