@@ -12,7 +12,10 @@
 //! - [`api`]: the HTTP/WebSocket API and the embedded dashboard.
 //! - [`replay`]: `gcs replay`: a recording served through the same API, read-only.
 //! - [`cli`]: the `gcs` subcommands.
+//! - [`agent`]: the decentralised mode: one vehicle's law state, its exchange with the
+//!   neighbours (in memory, over Zenoh).
 
+pub mod agent;
 pub mod api;
 pub mod cli;
 pub use gcs_law as law;

@@ -910,7 +910,13 @@ impl FormationLaw {
         self.sample_plan(plan, t_s + dt_s);
         self.z_body[j] = meas[j].q.rot().row(2).transpose();
         self.xi[j] = meas[j].p_m - states[j].theta;
-        Ok((VehicleStep { vehicle: j, done: 0 }, self.xi[j]))
+        Ok((
+            VehicleStep {
+                vehicle: j,
+                done: 0,
+            },
+            self.xi[j],
+        ))
     }
 
     /// One exchange of `step`: `neighbour_xi[i]` is the `ξ` of the `i`-th neighbour of
@@ -957,6 +963,79 @@ impl FormationLaw {
             self.active[k] = *was;
         }
         r
+    }
+
+    /// Evaluates vehicle `j` alone in rate mode at law time `t_s` (the first setpoints at
+    /// engagement, before any step), from its own entries and its neighbours' `ξ` at this
+    /// instant (`None`: not received, left out as in [`Self::advance_vehicle_step`]): what
+    /// [`Self::evaluate_plan`] gives vehicle `j`, to the bit.
+    pub fn evaluate_vehicle<P: Plan + ?Sized>(
+        &mut self,
+        j: usize,
+        t_s: f64,
+        plan: &P,
+        meas: &[Measurement],
+        states: &[CtrlState],
+        neighbour_xi: &[Option<V3>],
+    ) -> Result<(), LawError> {
+        self.check_lengths(meas, states)?;
+        if j >= self.len() || !self.active[j] {
+            return Err(LawError::NotStepped { vehicle: j });
+        }
+        let degree = self.graph.neighbours(j).len();
+        if neighbour_xi.len() != degree {
+            return Err(LawError::Length {
+                what: "neighbour ξ",
+                expected: degree,
+                got: neighbour_xi.len(),
+            });
+        }
+        self.sample_plan(plan, t_s);
+        let mask: Vec<bool> = self
+            .graph
+            .neighbours(j)
+            .iter()
+            .map(|&(k, _)| self.active[k])
+            .collect();
+        for (&(k, _), xi) in self.graph.neighbours(j).iter().zip(neighbour_xi) {
+            match xi {
+                Some(xi) => self.xi[k] = *xi,
+                None => self.active[k] = false,
+            }
+        }
+        self.xi[j] = meas[j].p_m - states[j].theta;
+        let one = j..j + 1;
+        let ctx = Ctx {
+            graph: &self.graph,
+            gains: &self.gains,
+            models: &self.models,
+            observer: self.observer.as_ref(),
+            active: &self.active,
+            refs: &self.refs,
+            offsets: &self.offsets,
+            flown_thrust_n: &self.flown_thrust_n,
+            meas,
+            elapsed_s: 0.0,
+            step_s: 0.0,
+        };
+        let r = evaluate_block(
+            &ctx,
+            OutputMode::Rate,
+            states,
+            &self.xi,
+            j,
+            &mut self.evals[one.clone()],
+            &mut self.chi_t_omega[one.clone()],
+            &mut self.z_lv[one],
+        );
+        for (&(k, _), was) in self.graph.neighbours(j).iter().zip(mask.iter()) {
+            self.active[k] = *was;
+        }
+        r?;
+        self.flown_thrust_n[j] = self.evals[j]
+            .thrust_n
+            .clamp(0.0, self.models[j].thrust_max_n);
+        Ok(())
     }
 
     fn vehicle_exchange(

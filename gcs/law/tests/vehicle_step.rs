@@ -3,13 +3,14 @@
 //! gets its neighbours' `ξ` at each of the five exchanges: on random graphs, states and
 //! measurements, with and without the disturbance estimate, with a per-vehicle plan, every f64
 //! of the new states and of the setpoints' evaluation is compared with `to_bits` over several
-//! steps, each vehicle stepped by a law of its own that sees no other vehicle's entries. A
+//! steps after a first evaluation (`evaluate_vehicle`, one exchange), each vehicle stepped by a
+//! law of its own that sees no other vehicle's entries. A
 //! neighbour missing at every exchange gives what the formation step gives with that neighbour
 //! out of the law.
 
 use gcs_law::{
     CtrlState, DisturbanceModel, Edge, FormationGraph, FormationLaw, Gains, Measurement,
-    ObserverConfig, ObserverState, Plan, Quat, RefSample, ReferenceKind, VehicleModel,
+    ObserverConfig, ObserverState, OutputMode, Plan, Quat, RefSample, ReferenceKind, VehicleModel,
     VEHICLE_STEP_EXCHANGES,
 };
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
@@ -201,6 +202,27 @@ fn compare(seed: u64, n: usize, chords: usize, observer: bool, out_of_law: Optio
         .collect();
     let missing = |_j: usize, k: usize| Some(k) == out_of_law;
     let dt_s = 0.02;
+    // The first setpoints, as at engagement: one evaluation, one exchange of ξ = p − θ.
+    central
+        .evaluate_plan(OutputMode::Rate, 2.98, &PerVehicle, &meas, &states)
+        .unwrap();
+    for &j in &stepped {
+        let mut mj = vec![garbage_meas; n];
+        mj[j] = meas[j];
+        let nb: Vec<Option<V3>> = g
+            .neighbours(j)
+            .iter()
+            .map(|&(k, _)| (!missing(j, k)).then(|| meas[k].p_m - states[k].theta))
+            .collect();
+        laws[j]
+            .evaluate_vehicle(j, 2.98, &PerVehicle, &mj, &own[j], &nb)
+            .unwrap();
+        assert_eq!(
+            bits(&own[j][j], &laws[j].evals()[j]),
+            bits(&states[j], &central.evals()[j]),
+            "seed {seed}, first evaluation, vehicle {j}"
+        );
+    }
     for step in 0..6 {
         let t_s = 3.0 + step as f64 * dt_s;
         central
@@ -213,7 +235,9 @@ fn compare(seed: u64, n: usize, chords: usize, observer: bool, out_of_law: Optio
                 m
             })
             .collect();
-        step_per_vehicle(&mut laws, &stepped, t_s, dt_s, &own_meas, &mut own, &missing);
+        step_per_vehicle(
+            &mut laws, &stepped, t_s, dt_s, &own_meas, &mut own, &missing,
+        );
         for &j in &stepped {
             assert_eq!(
                 bits(&own[j][j], &laws[j].evals()[j]),

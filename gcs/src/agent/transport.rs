@@ -1,0 +1,312 @@
+//! The neighbour-state transport: how a vehicle's law state reaches its neighbours. One trait,
+//! two implementations: [`MemoryBus`] for lockstep tests (delivery after a delay in law time,
+//! seeded loss, per receiver), and `ZenohTransport` (peer mode, explicit endpoints, no
+//! multicast scouting; cargo feature `zenoh`) for processes.
+//!
+//! The transport moves bytes; decoding, the fleet, neighbour and freshness checks are the
+//! receiver's ([`super::neighbours::Neighbours`]), so that both implementations are judged by
+//! the same code.
+
+use std::collections::VecDeque;
+use std::sync::{Arc, Mutex};
+
+use super::state::{self, FleetError, LawState};
+
+/// Why a transport could not be opened or could not publish.
+#[derive(Debug, thiserror::Error)]
+pub enum TransportError {
+    #[error("key: {0}")]
+    Key(#[from] FleetError),
+    #[error("encoding the law state: {0}")]
+    Encode(#[from] state::EncodeError),
+    #[error("zenoh: {0}")]
+    Zenoh(String),
+}
+
+/// Publishes this vehicle's law state and hands over what its neighbours published.
+pub trait StateTransport {
+    /// Publishes `msg` on this vehicle's key.
+    fn publish(&mut self, msg: &LawState) -> Result<(), TransportError>;
+    /// Hands every message received since the last call to `sink`, oldest first, as bytes.
+    fn poll(&mut self, sink: &mut dyn FnMut(&[u8]));
+}
+
+/// How one receiver's inbound messages are degraded on the in-memory bus.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Inbound {
+    /// Delivered this long (law time) after publication, s.
+    pub delay_s: f64,
+    /// Probability that a message is lost, 0..=1.
+    pub loss: f64,
+    /// Seed of the loss draws (deterministic runs).
+    pub seed: u64,
+}
+
+impl Inbound {
+    pub const PERFECT: Inbound = Inbound {
+        delay_s: 0.0,
+        loss: 0.0,
+        seed: 1,
+    };
+}
+
+#[derive(Debug)]
+struct Endpoint {
+    inbound: Inbound,
+    rng: u64,
+    /// (deliver at, bytes), in publication order; the delay is the same for all, so also in
+    /// delivery order.
+    queue: VecDeque<(f64, Vec<u8>)>,
+    /// Messages not lost (delivered or still on their way), and lost.
+    passed: u64,
+    lost: u64,
+}
+
+#[derive(Debug, Default)]
+struct Bus {
+    now_s: f64,
+    endpoints: Vec<Endpoint>,
+}
+
+/// An in-process bus in law time: every publication goes to every other endpoint (as a Zenoh
+/// subscription to the fleet's keys would), delayed and thinned per receiver. The test moves
+/// time on with [`MemoryBus::set_time`].
+#[derive(Debug, Clone, Default)]
+pub struct MemoryBus(Arc<Mutex<Bus>>);
+
+impl MemoryBus {
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// A new endpoint whose inbound messages are degraded as `inbound` says.
+    pub fn endpoint(&self, inbound: Inbound) -> MemoryTransport {
+        let mut bus = self.0.lock().expect("bus lock");
+        bus.endpoints.push(Endpoint {
+            inbound,
+            rng: inbound.seed.max(1),
+            queue: VecDeque::new(),
+            passed: 0,
+            lost: 0,
+        });
+        MemoryTransport {
+            bus: self.clone(),
+            index: bus.endpoints.len() - 1,
+            buf: Vec::new(),
+        }
+    }
+
+    /// Law time now, s: messages whose delivery time has come are handed over by `poll`.
+    pub fn set_time(&self, now_s: f64) {
+        self.0.lock().expect("bus lock").now_s = now_s;
+    }
+
+    /// (passed, lost) of endpoint `index`'s inbound messages so far: passed ones are delivered
+    /// or on their way.
+    pub fn counts(&self, index: usize) -> (u64, u64) {
+        let bus = self.0.lock().expect("bus lock");
+        let e = &bus.endpoints[index];
+        (e.passed, e.lost)
+    }
+}
+
+/// One vehicle's end of a [`MemoryBus`].
+#[derive(Debug)]
+pub struct MemoryTransport {
+    bus: MemoryBus,
+    index: usize,
+    buf: Vec<u8>,
+}
+
+impl MemoryTransport {
+    /// This endpoint's index on its bus (for [`MemoryBus::counts`]).
+    pub fn index(&self) -> usize {
+        self.index
+    }
+}
+
+/// xorshift64: a few lines, deterministic, enough for loss draws.
+fn next_unit(rng: &mut u64) -> f64 {
+    *rng ^= *rng << 13;
+    *rng ^= *rng >> 7;
+    *rng ^= *rng << 17;
+    (*rng >> 11) as f64 / (1u64 << 53) as f64
+}
+
+impl StateTransport for MemoryTransport {
+    fn publish(&mut self, msg: &LawState) -> Result<(), TransportError> {
+        self.buf.clear();
+        msg.encode_into(&mut self.buf)?;
+        let mut bus = self.bus.0.lock().expect("bus lock");
+        let now_s = bus.now_s;
+        for (i, e) in bus.endpoints.iter_mut().enumerate() {
+            if i == self.index {
+                continue;
+            }
+            if e.inbound.loss > 0.0 && next_unit(&mut e.rng) < e.inbound.loss {
+                e.lost += 1;
+                continue;
+            }
+            e.passed += 1;
+            e.queue
+                .push_back((now_s + e.inbound.delay_s, self.buf.clone()));
+        }
+        Ok(())
+    }
+
+    fn poll(&mut self, sink: &mut dyn FnMut(&[u8])) {
+        let mut bus = self.bus.0.lock().expect("bus lock");
+        let now_s = bus.now_s;
+        let e = &mut bus.endpoints[self.index];
+        // A tolerance of a nanosecond: a delay of a whole number of ticks arrives on its tick
+        // although law time is a sum of floating-point steps.
+        while e.queue.front().is_some_and(|(at, _)| *at <= now_s + 1e-9) {
+            let (_, bytes) = e.queue.pop_front().expect("front checked");
+            sink(&bytes);
+        }
+    }
+}
+
+#[cfg(feature = "zenoh")]
+/// Where a Zenoh peer listens and whom it connects to. Peer mode with multicast scouting off:
+/// every endpoint is explicit (`tcp/127.0.0.1:7447`), so nothing depends on the network
+/// allowing multicast; a real deployment connects every agent to a router (`zenohd`) instead.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct ZenohEndpoints {
+    pub listen: Vec<String>,
+    pub connect: Vec<String>,
+}
+
+#[cfg(feature = "zenoh")]
+/// A vehicle's Zenoh session: one publisher on its own key, one subscriber on the fleet's.
+pub struct ZenohTransport {
+    session: zenoh::Session,
+    publisher: zenoh::pubsub::Publisher<'static>,
+    subscriber:
+        zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
+    buf: Vec<u8>,
+}
+
+#[cfg(feature = "zenoh")]
+fn zerr(e: impl std::fmt::Display) -> TransportError {
+    TransportError::Zenoh(e.to_string())
+}
+
+#[cfg(feature = "zenoh")]
+impl ZenohTransport {
+    /// Opens a peer session and declares the publisher on `formation/<fleet>/<vehicle>/state`
+    /// and the subscriber on `formation/<fleet>/*/state`. Blocking (Zenoh's `wait`): call it
+    /// from a plain thread or a multi-threaded tokio runtime's blocking section.
+    pub fn open(
+        fleet: &str,
+        vehicle: &str,
+        endpoints: &ZenohEndpoints,
+    ) -> Result<Self, TransportError> {
+        use zenoh::Wait;
+        let own_key = state::state_key(fleet, vehicle)?;
+        let fleet_key = state::fleet_states_key(fleet)?;
+        let mut config = zenoh::Config::default();
+        let json = |v: &[String]| serde_json::to_string(v).expect("strings serialise");
+        for (key, value) in [
+            ("mode", "\"peer\"".to_string()),
+            ("scouting/multicast/enabled", "false".to_string()),
+            ("listen/endpoints", json(&endpoints.listen)),
+            ("connect/endpoints", json(&endpoints.connect)),
+        ] {
+            config.insert_json5(key, &value).map_err(zerr)?;
+        }
+        let session = zenoh::open(config).wait().map_err(zerr)?;
+        let publisher = session.declare_publisher(own_key).wait().map_err(zerr)?;
+        let subscriber = session.declare_subscriber(fleet_key).wait().map_err(zerr)?;
+        Ok(Self {
+            session,
+            publisher,
+            subscriber,
+            buf: Vec::new(),
+        })
+    }
+
+    /// Closes the session (its sockets and tasks).
+    pub fn close(self) -> Result<(), TransportError> {
+        use zenoh::Wait;
+        self.session.close().wait().map_err(zerr)
+    }
+}
+
+#[cfg(feature = "zenoh")]
+impl StateTransport for ZenohTransport {
+    fn publish(&mut self, msg: &LawState) -> Result<(), TransportError> {
+        use zenoh::Wait;
+        self.buf.clear();
+        msg.encode_into(&mut self.buf)?;
+        self.publisher.put(self.buf.as_slice()).wait().map_err(zerr)
+    }
+
+    fn poll(&mut self, sink: &mut dyn FnMut(&[u8])) {
+        while let Ok(Some(sample)) = self.subscriber.try_recv() {
+            sink(&sample.payload().to_bytes());
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::Vector3;
+
+    fn msg(vehicle: u16, seq: u64) -> LawState {
+        LawState {
+            fleet: "f".into(),
+            vehicle,
+            seq,
+            exchange: 0,
+            law_time_s: seq as f64 * 0.02,
+            sent_unix_ns: 0,
+            active: true,
+            xi_m: Vector3::new(1.0, 2.0, 3.0),
+            torque: None,
+        }
+    }
+
+    fn collect(t: &mut impl StateTransport) -> Vec<LawState> {
+        let mut got = Vec::new();
+        t.poll(&mut |b| got.push(LawState::decode(b).unwrap()));
+        got
+    }
+
+    #[test]
+    fn memory_bus_delivers_to_the_others_after_their_delay() {
+        let bus = MemoryBus::new();
+        let mut a = bus.endpoint(Inbound::PERFECT);
+        let mut b = bus.endpoint(Inbound {
+            delay_s: 0.04,
+            ..Inbound::PERFECT
+        });
+        a.publish(&msg(0, 1)).unwrap();
+        assert!(collect(&mut a).is_empty(), "not to itself");
+        assert!(collect(&mut b).is_empty(), "not before its delay");
+        b.publish(&msg(1, 1)).unwrap();
+        assert_eq!(collect(&mut a), vec![msg(1, 1)], "a's inbound is undelayed");
+        bus.set_time(0.02);
+        assert!(collect(&mut b).is_empty());
+        bus.set_time(0.04);
+        assert_eq!(collect(&mut b), vec![msg(0, 1)]);
+    }
+
+    #[test]
+    fn memory_bus_loses_the_fraction_it_is_told_to() {
+        let bus = MemoryBus::new();
+        let mut a = bus.endpoint(Inbound::PERFECT);
+        let b = bus.endpoint(Inbound {
+            loss: 0.1,
+            seed: 7,
+            ..Inbound::PERFECT
+        });
+        for seq in 0..10_000 {
+            a.publish(&msg(0, seq)).unwrap();
+        }
+        let (passed, lost) = bus.counts(b.index());
+        assert_eq!(passed + lost, 10_000);
+        assert!((900..1100).contains(&lost), "lost {lost} of 10 000");
+    }
+}
