@@ -1,7 +1,8 @@
 //! The Zenoh neighbour-state transport between sessions of one process over loopback TCP: peer
 //! mode, explicit endpoints, multicast scouting off. Each vehicle's state reaches the others
-//! intact and in order, a session does not get its own back once the receiver's table has
-//! judged it, and an agent's session closed and reopened is heard again.
+//! intact and in order, paced messages all arrive (their one-way latency is printed), a
+//! session's own publications come back to it and the receiver's table drops them as its own,
+//! and an agent's session closed and reopened is heard again.
 
 use std::net::TcpListener;
 use std::time::{Duration, Instant};
@@ -98,6 +99,43 @@ fn states_travel_between_peer_sessions_over_loopback() {
     }
     let want: Vec<_> = (seq_b - 49..=seq_b).map(|s| state(1, s)).collect();
     assert_eq!(got, want);
+
+    // Paced at about 100 Hz for a second: every message arrives, and its one-way latency (the
+    // two sessions share this process's clock) is printed, not bounded: the machine is shared.
+    std::thread::sleep(Duration::from_millis(100));
+    a.poll(&mut |_| {});
+    let now_ns = || {
+        std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .unwrap()
+            .as_nanos() as u64
+    };
+    let mut latency_us = Vec::new();
+    for _ in 0..100 {
+        seq_b += 1;
+        b.publish(&LawState {
+            sent_unix_ns: now_ns(),
+            ..state(1, seq_b)
+        })
+        .unwrap();
+        // Polled every 50 µs until it is in, so that the figure is the transport's.
+        let deadline = Instant::now() + Duration::from_secs(2);
+        let before = latency_us.len();
+        while latency_us.len() == before && Instant::now() < deadline {
+            a.poll(&mut |bytes| {
+                let m = LawState::decode(bytes).unwrap();
+                latency_us.push((now_ns() - m.sent_unix_ns) as f64 / 1e3);
+            });
+            std::thread::sleep(Duration::from_micros(50));
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    assert_eq!(latency_us.len(), 100);
+    latency_us.sort_by(f64::total_cmp);
+    eprintln!(
+        "one-way latency over loopback at 100 Hz: p50 {:.0} µs, p99 {:.0} µs",
+        latency_us[49], latency_us[98]
+    );
 
     // The subscriber is on the fleet's keys, its own included: the table drops those.
     seq_a += 1;

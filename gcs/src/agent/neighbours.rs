@@ -16,8 +16,8 @@ pub struct Dropped {
     pub own: u64,
     /// From a vehicle that is not a neighbour in the graph, or an index outside it.
     pub not_neighbour: u64,
-    /// Not newer (by `(seq, exchange)`) than the state already kept: a duplicate or a
-    /// reordered, older message.
+    /// Not newer than the state already kept (by law time, then `(seq, exchange)`): a
+    /// duplicate or a reordered, older message.
     pub stale: u64,
 }
 
@@ -82,7 +82,12 @@ impl Neighbours {
             return false;
         };
         if let Some(kept) = &self.newest[slot] {
-            if (m.seq, m.exchange) <= (kept.seq, kept.exchange) {
+            // Law time first: a sender that restarted counts its steps from 0 again, and its
+            // messages are newer all the same. Decoding guarantees finite times.
+            let newer = m.law_time_s > kept.law_time_s
+                || (m.law_time_s == kept.law_time_s
+                    && (m.seq, m.exchange) > (kept.seq, kept.exchange));
+            if !newer {
                 self.dropped.stale += 1;
                 return false;
             }
@@ -172,6 +177,16 @@ mod tests {
         );
         assert_eq!(n.fresh(0, 1.0).unwrap().seq, 5);
         assert_eq!(n.fresh(1, 1.0).unwrap().vehicle, 3);
+    }
+
+    /// A neighbour that restarted (its steps counted from 0 again) is heard again.
+    #[test]
+    fn a_restarted_neighbour_is_heard_again() {
+        let mut n = Neighbours::new("f", 0, vec![1], 0.1).unwrap();
+        assert!(n.receive(msg(1, 900, 18.0)));
+        assert!(!n.receive(msg(1, 1000, 17.9)), "older law time");
+        assert!(n.receive(msg(1, 1, 20.0)), "restarted");
+        assert_eq!(n.fresh(0, 20.0).unwrap().seq, 1);
     }
 
     /// A neighbour's state older than the allowed age is missing, as a stale position is.
