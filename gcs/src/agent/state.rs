@@ -31,7 +31,8 @@
 //! the neighbours' `ξ` of the same stage (gcs-law `FormationLaw::begin_vehicle_step`): a vehicle
 //! publishes five messages per step, exchange 0 to 3 the `ξ` of RK4 stage 1 to 4 (exchange 0 is
 //! `p − θ` at the tick, the vehicle's state for anyone watching), exchange 4 that of the new
-//! state. `(seq, exchange)` orders a vehicle's messages.
+//! state. Law time, then `(seq, exchange)`, orders a vehicle's messages (a restarted sender
+//! counts its steps from 0 again).
 
 use nalgebra::Vector3;
 
@@ -72,7 +73,7 @@ pub struct LawState {
     pub vehicle: u16,
     /// The step (tick) of the vehicle's law this state belongs to.
     pub seq: u64,
-    /// Which of the step's [`EXCHANGES`] this is; `(seq, exchange)` orders the messages.
+    /// Which of the step's [`EXCHANGES`] this is.
     pub exchange: u8,
     /// Law time of the state, s.
     pub law_time_s: f64,
