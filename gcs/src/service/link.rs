@@ -5,7 +5,13 @@
 //! `udpin` links behave like rust-mavlink's (reply to the peer heard last) with one difference
 //! that matters with an impersonator on the network: only a valid frame from the configured
 //! system id moves the reply address.
+//!
+//! The socket is registered with the runtime for reading only: registered for writing too (as
+//! `tokio::net::UdpSocket` does), every datagram sent would wake the reactor with a
+//! writability event nobody waits for, a thousand per tick at N = 1000. A woken link reads all
+//! its queued datagrams in one call ([`super::mmsg`]).
 
+use std::cell::RefCell;
 use std::net::SocketAddr;
 use std::sync::atomic::{AtomicU64, AtomicU8, Ordering};
 use std::sync::{Arc, Mutex};
@@ -15,11 +21,13 @@ use mavlink::dialects::common::{
     MavAutopilot, MavMessage, MavModeFlag, MavState, MavType, HEARTBEAT_DATA,
 };
 use mavlink::{MAVLinkV2MessageRaw, MavHeader};
-use tokio::net::UdpSocket;
+use tokio::io::unix::AsyncFd;
+use tokio::io::Interest;
 
 use super::config::{LinkAddress, VehicleConfig};
 use super::events::{EventKind, Events};
 use super::frame::{encode, parse_datagram, FrameError};
+use super::mmsg::RecvBatch;
 use super::record::Recorder;
 use super::signing::{SignatureDrops, Signer, SigningKey, Verdict, Verifier};
 use super::telemetry::{HeartbeatInfo, Store};
@@ -43,11 +51,11 @@ pub struct Link {
     pub address: LinkAddress,
     pub system_id: u8,
     pub component_id: u8,
-    socket: UdpSocket,
-    /// The same socket (a duplicated descriptor) for sending: tokio's `try_send_to` refuses to
-    /// try until the runtime has seen the socket writable, which loses the first datagram of a
-    /// new link; a plain non-blocking `send_to` just sends (UDP is writable unless its buffer is
-    /// full, which is then counted as a failure).
+    /// Registered with the runtime for readability only.
+    socket: AsyncFd<std::net::UdpSocket>,
+    /// The same socket (a duplicated descriptor) for sending: a plain non-blocking `send_to`
+    /// just sends (UDP is writable unless its buffer is full, which is then counted as a
+    /// failure), from whichever thread sends, without the runtime.
     sender: std::net::UdpSocket,
     peer: Mutex<Option<SocketAddr>>,
     seq: AtomicU8,
@@ -97,7 +105,10 @@ impl Link {
         let std_socket = std::net::UdpSocket::bind(bind_to).map_err(named)?;
         std_socket.set_nonblocking(true).map_err(named)?;
         let sender = std_socket.try_clone().map_err(named)?;
-        let socket = UdpSocket::from_std(std_socket).map_err(named)?;
+        // SAFETY: a std UdpSocket owns its descriptor, which stays open and the same until
+        // the AsyncFd (its owner from here) is dropped.
+        let socket = unsafe { AsyncFd::register_with_interest(std_socket, Interest::READABLE) }
+            .map_err(|e| named(e.into()))?;
         Ok(Arc::new(Link {
             index,
             name: v.name.clone(),
@@ -118,7 +129,7 @@ impl Link {
     }
 
     pub fn local_addr(&self) -> std::io::Result<SocketAddr> {
-        self.socket.local_addr()
+        self.socket.get_ref().local_addr()
     }
 
     pub fn peer(&self) -> Option<SocketAddr> {
@@ -131,19 +142,32 @@ impl Link {
         let Some(peer) = self.peer() else {
             return false;
         };
+        let mut raw = MAVLinkV2MessageRaw::new();
+        let bytes = self.encode(&mut raw, msg);
+        self.send_encoded(bytes, peer)
+    }
+
+    /// `msg` as the next frame of this link (sequence number, signature when the vehicle has a
+    /// key), recorded if the service records.
+    pub fn encode<'a>(&self, raw: &'a mut MAVLinkV2MessageRaw, msg: &MavMessage) -> &'a [u8] {
         let header = MavHeader {
             system_id: self.gcs_system_id as u32,
             component_id: self.gcs_component_id,
             sequence: self.seq.fetch_add(1, Ordering::Relaxed),
         };
-        let mut raw = MAVLinkV2MessageRaw::new();
         let bytes = match &self.signer {
-            Some(s) => s.encode(&mut raw, header, msg),
-            None => encode(&mut raw, header, msg),
+            Some(s) => s.encode(raw, header, msg),
+            None => encode(raw, header, msg),
         };
         if let Some(r) = &self.recorder {
             r.frame(bytes);
         }
+        bytes
+    }
+
+    /// Puts an encoded frame on the wire to `peer` without waiting; `false` (counted) when the
+    /// socket refused it.
+    pub fn send_encoded(&self, bytes: &[u8], peer: SocketAddr) -> bool {
         match self.sender.send_to(bytes, peer) {
             Ok(_) => {
                 self.counters.frames_sent.fetch_add(1, Ordering::Relaxed);
@@ -175,7 +199,6 @@ impl Link {
 
     /// Receives, validates and files every datagram (see [`Ingest`]).
     pub async fn receive_loop(self: Arc<Self>, store: Arc<Store>, events: Arc<Events>) {
-        let mut buf = vec![0u8; 65_536];
         let mut ingest = Ingest::new(self.index, &self.name, self.system_id, self.component_id)
             .with_key(self.key.clone());
         // When the peer last sent a valid frame: while it is heard, datagrams from any other
@@ -183,37 +206,93 @@ impl Link {
         // port, seen on a shared machine) and are dropped before they are read.
         let mut peer_heard: Option<Instant> = None;
         loop {
-            let (n, from) = match self.socket.recv_from(&mut buf).await {
-                Ok(x) => x,
+            let mut ready = match self.socket.readable().await {
+                Ok(r) => r,
                 Err(e) => {
-                    // ICMP "port unreachable" surfaces here on some systems: not fatal for UDP.
                     tracing::debug!("{}: receive error {e}", self.name);
                     tokio::time::sleep(Duration::from_millis(10)).await;
                     continue;
                 }
             };
-            let now = Instant::now();
-            let current = self.peer();
-            let other = current.is_some_and(|p| p != from);
-            let locked = match self.address {
-                LinkAddress::UdpOut(_) => other,
-                LinkAddress::UdpIn(_) => {
-                    other && peer_heard.is_some_and(|t| now.duration_since(t) < PEER_LOCK)
+            // The batch is the worker thread's, not the link's (64 KiB a slot): used only
+            // between two awaits, so a task moved to another worker finds that worker's.
+            let got = BATCH.with_borrow_mut(|batch| match batch.recv(ready.get_inner()) {
+                Ok(n) => {
+                    let now = Instant::now();
+                    for i in 0..n {
+                        let (bytes, from) = batch.get(i);
+                        self.file(
+                            bytes,
+                            from,
+                            now,
+                            &mut peer_heard,
+                            &mut ingest,
+                            &store,
+                            &events,
+                        );
+                    }
+                    Ok(n < batch.slots())
                 }
-            };
-            if locked {
-                store.count_drop(self.index, |d| d.other_source += 1);
-                continue;
-            }
-            let valid = ingest.datagram(&buf[..n], now, &store, &events, self.recorder.as_deref());
-            if valid {
-                peer_heard = Some(now);
-                if let LinkAddress::UdpIn(_) = self.address {
-                    *self.peer.lock().unwrap_or_else(|p| p.into_inner()) = Some(from);
+                Err(e) => Err(e),
+            });
+            match got {
+                // A short batch read the queue empty: readiness is cleared (a datagram that
+                // came since has raised a new readiness event, which clearing keeps).
+                Ok(true) => ready.clear_ready(),
+                Ok(false) => {}
+                Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => ready.clear_ready(),
+                Err(e) => {
+                    // ICMP "port unreachable" surfaces here on some systems: not fatal for UDP.
+                    tracing::debug!("{}: receive error {e}", self.name);
+                    drop(ready);
+                    tokio::time::sleep(Duration::from_millis(10)).await;
                 }
             }
         }
     }
+
+    /// One datagram received at `now` from `from`: dropped if it comes from another source
+    /// while the peer is heard, else validated and filed; a valid one moves an `udpin` link's
+    /// reply address.
+    #[allow(clippy::too_many_arguments)]
+    fn file(
+        &self,
+        bytes: &[u8],
+        from: Option<SocketAddr>,
+        now: Instant,
+        peer_heard: &mut Option<Instant>,
+        ingest: &mut Ingest,
+        store: &Store,
+        events: &Events,
+    ) {
+        let current = self.peer();
+        let other = current.is_some_and(|p| Some(p) != from);
+        let locked = match self.address {
+            LinkAddress::UdpOut(_) => other,
+            LinkAddress::UdpIn(_) => {
+                other && peer_heard.is_some_and(|t| now.duration_since(t) < PEER_LOCK)
+            }
+        };
+        if locked {
+            store.count_drop(self.index, |d| d.other_source += 1);
+            return;
+        }
+        let valid = ingest.datagram(bytes, now, store, events, self.recorder.as_deref());
+        if valid {
+            *peer_heard = Some(now);
+            if let (LinkAddress::UdpIn(_), Some(from)) = (self.address, from) {
+                *self.peer.lock().unwrap_or_else(|p| p.into_inner()) = Some(from);
+            }
+        }
+    }
+}
+
+/// Datagrams a receive reads at most: PX4 streams a few messages per vehicle per tick, which
+/// a woken link usually finds queued together.
+const BATCH_SLOTS: usize = 8;
+
+thread_local! {
+    static BATCH: RefCell<RecvBatch> = RefCell::new(RecvBatch::new(BATCH_SLOTS));
 }
 
 /// What signs vehicle `index`'s link, if it has a key. The link id is the vehicle's index: one
@@ -388,8 +467,8 @@ mod tests {
         let store = Arc::new(Store::new(1));
         let events = Arc::new(Events::new(Instant::now()));
         tokio::spawn(link.clone().receive_loop(store.clone(), events));
-        let vehicle = UdpSocket::bind("127.0.0.1:0").await.unwrap();
-        let stranger = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+        let vehicle = tokio::net::UdpSocket::bind("127.0.0.1:0").await.unwrap();
+        let stranger = tokio::net::UdpSocket::bind("127.0.0.1:0").await.unwrap();
         let heartbeat = |seq| {
             let mut raw = MAVLinkV2MessageRaw::new();
             let hb = MavMessage::HEARTBEAT(HEARTBEAT_DATA {

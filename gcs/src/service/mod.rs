@@ -41,6 +41,7 @@ pub mod history;
 pub mod link;
 pub mod machine;
 pub mod membership;
+pub mod mmsg;
 pub mod outbox;
 pub mod projection;
 pub mod record;

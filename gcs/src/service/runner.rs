@@ -2,14 +2,23 @@
 //! WebSocket or file I/O, so a flood of clients or a slow disk cannot delay a setpoint
 //! (docs/design.md §13.2). The thread sleeps to absolute deadlines `1/rate_hz` apart (a missed
 //! deadline is skipped, not caught up), applies the requests that arrived meanwhile at the tick
-//! boundary, runs one [`Controller::tick`] on the store's snapshot and acks, sends through the
-//! links' non-blocking sockets, and publishes the snapshot. It blocks on nothing else: events
-//! and CSV rows go into bounded queues that other threads drain.
+//! boundary, runs one [`Controller::tick`] on the store's snapshot and acks, hands the tick's
+//! frames to the sender thread in one batch, and publishes the snapshot. It blocks on nothing
+//! else: events and CSV rows go into bounded queues that other threads drain.
+//!
+//! The sender thread ("gcs-send") encodes (sequence number, signature) and sends every frame of
+//! a batch, in the order the tick produced them, through the links' non-blocking sockets. The
+//! sends are most of the service's cost at N = 1000 (the kernel's UDP path, one `send_to` per
+//! vehicle: every vehicle has its own socket, so no `sendmmsg` can batch them,
+//! docs/performance.md); on their own thread they run beside the next tick's wait instead of
+//! inside its compute time, on the other core. The telemetry-to-setpoint latency is taken as
+//! each setpoint leaves, so it includes the hand-over.
 
-use std::sync::Arc;
+use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
 
 use mavlink::dialects::common::{MavMessage, MavResult};
+use mavlink::MAVLinkV2MessageRaw;
 use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
 
@@ -21,12 +30,152 @@ use super::stats::SharedStats;
 use super::telemetry::{Store, VehicleSnapshot};
 use super::tick::{Controller, Wire};
 
-/// The links as the tick's wire.
-struct Links<'a>(&'a [Arc<Link>]);
+/// A frame the tick sends, waiting for the sender thread.
+struct Outgoing {
+    link: usize,
+    msg: MavMessage,
+    /// For a setpoint from the law: when the attitude it used arrived (the latency's start).
+    telemetry_at: Option<Instant>,
+}
 
-impl Wire for Links<'_> {
+/// The tick's wire: a frame for a link with a peer joins the tick's batch (true); a link with
+/// no peer yet has nobody to send to (false), as the tick has always been told. A datagram the
+/// socket then refuses is counted as a send failure of its link (`LinkCounters`).
+struct Batch<'a> {
+    links: &'a [Arc<Link>],
+    out: &'a mut Vec<Outgoing>,
+}
+
+impl Wire for Batch<'_> {
     fn send(&mut self, j: usize, msg: &MavMessage) -> bool {
-        self.0[j].send(msg)
+        if self.links[j].peer().is_none() {
+            return false;
+        }
+        self.out.push(Outgoing {
+            link: j,
+            msg: msg.clone(),
+            telemetry_at: None,
+        });
+        true
+    }
+}
+
+#[derive(Default)]
+struct Pending {
+    frames: Vec<Outgoing>,
+    /// The tick thread has ended: send what is left and stop.
+    closed: bool,
+    /// The sender thread panicked with this message.
+    failed: Option<String>,
+}
+
+/// The batches between the tick thread and the sender thread. Two vectors swap between them,
+/// so that the steady state allocates nothing; a batch the sender has not taken yet when the
+/// next one comes is extended, never dropped.
+#[derive(Default)]
+struct Queue {
+    pending: Mutex<Pending>,
+    wake: Condvar,
+}
+
+impl Queue {
+    fn lock(&self) -> std::sync::MutexGuard<'_, Pending> {
+        self.pending.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// Hands `batch` over (leaving it empty): whether the sender is still alive, else its
+    /// panic message.
+    fn hand_over(&self, batch: &mut Vec<Outgoing>) -> Result<(), String> {
+        let mut g = self.lock();
+        if let Some(m) = &g.failed {
+            return Err(format!("the sender thread panicked: {m}"));
+        }
+        if batch.is_empty() {
+            return Ok(());
+        }
+        if g.frames.is_empty() {
+            std::mem::swap(&mut g.frames, batch);
+        } else {
+            g.frames.append(batch);
+        }
+        drop(g);
+        self.wake.notify_one();
+        Ok(())
+    }
+
+    fn close(&self) {
+        self.lock().closed = true;
+        self.wake.notify_one();
+    }
+
+    /// The sender thread: every batch, in order, until closed and empty.
+    fn send_loop(&self, links: &[Arc<Link>], stats: &SharedStats) {
+        let mut batch: Vec<Outgoing> = Vec::new();
+        let mut latencies_s: Vec<f64> = Vec::new();
+        loop {
+            {
+                let mut g = self.lock();
+                while g.frames.is_empty() && !g.closed {
+                    g = self.wake.wait(g).unwrap_or_else(|p| p.into_inner());
+                }
+                if g.frames.is_empty() {
+                    return;
+                }
+                std::mem::swap(&mut g.frames, &mut batch);
+            }
+            for o in batch.drain(..) {
+                let link = &links[o.link];
+                // A peer never goes back to none: the tick saw one.
+                let Some(peer) = link.peer() else { continue };
+                let mut raw = MAVLinkV2MessageRaw::new();
+                let bytes = link.encode(&mut raw, &o.msg);
+                link.send_encoded(bytes, peer);
+                if let Some(t) = o.telemetry_at {
+                    latencies_s.push(t.elapsed().as_secs_f64());
+                }
+            }
+            if !latencies_s.is_empty() {
+                stats.with(|st| {
+                    for l in latencies_s.drain(..) {
+                        st.record_latency(l);
+                    }
+                });
+            }
+        }
+    }
+}
+
+/// Starts the sender thread of `queue`.
+fn spawn_sender(
+    queue: Arc<Queue>,
+    links: Vec<Arc<Link>>,
+    stats: Arc<SharedStats>,
+) -> std::io::Result<std::thread::JoinHandle<()>> {
+    std::thread::Builder::new()
+        .name("gcs-send".into())
+        .spawn(move || {
+            let q = queue.clone();
+            let run = std::panic::AssertUnwindSafe(move || q.send_loop(&links, &stats));
+            if let Err(p) = std::panic::catch_unwind(run) {
+                queue.lock().failed = Some(panic_message(p.as_ref()));
+            }
+        })
+}
+
+fn panic_message(p: &(dyn std::any::Any + Send)) -> String {
+    p.downcast_ref::<&str>()
+        .map(|s| s.to_string())
+        .or_else(|| p.downcast_ref::<String>().cloned())
+        .unwrap_or_else(|| "(no message)".into())
+}
+
+/// Closes the queue however the tick thread ends, so that the sender sends what is left and
+/// stops.
+struct CloseOnDrop(Arc<Queue>);
+
+impl Drop for CloseOnDrop {
+    fn drop(&mut self) {
+        self.0.close();
     }
 }
 
@@ -55,18 +204,21 @@ impl ControlTask {
             .spawn(move || {
                 raise_priority();
                 let run = std::panic::AssertUnwindSafe(move || self.run(requests, cancel));
-                if let Err(p) = std::panic::catch_unwind(run) {
-                    let msg = p
-                        .downcast_ref::<&str>()
-                        .map(|s| s.to_string())
-                        .or_else(|| p.downcast_ref::<String>().cloned())
-                        .unwrap_or_else(|| "(no message)".into());
-                    on_panic(msg);
+                match std::panic::catch_unwind(run) {
+                    Ok(Ok(())) => {}
+                    Ok(Err(msg)) => on_panic(msg),
+                    Err(p) => on_panic(panic_message(p.as_ref())),
                 }
             })
     }
 
-    fn run(mut self, mut requests: mpsc::Receiver<Request>, cancel: CancellationToken) {
+    /// The tick loop until `cancel` fires; an error if the sender thread failed (the tick then
+    /// ends as if it had panicked: nothing it computes would reach a vehicle).
+    fn run(
+        mut self,
+        mut requests: mpsc::Receiver<Request>,
+        cancel: CancellationToken,
+    ) -> Result<(), String> {
         let period_s = 1.0 / self.controller.config().rate_hz;
         let period = Duration::from_secs_f64(period_s);
         let n = self.links.len();
@@ -77,6 +229,13 @@ impl ControlTask {
         let mut next = Instant::now();
         let mut last = next;
         let links = self.links.clone();
+        let queue = Arc::new(Queue::default());
+        let close = CloseOnDrop(queue.clone());
+        // It inherits the tick's scheduling class or nice value (set before it starts): what it
+        // sends is the tick's output.
+        let sender = spawn_sender(queue.clone(), links.clone(), self.stats.clone())
+            .map_err(|e| format!("cannot start the sender thread: {e}"))?;
+        let mut batch: Vec<Outgoing> = Vec::with_capacity(2 * n);
         while !cancel.is_cancelled() {
             let now = Instant::now();
             if next > now {
@@ -94,8 +253,27 @@ impl ControlTask {
             last = now;
             self.store.snapshot_into(now, &mut snap);
             self.store.take_acks_into(&mut acks);
-            self.controller
-                .tick(now, dt_s, &snap, &acks, &mut Links(&links));
+            self.controller.tick(
+                now,
+                dt_s,
+                &snap,
+                &acks,
+                &mut Batch {
+                    links: &links,
+                    out: &mut batch,
+                },
+            );
+            let outbox = self.controller.outbox();
+            for o in &mut batch {
+                if matches!(o.msg, MavMessage::SET_ATTITUDE_TARGET(_))
+                    && outbox[o.link].is_some_and(|s| s.from_law)
+                {
+                    o.telemetry_at = Duration::try_from_secs_f64(snap[o.link].attitude_age_s)
+                        .ok()
+                        .and_then(|age| now.checked_sub(age));
+                }
+            }
+            queue.hand_over(&mut batch)?;
             if let Some(rec) = &self.recorder {
                 for j in 0..n {
                     if let Some(row) = self.controller.csv_row(j) {
@@ -112,11 +290,6 @@ impl ControlTask {
             self.stats.with(|st| {
                 st.record(dt_s, period_s, compute_s, &snap, in_law);
                 st.record_coverage(c.t_law_s().is_some(), all_in_law, flying, all_flew);
-                for j in 0..n {
-                    if c.outbox()[j].is_some_and(|s| s.from_law) {
-                        st.record_latency(compute_s + snap[j].attitude_age_s);
-                    }
-                }
             });
             if stats_at.elapsed() >= Duration::from_secs(1) {
                 stats_at = Instant::now();
@@ -131,6 +304,16 @@ impl ControlTask {
             let controller = &self.controller;
             self.publisher
                 .publish(|s| controller.fill_snapshot(s, t_s, stats_view));
+        }
+        // The last batch (the landing's commands) goes out before the service exits.
+        drop(close);
+        sender
+            .join()
+            .map_err(|p| format!("the sender thread panicked: {}", panic_message(p.as_ref())))?;
+        let failed = queue.lock().failed.take();
+        match failed {
+            Some(m) => Err(format!("the sender thread panicked: {m}")),
+            None => Ok(()),
         }
     }
 }
