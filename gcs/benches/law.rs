@@ -109,7 +109,10 @@ fn bench_rate_step(c: &mut Criterion) {
         model: DisturbanceModel::Ramp,
         rate_feedforward: false,
     };
-    for &n in &[4usize, 100, 1000, 2000] {
+    // 250 and 500 place the crossover of the two-thread path (the service's
+    // LAW_THREADS_MIN_VEHICLES); only the ring is timed there.
+    for &n in &[4usize, 100, 250, 500, 1000, 2000] {
+        let crossover_only = n == 250 || n == 500;
         for (name, random, observer, threads) in [
             ("ring", false, None, 1),
             ("random", true, None, 1),
@@ -117,6 +120,9 @@ fn bench_rate_step(c: &mut Criterion) {
             ("ring_2_threads", false, None, 2),
             ("random_2_threads", true, None, 2),
         ] {
+            if crossover_only && (random || observer.is_some()) {
+                continue;
+            }
             let mut rng = Lcg(42);
             let g = graph(n, random, &mut rng);
             let model = VehicleModel {

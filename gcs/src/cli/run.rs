@@ -7,6 +7,7 @@ use anyhow::Context;
 use clap::Args;
 
 use super::{check, ApiArgs, Exit, DURATION, LAND_TIMEOUT};
+use crate::service::config::ranges;
 use crate::service::{Config, Service, ServiceOptions};
 
 /// The gain check, for the fastest reference the service accepts (any later change of `v_d` is
@@ -46,6 +47,11 @@ pub struct RunArgs {
     /// latency, CPU, memory, drop counts, vehicles flown) as JSON to FILE when the flight ends.
     #[arg(long, value_name = "FILE")]
     pub stats_json: Option<PathBuf>,
+    /// Worker threads of the law step for a formation of 250 vehicles or more (below, one), in
+    /// [1, 64] (default: 2 on a machine with two cores or more, else 1). The setpoints are the
+    /// same bits with any number; more threads pay only with cores to spare.
+    #[arg(long, value_name = "N")]
+    pub law_threads: Option<usize>,
     /// Wait for `POST /api/fleet/start` before flying (as `service.autostart = false`).
     #[arg(long)]
     pub no_autostart: bool,
@@ -60,6 +66,9 @@ impl RunArgs {
             check("--duration-s", d, DURATION)?;
         }
         check("--land-timeout-s", self.land_timeout_s, LAND_TIMEOUT)?;
+        if let Some(t) = self.law_threads {
+            check("--law-threads", t as f64, ranges::LAW_THREADS)?;
+        }
         self.api.validate()?;
         Ok(())
     }
@@ -72,6 +81,9 @@ pub fn main(args: RunArgs) -> anyhow::Result<Exit> {
         .map_err(|e| anyhow::anyhow!("{}: {e}", args.config.display()))?;
     if args.no_autostart {
         config.autostart = false;
+    }
+    if let Some(t) = args.law_threads {
+        config.law_threads = t;
     }
     crate::api::check_exposure(
         if args.api.no_api {

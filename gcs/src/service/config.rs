@@ -297,6 +297,10 @@ pub struct Config {
     pub land_timeout_s: f64,
     /// The safety guard's limits.
     pub safety: SafetyConfig,
+    /// Worker threads of the law step once the formation has
+    /// [`LAW_THREADS_MIN_VEHICLES`] vehicles or more (`gcs run --law-threads`; 1: always
+    /// single-threaded). The results are the same bits either way (docs/performance.md).
+    pub law_threads: usize,
     /// What the gain design chose for `"auto"` values, and its trade-off (docs/disturbance.md §7).
     pub design: DesignState,
 }
@@ -372,9 +376,23 @@ fn int_in(key: &str, x: i64, lo: i64, hi: i64) -> Result<i64, ConfigError> {
     }
 }
 
+/// From how many vehicles on the service steps the law on [`Config::law_threads`] threads.
+/// Measured (`cargo bench -p gcs --bench law -- --quick`, docs/performance.md "Law step"): two
+/// threads cost about as much as one at 100 vehicles and win from a few hundred on, when the
+/// second core is free.
+pub const LAW_THREADS_MIN_VEHICLES: usize = 250;
+
+/// The default [`Config::law_threads`]: two where the machine has two cores or more (the
+/// measured case), else one.
+pub fn default_law_threads() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get().min(2))
+}
+
 /// Ranges of the `[service]` numbers (documented in config/demo.toml).
 pub mod ranges {
     use super::Range;
+    /// `gcs run --law-threads`.
+    pub const LAW_THREADS: Range = Range::closed(1.0, 64.0);
     pub const RATE_HZ: Range = Range::closed(1.0, 1000.0);
     pub const TELEMETRY_RATE_HZ: Range = Range::closed(1.0, 1000.0);
     pub const STALE_AFTER_S: Range = Range::closed(0.02, 60.0);
@@ -778,6 +796,7 @@ impl Config {
             max_transition_s,
             land_timeout_s: 180.0,
             safety,
+            law_threads: default_law_threads(),
             design,
         };
         if cfg.design.any() {

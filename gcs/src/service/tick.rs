@@ -19,7 +19,7 @@ use nalgebra::Vector3;
 use tokio::sync::oneshot;
 
 use super::commands::{command_message, CommandQueue};
-use super::config::Config;
+use super::config::{Config, LAW_THREADS_MIN_VEHICLES};
 use super::events::{EventKind, Events};
 use super::fleet::Fleet;
 use super::guard::{Breach, Guard, GuardInput, SafetyConfig};
@@ -115,6 +115,12 @@ impl Controller {
         let n = cfg.vehicles.len();
         let mut law = FormationLaw::new(cfg.graph.clone(), cfg.gains, cfg.models())?;
         law.set_observer(cfg.observer)?;
+        // The multi-core step pays only for large formations; below the threshold the law keeps
+        // no pool at all (its threads would only wait).
+        if n >= LAW_THREADS_MIN_VEHICLES && cfg.law_threads > 1 {
+            law.set_threads(cfg.law_threads)?;
+        }
+        law.set_parallel_min_vehicles(LAW_THREADS_MIN_VEHICLES);
         for j in 0..n {
             law.set_active(j, false);
         }
@@ -1055,6 +1061,45 @@ fn sub_steps(h: f64, period: f64) -> (usize, f64) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A ring of `n` vehicles on udpin links (nothing is bound: the controller alone).
+    fn ring_config(n: usize) -> Config {
+        let mut t = String::from("[service]\nrate_hz = 50.0\n");
+        for j in 0..n {
+            t += &format!(
+                "[[vehicle]]\nname = \"v{j}\"\naddress = \"udpin:127.0.0.1:{}\"\n\
+                 system_id = {}\nmass_kg = 1.5\nthrust_max_n = 30.0\n\
+                 offset_m = [{}.0, 0.0, 0.0]\n",
+                20000 + j,
+                1 + j % 254,
+                3 * j
+            );
+        }
+        for j in 0..n {
+            t += &format!(
+                "[[edge]]\na = \"v{j}\"\nb = \"v{}\"\nk = 1.0\n",
+                (j + 1) % n
+            );
+        }
+        Config::parse(&t).unwrap()
+    }
+
+    fn law_threads_for(n: usize, law_threads: usize) -> usize {
+        let mut cfg = ring_config(n);
+        cfg.law_threads = law_threads;
+        let t0 = Instant::now();
+        let c =
+            Controller::new(cfg, t0, Arc::new(Fleet::new(n)), Arc::new(Events::new(t0))).unwrap();
+        assert_eq!(c.law().parallel_min_vehicles(), LAW_THREADS_MIN_VEHICLES);
+        c.law().threads()
+    }
+
+    #[test]
+    fn the_law_is_stepped_on_several_threads_only_from_the_threshold_on() {
+        assert_eq!(law_threads_for(LAW_THREADS_MIN_VEHICLES - 1, 2), 1);
+        assert_eq!(law_threads_for(LAW_THREADS_MIN_VEHICLES, 2), 2);
+        assert_eq!(law_threads_for(LAW_THREADS_MIN_VEHICLES, 1), 1);
+    }
 
     #[test]
     fn a_late_interval_is_cut_into_steps_of_at_most_one_period() {
