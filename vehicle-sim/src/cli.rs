@@ -119,6 +119,12 @@ pub struct Cli {
     #[arg(long)]
     pub pack_datagrams: bool,
 
+    /// Start every vehicle's streams at the same phase, as PX4 instances started together on
+    /// one clock would (default: spread over the period, so that a large fleet does not send
+    /// all in one physics step).
+    #[arg(long)]
+    pub aligned_streams: bool,
+
     /// Address the vehicles bind.
     #[arg(long, default_value = "127.0.0.1")]
     pub bind_ip: IpAddr,
@@ -366,6 +372,7 @@ impl Cli {
         cfg.telemetry.extended_sys_state_hz = self.extended_sys_state_hz;
         cfg.telemetry.home_position_hz = self.home_position_hz;
         cfg.pack_datagrams = self.pack_datagrams;
+        cfg.aligned_streams = self.aligned_streams;
         cfg.system_id_base = self.system_id_base;
 
         let k = self.port_offset;

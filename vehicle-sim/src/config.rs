@@ -244,6 +244,10 @@ pub struct SimConfig {
     /// Pack the messages a link sends in one physics step into one datagram (fewer syscalls;
     /// PX4 sends one message per datagram, which stays the default).
     pub pack_datagrams: bool,
+    /// Every vehicle's streams at the same phase (instances started together on one clock), so
+    /// that one period's samples of the whole fleet go out together; the default spreads them
+    /// over the period ([`crate::streams::stagger_phase`]).
+    pub aligned_streams: bool,
     pub velocity_fields: VelocityFields,
     pub noise: NoiseConfig,
     /// Ground station → vehicle.
@@ -276,6 +280,7 @@ impl Default for SimConfig {
             ready_delay_s: 2.0,
             telemetry: TelemetryRates::default(),
             pack_datagrams: false,
+            aligned_streams: false,
             velocity_fields: VelocityFields::Real,
             noise: NoiseConfig {
                 velocity_noise_std_mps: 1.0,

@@ -98,7 +98,11 @@ impl World {
         };
         let mut vehicles = Vec::with_capacity(cfg.vehicles.len());
         for (i, spec) in cfg.vehicles.iter().enumerate() {
-            let phase = stagger_phase(i);
+            let phase = if cfg.aligned_streams {
+                0.0
+            } else {
+                stagger_phase(i)
+            };
             let links = make_links(LinkPlan {
                 index: i,
                 system_id: cfg.system_id(i),

@@ -43,6 +43,7 @@ pub mod machine;
 pub mod membership;
 pub mod mmsg;
 pub mod outbox;
+pub mod phase;
 pub mod projection;
 pub mod record;
 pub mod requests;

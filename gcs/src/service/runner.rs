@@ -1,7 +1,9 @@
 //! The control tick on an OS thread of its own: it never shares a worker with HTTP, the
 //! WebSocket or file I/O, so a flood of clients or a slow disk cannot delay a setpoint
 //! (docs/design.md §13.2). The thread sleeps to absolute deadlines `1/rate_hz` apart (a missed
-//! deadline is skipped, not caught up), applies the requests that arrived meanwhile at the tick
+//! deadline is skipped, not caught up; when the vehicles stream at the tick's rate and in phase
+//! the deadlines are moved, a little per tick, to just after their samples arrive:
+//! [`super::phase`]), applies the requests that arrived meanwhile at the tick
 //! boundary, runs one [`Controller::tick`] on the store's snapshot and acks, hands the tick's
 //! frames to the sender thread in one batch, and publishes the snapshot. It blocks on nothing
 //! else: events and CSV rows go into bounded queues that other threads drain.
@@ -24,11 +26,15 @@ use tokio_util::sync::CancellationToken;
 
 use super::handle::Request;
 use super::link::Link;
+use super::phase;
 use super::record::Recorder;
 use super::snapshot::{Publisher, StatsView};
 use super::stats::SharedStats;
 use super::telemetry::{Store, VehicleSnapshot};
 use super::tick::{Controller, Wire};
+
+/// How many vehicles' samples the phase lock reads per tick, at most.
+const PHASE_SAMPLES: usize = 64;
 
 /// A frame the tick sends, waiting for the sender thread.
 struct Outgoing {
@@ -236,6 +242,12 @@ impl ControlTask {
         let sender = spawn_sender(queue.clone(), links.clone(), self.stats.clone())
             .map_err(|e| format!("cannot start the sender thread: {e}"))?;
         let mut batch: Vec<Outgoing> = Vec::with_capacity(2 * n);
+        // The phase lock needs samples once per tick; a few dozen vehicles spread over the fleet
+        // tell the burst's phase as well as all of them.
+        let cfg = self.controller.config();
+        let lock_phase = cfg.telemetry_rate_hz == cfg.rate_hz;
+        let lock_stride = n.div_ceil(PHASE_SAMPLES).max(1);
+        let mut locked = false;
         while !cancel.is_cancelled() {
             let now = Instant::now();
             if next > now {
@@ -253,6 +265,26 @@ impl ControlTask {
             last = now;
             self.store.snapshot_into(now, &mut snap);
             self.store.take_acks_into(&mut acks);
+            if lock_phase {
+                let ages = snap.iter().step_by(lock_stride).map(|v| v.attitude_age_s);
+                let shift = phase::deadline_shift_s(ages, period_s);
+                if shift.is_some() != locked {
+                    locked = shift.is_some();
+                    tracing::info!(
+                        "tick {} the telemetry's phase",
+                        if locked {
+                            "locked to"
+                        } else {
+                            "no longer locked to"
+                        }
+                    );
+                }
+                match shift {
+                    Some(s) if s >= 0.0 => next += Duration::from_secs_f64(s),
+                    Some(s) => next -= Duration::from_secs_f64(-s),
+                    None => {}
+                }
+            }
             self.controller.tick(
                 now,
                 dt_s,
