@@ -225,6 +225,7 @@ for n in "${sizes[@]}"; do
         # Vehicle i0's system id by the configuration's rule 1 + ((B - 1 + i) mod 254).
         sim_args=(--vehicles "$m" --scenario hover --local-origin common --no-gcs-link
                   --system-id-base "$((1 + (id_base - 1 + i0) % 254))"
+                  --grid-vehicles "$n" --grid-first "$i0"
                   --onboard-remote-base "$((remote_base + i0))" --onboard-local-base "$((local_base + i0))"
                   --ready-delay-s 1 --duration-s "$((ready_timeout_s + secs + 180))" --report --status-period-s 0)
         [ "${ALIGNED_STREAMS:-0}" != 1 ] || sim_args+=(--aligned-streams)

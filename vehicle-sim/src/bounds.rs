@@ -159,6 +159,8 @@ pub fn check_index(what: &str, v: f64, b: IntBound) -> Result<usize, String> {
 // --- the run -------------------------------------------------------------------------------
 
 pub const VEHICLES: IntBound = IntBound::new(1, 65_000);
+/// `--grid-first`: the index of this process's first vehicle on a larger fleet's grid.
+pub const GRID_FIRST: IntBound = IntBound::new(0, 64_999);
 pub const PHYSICS_HZ: Bound = Bound::closed(50.0, 20_000.0, "Hz");
 /// Slower than 1/100 of real time a step would wait for more than a second.
 pub const SPEED: Bound = Bound::closed(0.01, 1000.0, "");

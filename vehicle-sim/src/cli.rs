@@ -296,6 +296,16 @@ pub struct Cli {
     #[arg(long, default_value_t = 1, value_parser = bounds::SEED.parser::<u64>())]
     pub seed: u64,
 
+    /// The ground and hover grids laid out for a fleet of this many vehicles, of which this
+    /// process simulates `--vehicles` from index `--grid-first` on (several simulator processes
+    /// sharing one fleet's grid, each vehicle where it would be in one process).
+    #[arg(long, value_name = "N", value_parser = bounds::VEHICLES.parser::<usize>())]
+    pub grid_vehicles: Option<usize>,
+
+    /// With `--grid-vehicles`: the grid index of this process's first vehicle (default 0).
+    #[arg(long, default_value_t = 0, value_name = "I", value_parser = bounds::GRID_FIRST.parser::<usize>())]
+    pub grid_first: usize,
+
     /// At the end, print the real-time factor, CPU time, peak memory, the fleet's state and the
     /// link counters.
     #[arg(long)]
@@ -303,6 +313,33 @@ pub struct Cli {
 }
 
 impl Cli {
+    /// `--grid-vehicles`, `--grid-first`: every vehicle's spawn point (height kept) on the grid
+    /// of a fleet of `total`.
+    fn place_on_grid(&self, cfg: &mut SimConfig, total: usize) -> Result<(), String> {
+        if !matches!(self.scenario, ScenarioKind::Ground | ScenarioKind::Hover)
+            || self.airframe == Some(AirframeKind::Px4Sih)
+        {
+            return Err(
+                "--grid-vehicles applies to the ground and hover scenarios' grid (not to PX4 \
+                 SIH vehicles, which share one home)"
+                    .into(),
+            );
+        }
+        let n = cfg.vehicles.len();
+        if self.grid_first + n > total {
+            return Err(format!(
+                "--grid-first {} + --vehicles {n} exceeds --grid-vehicles {total}",
+                self.grid_first
+            ));
+        }
+        for (i, v) in cfg.vehicles.iter_mut().enumerate() {
+            let g = scenario::grid_position(self.grid_first + i, total, scenario::GRID_SPACING_M);
+            v.spawn.p_m.x = g.x;
+            v.spawn.p_m.y = g.y;
+        }
+        Ok(())
+    }
+
     /// The vehicles of the built-in scenarios, with `--airframe`.
     fn builtin_vehicles(&self) -> Result<SimConfig, String> {
         let kind = self.airframe.unwrap_or(AirframeKind::Quad);
@@ -353,6 +390,9 @@ impl Cli {
         let mut cfg = self.builtin_vehicles()?;
         if cfg.vehicles.is_empty() {
             return Err("--vehicles must be at least 1".into());
+        }
+        if let Some(total) = self.grid_vehicles {
+            self.place_on_grid(&mut cfg, total)?;
         }
         if let Some(o) = self.local_origin {
             scenario::set_local_origin(&mut cfg.vehicles, o);
@@ -490,6 +530,71 @@ mod tests {
         let mut full = vec!["vehicle-sim"];
         full.extend_from_slice(args);
         Cli::try_parse_from(full).unwrap()
+    }
+
+    #[test]
+    fn two_processes_on_one_grid_place_each_vehicle_where_one_process_would() {
+        let one = cli(&["--scenario", "hover", "--vehicles", "10"])
+            .to_config()
+            .unwrap();
+        let first = cli(&[
+            "--scenario",
+            "hover",
+            "--vehicles",
+            "6",
+            "--grid-vehicles",
+            "10",
+        ])
+        .to_config()
+        .unwrap();
+        let rest = cli(&[
+            "--scenario",
+            "hover",
+            "--vehicles",
+            "4",
+            "--grid-vehicles",
+            "10",
+            "--grid-first",
+            "6",
+        ])
+        .to_config()
+        .unwrap();
+        let split: Vec<_> = first.vehicles.iter().chain(&rest.vehicles).collect();
+        assert_eq!(split.len(), 10);
+        for (a, b) in one.vehicles.iter().zip(split) {
+            assert_eq!(a.spawn.p_m, b.spawn.p_m);
+        }
+        for bad in [
+            &[
+                "--scenario",
+                "hover",
+                "--vehicles",
+                "4",
+                "--grid-vehicles",
+                "10",
+                "--grid-first",
+                "7",
+            ][..],
+            &["--scenario", "paper", "--grid-vehicles", "10"][..],
+        ] {
+            assert!(cli(bad).to_config().is_err(), "{bad:?} was accepted");
+        }
+    }
+
+    #[test]
+    fn aligned_streams_is_off_unless_asked_for() {
+        assert!(
+            !cli(&["--scenario", "hover"])
+                .to_config()
+                .unwrap()
+                .aligned_streams
+        );
+        assert!(
+            cli(&["--scenario", "hover", "--aligned-streams"])
+                .to_config()
+                .unwrap()
+                .aligned_streams
+        );
     }
 
     #[test]

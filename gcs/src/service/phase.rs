@@ -12,9 +12,10 @@
 //! tick moves its next deadline so that the newest sample is [`MARGIN_S`] old, at most
 //! [`MAX_STEP_S`] per tick (so that the interval between two ticks never changes by more, and a
 //! sample that arrives late once moves the tick very little). When the phases are not
-//! concentrated (resultant length below [`MIN_RESULTANT`]: streams spread over the period, as
-//! the simulator's default or independent clocks give) no phase is better than another and the
-//! tick keeps its grid.
+//! concentrated (resultant length below [`MIN_RESULTANT`], or [`KEEP_RESULTANT`] once locked, so
+//! that a fleet near the threshold does not lock and unlock every tick: streams spread over the
+//! period, as the simulator's default or independent clocks give) no phase is better than
+//! another and the tick keeps its grid.
 
 /// How old the newest sample of the burst should be when the tick reads it, s: the time its
 /// datagram takes from the socket to the store, with room for a little jitter.
@@ -23,14 +24,20 @@ pub const MARGIN_S: f64 = 0.000_5;
 pub const MAX_STEP_S: f64 = 0.000_2;
 /// Below this resultant length (1: every phase equal, 0: spread evenly) the tick does not lock.
 pub const MIN_RESULTANT: f64 = 0.6;
+/// Once locked, the tick stays locked down to this resultant length.
+pub const KEEP_RESULTANT: f64 = 0.4;
 /// The fraction of the phase error corrected per tick (before the [`MAX_STEP_S`] bound).
 const GAIN: f64 = 0.5;
 
 /// The shift of the next deadline, s (positive: later), for samples of `ages_s` at a tick of
 /// period `period_s`; `None` when there is nothing to lock to (no sample younger than a
-/// period, or the phases not concentrated). Ages that are not finite or not younger than a
-/// period (a vehicle that missed samples) are left out.
-pub fn deadline_shift_s(ages_s: impl Iterator<Item = f64>, period_s: f64) -> Option<f64> {
+/// period, or the phases not concentrated; `locked`: the last tick was locked). Ages that are
+/// not finite or not younger than a period (a vehicle that missed samples) are left out.
+pub fn deadline_shift_s(
+    ages_s: impl Iterator<Item = f64>,
+    period_s: f64,
+    locked: bool,
+) -> Option<f64> {
     let w = std::f64::consts::TAU / period_s;
     let (mut s, mut c, mut n) = (0.0, 0.0, 0usize);
     for a in ages_s {
@@ -45,7 +52,11 @@ pub fn deadline_shift_s(ages_s: impl Iterator<Item = f64>, period_s: f64) -> Opt
         return None;
     }
     let r = (s * s + c * c).sqrt() / n as f64;
-    if r < MIN_RESULTANT {
+    if r < if locked {
+        KEEP_RESULTANT
+    } else {
+        MIN_RESULTANT
+    } {
         return None;
     }
     let centre_s = s.atan2(c) / w;
@@ -72,10 +83,12 @@ mod tests {
     /// The tick's phase after `ticks` ticks of the lock, starting at `phase_s`.
     fn settle(mut phase_s: f64, arrivals_s: &[f64], ticks: usize) -> (f64, Vec<f64>) {
         let mut shifts = Vec::new();
+        let mut locked = false;
         for _ in 0..ticks {
-            let shift = deadline_shift_s(ages(phase_s, arrivals_s).into_iter(), T).unwrap_or(0.0);
-            shifts.push(shift);
-            phase_s += shift;
+            let shift = deadline_shift_s(ages(phase_s, arrivals_s).into_iter(), T, locked);
+            locked = shift.is_some();
+            shifts.push(shift.unwrap_or(0.0));
+            phase_s += shift.unwrap_or(0.0);
         }
         (phase_s, shifts)
     }
@@ -110,19 +123,35 @@ mod tests {
             .map(|j| (j as f64 * 0.618_033_988_749_894_9).fract() * T)
             .collect();
         for tick_s in [0.0, 0.003, 0.011] {
-            assert_eq!(deadline_shift_s(ages(tick_s, &spread).into_iter(), T), None);
+            for locked in [false, true] {
+                assert_eq!(
+                    deadline_shift_s(ages(tick_s, &spread).into_iter(), T, locked),
+                    None
+                );
+            }
         }
     }
 
     #[test]
     fn missing_and_stale_samples_are_left_out() {
-        assert_eq!(deadline_shift_s([].into_iter(), T), None);
+        assert_eq!(deadline_shift_s([].into_iter(), T, false), None);
         assert_eq!(
-            deadline_shift_s([f64::INFINITY, f64::NAN, 0.5, -1.0].into_iter(), T),
+            deadline_shift_s([f64::INFINITY, f64::NAN, 0.5, -1.0].into_iter(), T, true),
             None
         );
         // One fresh sample 5 ms old among stale ones: the tick is late, it moves earlier.
-        let s = deadline_shift_s([f64::INFINITY, 0.005, 0.3].into_iter(), T).unwrap();
+        let s = deadline_shift_s([f64::INFINITY, 0.005, 0.3].into_iter(), T, false).unwrap();
         assert_eq!(s, -MAX_STEP_S);
+    }
+
+    #[test]
+    fn a_fleet_between_the_thresholds_keeps_the_state_it_had() {
+        // Two equal clusters 0.3 periods apart: resultant length cos(0.3 π) = 0.59.
+        let two: Vec<f64> = (0..20)
+            .map(|j| if j % 2 == 0 { 0.0 } else { 0.3 * T })
+            .collect();
+        let a = ages(0.001, &two);
+        assert_eq!(deadline_shift_s(a.iter().copied(), T, false), None);
+        assert!(deadline_shift_s(a.iter().copied(), T, true).is_some());
     }
 }

@@ -267,7 +267,7 @@ impl ControlTask {
             self.store.take_acks_into(&mut acks);
             if lock_phase {
                 let ages = snap.iter().step_by(lock_stride).map(|v| v.attitude_age_s);
-                let shift = phase::deadline_shift_s(ages, period_s);
+                let shift = phase::deadline_shift_s(ages, period_s, locked);
                 if shift.is_some() != locked {
                     locked = shift.is_some();
                     tracing::info!(
