@@ -123,6 +123,8 @@ const NUMERIC_OPTIONS: &[NumericOption] = &[
     opt("status-period-s", ZERO),
     opt("status-max-vehicles", ZERO),
     opt("seed", ZERO),
+    opt("grid-vehicles", NONE),
+    opt("grid-first", ZERO),
 ];
 
 /// Options that take a value that is not a number.
