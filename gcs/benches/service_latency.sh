@@ -9,6 +9,7 @@
 #   environment: SYSTEM_ID_BASE (1..=254, default 1: vehicle-sim's --system-id-base),
 #                KEEP=1 (keep every run's logs; a failed run's are always kept),
 #                SKIP_BUILD=1 (use the release binaries as they are),
+#                LAW_THREADS=K (gcs run --law-threads K; default: the service's own choice),
 #                ALIGNED_STREAMS=1 (vehicle-sim --aligned-streams: every vehicle's telemetry at the
 #                same phase, which the service's tick locks to; default: spread over the period),
 #                VEHICLES_PER_SIM=M (default 1000: N vehicles are simulated by ceil(N / M)
@@ -211,7 +212,7 @@ for n in "${sizes[@]}"; do
     # The service first, so that its ports are bound when the simulator starts sending. Its
     # --duration-s is only a backstop: the script stops it with SIGINT.
     "${nice[@]}" "$bin/gcs" run --config "$run_dir/cfg.toml" --no-api --duration-s "$((ready_timeout_s + secs + 120))" \
-        --land-timeout-s 1 --stats-json "$run_dir/stats.json" > "$run_dir/gcs.log" 2>&1 &
+        --land-timeout-s 1 --stats-json "$run_dir/stats.json" ${LAW_THREADS:+--law-threads "$LAW_THREADS"} > "$run_dir/gcs.log" 2>&1 &
     gcs_pid=$!
     i=0
     while alive "$gcs_pid" && [ "$(grep -c ': link udpin:' "$run_dir/gcs.log" || true)" -lt "$n" ] && [ "$i" -lt 300 ]; do

@@ -247,6 +247,7 @@ impl ControlTask {
         let cfg = self.controller.config();
         let lock_phase = cfg.telemetry_rate_hz == cfg.rate_hz;
         let lock_stride = n.div_ceil(PHASE_SAMPLES).max(1);
+        let mut lock = phase::PhaseLock::default();
         let mut locked = false;
         while !cancel.is_cancelled() {
             let now = Instant::now();
@@ -267,9 +268,9 @@ impl ControlTask {
             self.store.take_acks_into(&mut acks);
             if lock_phase {
                 let ages = snap.iter().step_by(lock_stride).map(|v| v.attitude_age_s);
-                let shift = phase::deadline_shift_s(ages, period_s, locked);
-                if shift.is_some() != locked {
-                    locked = shift.is_some();
+                let shift = lock.update(ages, period_s);
+                if lock.locked() != locked {
+                    locked = lock.locked();
                     tracing::info!(
                         "tick {} the telemetry's phase",
                         if locked {
