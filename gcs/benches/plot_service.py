@@ -1,24 +1,42 @@
 #!/usr/bin/env python3
 """Plot of the service's cost against N from gcs/benches/service_latency.sh's table, as SVG
 written by hand (no plotting library): CPU per vehicle per tick (µs, left axis) and tick compute
-p50/p99 (ms, right axis) against N on a log axis. Only validated rows (check "ok") are drawn.
+p50/p99 (ms, right axis) against N on a log axis. Validated rows (check "ok") are drawn as filled
+points; with --unvalidated, a failed run whose logs the script kept (KEEP=1, or any failure) is
+drawn from its --stats-json as a hollow point (its CPU is gcs's whole-run figure, its latency
+the simulator's as much as the service's), for an N with no validated row.
 
     gcs/benches/service_latency.sh 20 4 100 1000 2000 | tee run.txt
     python3 gcs/benches/plot_service.py run.txt docs/service_cost.svg [--rate-hz 50]
 """
 import argparse
+import json
 import math
+import os
 import sys
 
 
-def rows(path):
-    """(N, comp_p50_ms, comp_p99_ms, gcs_cpu_pct) of every validated row, by N."""
+def rows(path, unvalidated):
+    """(N, comp_p50_ms, comp_p99_ms, gcs_cpu_pct, validated) by N: the validated rows, then
+    (with `unvalidated`) the kept failed runs' figures for the other N."""
     out = {}
+    kept = []
     for line in open(path):
         f = line.split()
         if len(f) >= 15 and f[0].isdigit() and f[-1] == "ok":
             n = int(f[0])
-            out[n] = (n, float(f[4]), float(f[5]), float(f[8]))
+            out[n] = (n, float(f[4]), float(f[5]), float(f[8]), True)
+        if line.startswith("validation failed; logs kept in:"):
+            kept = line.split(":", 1)[1].split()
+    for d in kept if unvalidated else []:
+        try:
+            s = json.load(open(os.path.join(d, "stats.json")))
+        except (OSError, ValueError):
+            continue
+        n, st = s["vehicles"], s["stats"]
+        if n not in out:
+            out[n] = (n, st["compute_s"]["p50"] * 1e3, st["compute_s"]["p99"] * 1e3,
+                      100 * s["cpu_s"] / s["wall_s"], False)
     return [out[n] for n in sorted(out)]
 
 
@@ -27,11 +45,13 @@ def main():
     ap.add_argument("table")
     ap.add_argument("svg")
     ap.add_argument("--rate-hz", type=float, default=50.0)
+    ap.add_argument("--unvalidated", action="store_true")
     a = ap.parse_args()
-    data = rows(a.table)
+    data = rows(a.table, a.unvalidated)
     if len(data) < 2:
-        sys.exit(f"{a.table}: fewer than two validated rows (check 'ok') to plot")
-    cpu_us = [c / 100 / (a.rate_hz * n) * 1e6 for n, _, _, c in data]
+        sys.exit(f"{a.table}: fewer than two runs to plot")
+    cpu_us = [c / 100 / (a.rate_hz * n) * 1e6 for n, _, _, c, _ in data]
+    valid = [d[4] for d in data]
     ns = [d[0] for d in data]
 
     w, h, l, r, t, b = 640, 400, 70, 70, 40, 60
@@ -50,7 +70,8 @@ def main():
 
     def line(points, color, dash=""):
         d = " ".join(f"{px:.1f},{py:.1f}" for px, py in points)
-        marks = "".join(f'<circle cx="{px:.1f}" cy="{py:.1f}" r="3" fill="{color}"/>' for px, py in points)
+        marks = "".join(f'<circle cx="{px:.1f}" cy="{py:.1f}" r="3.5" fill="{color if ok else "white"}" stroke="{color}" stroke-width="1.5"/>'
+                        for (px, py), ok in zip(points, valid))
         return f'<polyline points="{d}" fill="none" stroke="{color}" stroke-width="2" {dash}/>' + marks
 
     svg = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{w}" height="{h}" font-family="sans-serif" font-size="12">',
@@ -73,14 +94,16 @@ def main():
     svg.append(f'<text x="{w - 18}" y="{h / 2}" text-anchor="middle" fill="#bf3f1f" transform="rotate(90 {w - 18} {h / 2})">'
                f'tick compute, ms</text>')
     svg.append(line([(x(n), yl(c)) for n, c in zip(ns, cpu_us)], "#1f5fbf"))
-    svg.append(line([(x(n), yr(p50)) for n, p50, _, _ in data], "#bf3f1f"))
-    svg.append(line([(x(n), yr(p99)) for n, _, p99, _ in data], "#bf3f1f", 'stroke-dasharray="5,4"'))
+    svg.append(line([(x(n), yr(p50)) for n, p50, _, _, _ in data], "#bf3f1f"))
+    svg.append(line([(x(n), yr(p99)) for n, _, p99, _, _ in data], "#bf3f1f", 'stroke-dasharray="5,4"'))
     lx = l + 10
     svg.append(f'<text x="{lx}" y="{t + 12}" fill="#1f5fbf">— CPU per vehicle per tick (whole process)</text>'
                f'<text x="{lx}" y="{t + 28}" fill="#bf3f1f">— tick compute p50   - - p99</text>')
+    if not all(valid):
+        svg.append(f'<text x="{lx}" y="{t + 44}">hollow: run not validated (figures from its --stats-json)</text>')
     svg.append("</svg>")
     open(a.svg, "w").write("\n".join(svg) + "\n")
-    print(f"{a.svg}: {len(data)} points, N = {', '.join(map(str, ns))}")
+    print(f"{a.svg}: N = " + ", ".join(f"{n}{'' if ok else ' (not validated)'}" for n, ok in zip(ns, valid)))
 
 
 if __name__ == "__main__":
