@@ -48,8 +48,9 @@ pub struct RunArgs {
     #[arg(long, value_name = "FILE")]
     pub stats_json: Option<PathBuf>,
     /// Worker threads of the law step for a formation of 250 vehicles or more (below, one), in
-    /// [1, 64] (default: 2 on a machine with two cores or more, else 1). The setpoints are the
-    /// same bits with any number; more threads pay only with cores to spare.
+    /// [1, 64] (default: the machine's cores less two, at least 1: the sender thread and the
+    /// receive workers take about one core at 1000 vehicles). The setpoints are the same bits
+    /// with any number; more threads pay only with cores to spare.
     #[arg(long, value_name = "N")]
     pub law_threads: Option<usize>,
     /// Wait for `POST /api/fleet/start` before flying (as `service.autostart = false`).

@@ -382,10 +382,13 @@ fn int_in(key: &str, x: i64, lo: i64, hi: i64) -> Result<i64, ConfigError> {
 /// second core is free.
 pub const LAW_THREADS_MIN_VEHICLES: usize = 250;
 
-/// The default [`Config::law_threads`]: two where the machine has two cores or more (the
-/// measured case), else one.
+/// The default [`Config::law_threads`]: the cores left over by the sender thread and the
+/// receive workers, which take about one core between them at 1000 vehicles (docs/performance.md
+/// "The service"), so one on a 2-core machine: there a second law thread competed with them and
+/// the simulator and took the tick's compute p99 at N = 1000 from 3.5 ms to 10.6 ms (p50 2.5 ->
+/// 2.3 ms).
 pub fn default_law_threads() -> usize {
-    std::thread::available_parallelism().map_or(1, |n| n.get().min(2))
+    std::thread::available_parallelism().map_or(1, |n| n.get().saturating_sub(2).max(1))
 }
 
 /// Ranges of the `[service]` numbers (documented in config/demo.toml).
