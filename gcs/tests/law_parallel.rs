@@ -6,7 +6,7 @@
 //! and torque-mode evaluations; so is the error of a step that fails.
 
 use gcs::law::{
-    Common, CtrlState, DisturbanceModel, Edge, Eval, FormationGraph, FormationLaw, Gains, LawError,
+    Common, CtrlState, DisturbanceModel, Eval, FormationGraph, FormationLaw, Gains, LawError,
     Measurement, ObserverConfig, ObserverState, OutputMode, Plan, Quat, RefSample, ReferenceKind,
     VehicleModel,
 };
@@ -15,58 +15,14 @@ use proptest::prelude::*;
 
 type V3 = Vector3<f64>;
 
-/// Deterministic numbers from the case's seed: the cases are large, and a seed shrinks and
-/// replays where a strategy per entry would not.
-struct Lcg(u64);
-impl Lcg {
-    fn next(&mut self) -> f64 {
-        self.0 = self
-            .0
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        ((self.0 >> 11) as f64) / ((1u64 << 53) as f64)
-    }
-    /// Uniform in `(-a, a)`.
-    fn sym(&mut self, a: f64) -> f64 {
-        (2.0 * self.next() - 1.0) * a
-    }
-    fn v3(&mut self, a: f64) -> V3 {
-        V3::new(self.sym(a), self.sym(a), self.sym(a))
-    }
-    fn below(&mut self, n: usize) -> usize {
-        ((self.next() * n as f64) as usize).min(n - 1)
-    }
-}
+#[path = "../law/tests/support/random_graph.rs"]
+mod random_graph;
+use random_graph::Lcg;
 
 /// A random connected graph: a random spanning tree plus up to `chords` random chords, gains in
-/// (0.1, 5), offsets up to 30 m.
+/// (0.1, 5), offsets up to 30 m horizontally and 3 m vertically.
 fn graph(n: usize, chords: usize, rng: &mut Lcg) -> FormationGraph {
-    let mut edges = Vec::new();
-    let mut seen = std::collections::HashSet::new();
-    for i in 1..n {
-        let j = rng.below(i);
-        seen.insert((j, i));
-        edges.push(Edge {
-            a: i,
-            b: j,
-            k: 0.1 + 4.9 * rng.next(),
-        });
-    }
-    for _ in 0..chords {
-        let (a, b) = (rng.below(n), rng.below(n));
-        if a != b && seen.insert((a.min(b), a.max(b))) {
-            edges.push(Edge {
-                a,
-                b,
-                k: 0.1 + 4.9 * rng.next(),
-            });
-        }
-    }
-    let names = (0..n).map(|i| format!("v{i}")).collect();
-    let offsets = (0..n)
-        .map(|_| V3::new(rng.sym(30.0), rng.sym(30.0), rng.sym(3.0)))
-        .collect();
-    FormationGraph::new(names, offsets, edges).unwrap()
+    random_graph::graph(n, chords, 4.9, [30.0, 30.0, 3.0], rng)
 }
 
 /// A reference of its own for every vehicle and offsets that move: the per-vehicle plan of a

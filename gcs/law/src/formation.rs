@@ -32,6 +32,39 @@ use super::quat::Quat;
 use super::reference::RefSample;
 use super::translational as tr;
 
+/// The evaluation context of a `FormationLaw` (`$law`) over its measurements, plan samples and
+/// times. A macro, not a method: it borrows the law's fields one by one, beside the mutable
+/// borrows of its scratch space that the stage functions take at the same time.
+macro_rules! law_ctx {
+    ($law:ident, $meas:expr, $refs:expr, $offsets:expr, $elapsed_s:expr, $step_s:expr) => {
+        Ctx {
+            graph: &$law.graph,
+            gains: &$law.gains,
+            models: &$law.models,
+            observer: $law.observer.as_ref(),
+            active: &$law.active,
+            refs: $refs,
+            offsets: $offsets,
+            flown_thrust_n: &$law.flown_thrust_n,
+            meas: $meas,
+            elapsed_s: $elapsed_s,
+            step_s: $step_s,
+        }
+    };
+}
+
+/// The plan samples RK4 stage `$s` evaluates at: the step's start, its middle (stages 1 and 2),
+/// its end.
+macro_rules! stage_plan {
+    ($law:ident, $s:expr) => {
+        match $s {
+            0 => (&$law.stage_refs[0], &$law.stage_offsets[0]),
+            1 | 2 => (&$law.stage_refs[1], &$law.stage_offsets[1]),
+            _ => (&$law.refs, &$law.offsets),
+        }
+    };
+}
+
 type V3 = Vector3<f64>;
 type M3 = Matrix3<f64>;
 
@@ -643,19 +676,7 @@ impl FormationLaw {
         if mode == OutputMode::Torque && self.observer.is_some() {
             return Err(LawError::ObserverInTorqueMode);
         }
-        let ctx = Ctx {
-            graph: &self.graph,
-            gains: &self.gains,
-            models: &self.models,
-            observer: self.observer.as_ref(),
-            active: &self.active,
-            refs: &self.refs,
-            offsets: &self.offsets,
-            flown_thrust_n: &self.flown_thrust_n,
-            meas,
-            elapsed_s,
-            step_s,
-        };
+        let ctx = law_ctx!(self, meas, &self.refs, &self.offsets, elapsed_s, step_s);
         for (j, xi) in self.xi.iter_mut().enumerate() {
             if ctx.active[j] {
                 *xi = meas[j].p_m - states[j].theta;
@@ -780,24 +801,8 @@ impl FormationLaw {
             }
         }
         for s in 0..4 {
-            let (refs, offsets) = match s {
-                0 => (&self.stage_refs[0], &self.stage_offsets[0]),
-                1 | 2 => (&self.stage_refs[1], &self.stage_offsets[1]),
-                _ => (&self.refs, &self.offsets),
-            };
-            let ctx = Ctx {
-                graph: &self.graph,
-                gains: &self.gains,
-                models: &self.models,
-                observer: self.observer.as_ref(),
-                active: &self.active,
-                refs,
-                offsets,
-                flown_thrust_n: &self.flown_thrust_n,
-                meas,
-                elapsed_s: stage_scales[s],
-                step_s: h,
-            };
+            let (refs, offsets) = stage_plan!(self, s);
+            let ctx = law_ctx!(self, meas, refs, offsets, stage_scales[s], h);
             let rk = RkStage {
                 states,
                 xi: &self.xi,
@@ -1005,19 +1010,7 @@ impl FormationLaw {
         }
         self.xi[j] = meas[j].p_m - states[j].theta;
         let one = j..j + 1;
-        let ctx = Ctx {
-            graph: &self.graph,
-            gains: &self.gains,
-            models: &self.models,
-            observer: self.observer.as_ref(),
-            active: &self.active,
-            refs: &self.refs,
-            offsets: &self.offsets,
-            flown_thrust_n: &self.flown_thrust_n,
-            meas,
-            elapsed_s: 0.0,
-            step_s: 0.0,
-        };
+        let ctx = law_ctx!(self, meas, &self.refs, &self.offsets, 0.0, 0.0);
         let r = evaluate_block(
             &ctx,
             OutputMode::Rate,
@@ -1051,24 +1044,8 @@ impl FormationLaw {
             let s = step.done;
             let stage_scales = [0.0, 0.5 * h, 0.5 * h, h];
             let weights = [h / 6.0, h / 3.0, h / 3.0, h / 6.0];
-            let (refs, offsets) = match s {
-                0 => (&self.stage_refs[0], &self.stage_offsets[0]),
-                1 | 2 => (&self.stage_refs[1], &self.stage_offsets[1]),
-                _ => (&self.refs, &self.offsets),
-            };
-            let ctx = Ctx {
-                graph: &self.graph,
-                gains: &self.gains,
-                models: &self.models,
-                observer: self.observer.as_ref(),
-                active: &self.active,
-                refs,
-                offsets,
-                flown_thrust_n: &self.flown_thrust_n,
-                meas,
-                elapsed_s: stage_scales[s],
-                step_s: h,
-            };
+            let (refs, offsets) = stage_plan!(self, s);
+            let ctx = law_ctx!(self, meas, refs, offsets, stage_scales[s], h);
             let rk = RkStage {
                 states,
                 xi: &self.xi,
@@ -1098,19 +1075,7 @@ impl FormationLaw {
         }
         let old = states[j];
         states[j] = self.acc[j];
-        let ctx = Ctx {
-            graph: &self.graph,
-            gains: &self.gains,
-            models: &self.models,
-            observer: self.observer.as_ref(),
-            active: &self.active,
-            refs: &self.refs,
-            offsets: &self.offsets,
-            flown_thrust_n: &self.flown_thrust_n,
-            meas,
-            elapsed_s: h,
-            step_s: h,
-        };
+        let ctx = law_ctx!(self, meas, &self.refs, &self.offsets, h, h);
         let r = evaluate_block(
             &ctx,
             OutputMode::Rate,

@@ -9,60 +9,21 @@
 //! out of the law.
 
 use gcs_law::{
-    CtrlState, DisturbanceModel, Edge, FormationGraph, FormationLaw, Gains, Measurement,
-    ObserverConfig, ObserverState, OutputMode, Plan, Quat, RefSample, ReferenceKind, VehicleModel,
+    CtrlState, DisturbanceModel, FormationGraph, FormationLaw, Gains, Measurement, ObserverConfig,
+    ObserverState, OutputMode, Plan, Quat, RefSample, ReferenceKind, VehicleModel,
     VEHICLE_STEP_EXCHANGES,
 };
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 
 type V3 = Vector3<f64>;
 
-struct Lcg(u64);
-impl Lcg {
-    fn next(&mut self) -> f64 {
-        self.0 = self
-            .0
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        ((self.0 >> 11) as f64) / ((1u64 << 53) as f64)
-    }
-    fn sym(&mut self, a: f64) -> f64 {
-        (2.0 * self.next() - 1.0) * a
-    }
-    fn v3(&mut self, a: f64) -> V3 {
-        V3::new(self.sym(a), self.sym(a), self.sym(a))
-    }
-    fn below(&mut self, n: usize) -> usize {
-        ((self.next() * n as f64) as usize).min(n - 1)
-    }
-}
+#[path = "support/random_graph.rs"]
+mod random_graph;
+use random_graph::Lcg;
 
-/// A random spanning tree plus chords.
+/// Weights in (0.1, 2.1), offsets within 5 m.
 fn graph(n: usize, chords: usize, rng: &mut Lcg) -> FormationGraph {
-    let mut edges = Vec::new();
-    let mut seen = std::collections::HashSet::new();
-    for i in 1..n {
-        let j = rng.below(i);
-        seen.insert((j, i));
-        edges.push(Edge {
-            a: i,
-            b: j,
-            k: 0.1 + 2.0 * rng.next(),
-        });
-    }
-    for _ in 0..chords {
-        let (a, b) = (rng.below(n), rng.below(n));
-        if a != b && seen.insert((a.min(b), a.max(b))) {
-            edges.push(Edge {
-                a,
-                b,
-                k: 0.1 + 2.0 * rng.next(),
-            });
-        }
-    }
-    let names = (0..n).map(|i| format!("v{i}")).collect();
-    let offsets = (0..n).map(|_| rng.v3(5.0)).collect();
-    FormationGraph::new(names, offsets, edges).unwrap()
+    random_graph::graph(n, chords, 2.0, [5.0; 3], rng)
 }
 
 /// Every vehicle its own reference and moving offsets (a formation change under way).
