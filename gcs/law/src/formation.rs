@@ -863,11 +863,18 @@ pub struct VehicleStep {
     vehicle: usize,
     /// RK4 stages integrated (0..=4); 5 once the new state is committed.
     done: usize,
+    /// The step's length, s.
+    dt_s: f64,
 }
 
 impl VehicleStep {
     pub fn vehicle(&self) -> usize {
         self.vehicle
+    }
+
+    /// The step's length, s.
+    pub fn dt_s(&self) -> f64 {
+        self.dt_s
     }
 
     /// Exchanges of `ξ` the step still needs: one per RK4 stage, then the new state's.
@@ -919,6 +926,7 @@ impl FormationLaw {
             VehicleStep {
                 vehicle: j,
                 done: 0,
+                dt_s,
             },
             self.xi[j],
         ))

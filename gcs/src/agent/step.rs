@@ -1,15 +1,25 @@
 //! One vehicle's law in the decentralised mode: its own measurement and controller state, its
-//! neighbours' `ξ` as received, and the five exchanges of a rate-mode step
-//! (`FormationLaw::begin_vehicle_step`). No clock and no sockets of its own: the caller says the
-//! law time and owns the loop, so the same code runs in lockstep tests and in `gcs agent`.
+//! neighbours' `ξ` as received, and a rate-mode step in one of two forms. No clock and no
+//! sockets of its own: the caller says the law time and owns the loop, so the same code runs in
+//! lockstep tests and in `gcs agent`.
 //!
-//! At each exchange the agent uses each neighbour's newest fresh `ξ`, whichever exchange it is
-//! from: with no delay that is the neighbour's `ξ` of the same exchange, and the step equals the
-//! centralised one to the bit; late or lost messages leave it the newest one it has (a `ξ` held
-//! from an earlier exchange or step), and a neighbour with nothing fresher than the allowed age
-//! is left out of the sum, as missing telemetry leaves a vehicle out of the law.
+//! - Five exchanges per step (`FormationLaw::begin_vehicle_step`, [`Agent::exchange`]): at each
+//!   exchange the agent uses each neighbour's newest fresh `ξ`, whichever exchange it is from.
+//!   With no delay that is the neighbour's `ξ` of the same RK4 stage, and the step equals the
+//!   centralised one to the bit; possible in lockstep, not over a network at 50 Hz.
+//! - One exchange per tick ([`Agent::begin_step`], [`Agent::receive`], [`Agent::end_step`]): the
+//!   agent publishes only `ξ = p − θ` at the tick, and every RK4 stage uses each neighbour's
+//!   newest `ξ` carried to the tick's law time along the plan's `v_dk` (docs/design.md §16.4:
+//!   the law holds the measurement over the step, so the tick, not the stage, is the instant
+//!   the neighbour's `ξ` must be carried to).
+//!
+//! A neighbour with nothing fresher than the allowed age is left out of the sum, as missing
+//! telemetry leaves a vehicle out of the law. Engagement puts the vehicle's error from its place
+//! in the formation into `θ`, as the centralised service does (docs/design.md §8).
 
-use gcs_law::{CtrlState, FormationLaw, LawError, Measurement, Plan, VehicleStep};
+use gcs_law::{
+    Common, CtrlState, FormationLaw, LawError, Measurement, Plan, RefSample, VehicleStep,
+};
 use nalgebra::Vector3;
 
 use super::neighbours::Neighbours;
@@ -46,6 +56,49 @@ pub struct Agent<T: StateTransport> {
     step: Option<(VehicleStep, u64, f64)>,
     seq: u64,
     scratch: Vec<Option<V3>>,
+    extrapolation: Extrapolation,
+    /// Plan samples for carrying neighbours' `ξ` along `v_dk` (whole-formation arrays).
+    refs: Vec<RefSample>,
+    offsets: Vec<V3>,
+}
+
+/// How, in the one-exchange step, a neighbour's newest `ξ_k` (law time `t_k`) is carried to the
+/// instants the step reads it at (docs/design.md §16.4). In the formation `ξ̇_k → v_dk`, the
+/// plan's velocity of vehicle `k` (`v_d + δ̇_k`), which every agent knows.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Extrapolation {
+    /// `ξ_k` as received.
+    Hold,
+    /// `ξ_k + ∫_{t_k}^{t} v_dk` with `t` the tick the step starts from, for every stage: the
+    /// law holds the measurement over the step, so the centralised stages see a neighbour's
+    /// `ξ` move only by `−θ̇_k` (which vanishes in the formation), not by `v_dk`.
+    #[default]
+    ToTick,
+    /// `ξ_k + ∫_{t_k}^{τ} v_dk` with `τ` each stage's own law time (measured worse: it moves the
+    /// neighbour with the formation while the vehicle's own held position does not).
+    ToStage,
+}
+
+/// `∫_a^b v_dk dt` by Simpson's rule on the plan's samples (exact to `O((b − a)⁵)`); zero, to
+/// the bit, when `a = b`.
+fn reference_integral<P: Plan + ?Sized>(
+    plan: &P,
+    k: usize,
+    a: f64,
+    b: f64,
+    graph_offsets: &[V3],
+    refs: &mut [RefSample],
+    offsets: &mut [V3],
+) -> V3 {
+    if a == b {
+        return V3::zeros();
+    }
+    let mut v = |t: f64| {
+        offsets.copy_from_slice(graph_offsets);
+        plan.sample_into(t, refs, offsets);
+        refs[k].v
+    };
+    (v(a) + v(0.5 * (a + b)) * 4.0 + v(b)) * ((b - a) / 6.0)
 }
 
 impl<T: StateTransport> Agent<T> {
@@ -89,17 +142,84 @@ impl<T: StateTransport> Agent<T> {
             step: None,
             seq: 0,
             scratch: Vec::new(),
+            extrapolation: Extrapolation::default(),
+            refs: vec![RefSample::default(); n],
+            offsets: vec![V3::zeros(); n],
         })
     }
 
-    /// Engages at law time `t_s` and measurement `m`: `θ = 0`, so `ξ = p` (docs/design.md §8),
-    /// published as step 0's last exchange so that the neighbours can evaluate their first
-    /// setpoints ([`Self::evaluate_engaged`]).
+    /// Engages at law time `t_s` and measurement `m` with the graph's fixed offsets and
+    /// `v_d = 0` (the disturbance estimate's `v̂`): [`Self::engage_in`] for a caller with no
+    /// plan of its own.
     pub fn engage(&mut self, t_s: f64, m: Measurement) -> Result<(), AgentError> {
-        self.meas[self.vehicle] = m;
-        self.states[self.vehicle] = CtrlState::engage(&m.p_m);
+        self.engage_in(t_s, &Common(|_| RefSample::default()), m)
+    }
+
+    /// Engages at law time `t_s` and measurement `m` with the vehicle's error from its place in
+    /// `plan`'s formation in `θ`, as the centralised service does (`Controller::engage_states`,
+    /// docs/design.md §8; `θ = 0` puts the whole error into `θ̈` and tipped vehicles over):
+    /// `ξ̂ = ψ = ξ` = its place, `θ = p − ξ`, `v̂ = v_dj(t_s)`. Its place is where its
+    /// neighbours already in the law put it, `Σ kjk (ξ_k + δ_j − δ_k) / Σ kjk` with each `ξ_k`
+    /// carried to `t_s` along `v_dk`; with none, the vehicles engaging together (those whose
+    /// [`Self::announce`] it holds, fresh) are fitted as a group from what it knows,
+    /// `ξ_j = c + δ_j` with `c` the mean of its own and those neighbours' `p − δ`; alone, its
+    /// own position (`θ = 0`, no formation error to carry). Published as step 0's last exchange
+    /// so that the neighbours can evaluate their first setpoints ([`Self::evaluate_engaged`]).
+    pub fn engage_in<P: Plan + ?Sized>(
+        &mut self,
+        t_s: f64,
+        plan: &P,
+        m: Measurement,
+    ) -> Result<(), AgentError> {
+        let j = self.vehicle;
+        self.offsets.copy_from_slice(self.law.graph().offsets());
+        plan.sample_into(t_s, &mut self.refs, &mut self.offsets);
+        let (offsets_now, v_dj) = (self.offsets.clone(), self.refs[j].v);
+        let graph_offsets = self.law.graph().offsets().to_vec();
+        let (mut sum, mut w) = (V3::zeros(), 0.0);
+        let (mut group, mut members) = (m.p_m - offsets_now[j], 1.0);
+        for (slot, &(k, kjk)) in self.law.graph().neighbours(j).iter().enumerate() {
+            let Some(s) = self.neighbours.fresh(slot, t_s) else {
+                continue;
+            };
+            if s.active {
+                let xk = s.xi_m
+                    + reference_integral(
+                        plan,
+                        k,
+                        s.law_time_s,
+                        t_s,
+                        &graph_offsets,
+                        &mut self.refs,
+                        &mut self.offsets,
+                    );
+                sum += (xk + offsets_now[j] - offsets_now[k]) * kjk;
+                w += kjk;
+            } else {
+                group += s.xi_m - offsets_now[k];
+                members += 1.0;
+            }
+        }
+        let place = if w > 0.0 {
+            sum / w
+        } else {
+            group / members + offsets_now[j]
+        };
+        let mut s = CtrlState::engage(&m.p_m);
+        s.theta = m.p_m - place;
+        s.psi = place;
+        s.xi_hat = place;
+        s.obs.v_hat = v_dj;
+        self.meas[j] = m;
+        self.states[j] = s;
         self.step = None;
-        self.publish(EXCHANGES - 1, t_s, m.p_m)
+        self.publish(EXCHANGES - 1, t_s, place, true)
+    }
+
+    /// Publishes the vehicle's position as a state out of the law (`ξ = p`), so that neighbours
+    /// engaging at the same time can fit themselves as a group with it ([`Self::engage_in`]).
+    pub fn announce(&mut self, t_s: f64, m: Measurement) -> Result<(), AgentError> {
+        self.publish(0, t_s, m.p_m, false)
     }
 
     /// The first setpoints after [`Self::engage`] and [`Self::receive`], in
@@ -150,7 +270,7 @@ impl<T: StateTransport> Agent<T> {
                 .begin_vehicle_step(self.vehicle, t_s, dt_s, plan, &self.meas, &self.states)?;
         self.seq += 1;
         self.step = Some((step, self.seq, t_s));
-        self.publish(0, t_s, xi)
+        self.publish(0, t_s, xi, true)
     }
 
     /// Takes in what the transport has received (before [`Self::exchange`], so that a lockstep
@@ -184,7 +304,7 @@ impl<T: StateTransport> Agent<T> {
         match next {
             Some(xi) => {
                 self.step = Some((step, self.seq, t_s));
-                self.publish(exchange, t_s, xi)?;
+                self.publish(exchange, t_s, xi, true)?;
                 Ok(false)
             }
             None => {
@@ -194,7 +314,67 @@ impl<T: StateTransport> Agent<T> {
         }
     }
 
-    fn publish(&mut self, exchange: u8, t_s: f64, xi: V3) -> Result<(), AgentError> {
+    /// Ends the step begun by [`Self::begin_step`] with no further exchange: every RK4 stage
+    /// and the evaluation at the new state use each neighbour's newest fresh `ξ`, carried along
+    /// `plan`'s `v_dk` as [`Self::set_extrapolation`] says (docs/design.md §16.4). `plan` must
+    /// be the one the step began with. The new state is committed and
+    /// [`Self::law`]`.evals()[vehicle]` holds the setpoints.
+    pub fn end_step<P: Plan + ?Sized>(&mut self, plan: &P) -> Result<(), AgentError> {
+        let Some((mut step, _, t_s)) = self.step.take() else {
+            return Err(AgentError::NoStep);
+        };
+        let h = step.dt_s();
+        let stage_t = [t_s, t_s + 0.5 * h, t_s + 0.5 * h, t_s + h, t_s + h];
+        let graph_offsets = self.law.graph().offsets().to_vec();
+        for (e, &tau) in stage_t.iter().enumerate() {
+            // Each neighbour's ξ carried to the instant; computed once when it does not move.
+            if e == 0 || self.extrapolation == Extrapolation::ToStage {
+                let until = match self.extrapolation {
+                    Extrapolation::Hold => None,
+                    Extrapolation::ToTick => Some(t_s),
+                    Extrapolation::ToStage => Some(tau),
+                };
+                self.scratch.clear();
+                for slot in 0..self.neighbours.indices().len() {
+                    let k = self.neighbours.indices()[slot];
+                    let xi = match self.neighbours.fresh(slot, t_s).filter(|s| s.active) {
+                        None => None,
+                        Some(s) => Some(match until {
+                            None => s.xi_m,
+                            Some(b) => {
+                                s.xi_m
+                                    + reference_integral(
+                                        plan,
+                                        k,
+                                        s.law_time_s,
+                                        b,
+                                        &graph_offsets,
+                                        &mut self.refs,
+                                        &mut self.offsets,
+                                    )
+                            }
+                        }),
+                    };
+                    self.scratch.push(xi);
+                }
+            }
+            let r = self.law.advance_vehicle_step(
+                &mut step,
+                &self.meas,
+                &mut self.states,
+                &self.scratch,
+            )?;
+            debug_assert_eq!(r.is_none(), e == stage_t.len() - 1);
+        }
+        Ok(())
+    }
+
+    /// How [`Self::end_step`] carries a neighbour's `ξ` (default [`Extrapolation::ToTick`]).
+    pub fn set_extrapolation(&mut self, e: Extrapolation) {
+        self.extrapolation = e;
+    }
+
+    fn publish(&mut self, exchange: u8, t_s: f64, xi: V3, active: bool) -> Result<(), AgentError> {
         let msg = LawState {
             fleet: self.fleet.clone(),
             vehicle: self.vehicle as u16,
@@ -204,7 +384,7 @@ impl<T: StateTransport> Agent<T> {
             sent_unix_ns: std::time::SystemTime::now()
                 .duration_since(std::time::UNIX_EPOCH)
                 .map_or(0, |d| d.as_nanos() as u64),
-            active: true,
+            active,
             xi_m: xi,
             torque: None,
         };
