@@ -23,6 +23,7 @@ use gcs_law::{
 use nalgebra::Vector3;
 
 use super::neighbours::Neighbours;
+use super::plan::{AgentPlan, PLAN_MAGIC};
 use super::state::{FleetError, LawState, EXCHANGES};
 use super::transport::{StateTransport, TransportError};
 
@@ -41,6 +42,8 @@ pub enum AgentError {
     NoSuchVehicle { vehicle: usize, vehicles: usize },
     #[error("no step under way")]
     NoStep,
+    #[error("the agent has no plan of its own (Agent::set_plan)")]
+    NoPlan,
 }
 
 /// One vehicle's law, stepped from its own entries and its neighbours' messages.
@@ -57,6 +60,10 @@ pub struct Agent<T: StateTransport> {
     seq: u64,
     scratch: Vec<Option<V3>>,
     extrapolation: Extrapolation,
+    /// The plan the station's messages change, when the agent has one ([`Agent::set_plan`]).
+    plan: Option<AgentPlan>,
+    /// Plan messages received with no plan of its own to apply them to.
+    plans_ignored: u64,
     /// Plan samples for carrying neighbours' `ξ` along `v_dk` (whole-formation arrays).
     refs: Vec<RefSample>,
     offsets: Vec<V3>,
@@ -143,16 +150,25 @@ impl<T: StateTransport> Agent<T> {
             seq: 0,
             scratch: Vec::new(),
             extrapolation: Extrapolation::default(),
+            plan: None,
+            plans_ignored: 0,
             refs: vec![RefSample::default(); n],
             offsets: vec![V3::zeros(); n],
         })
     }
 
-    /// Engages at law time `t_s` and measurement `m` with the graph's fixed offsets and
-    /// `v_d = 0` (the disturbance estimate's `v̂`): [`Self::engage_in`] for a caller with no
-    /// plan of its own.
+    /// Engages at law time `t_s` and measurement `m` in the agent's own plan
+    /// ([`Self::set_plan`]) or, without one, with the graph's fixed offsets and `v_d = 0` (the
+    /// disturbance estimate's `v̂`): [`Self::engage_in`].
     pub fn engage(&mut self, t_s: f64, m: Measurement) -> Result<(), AgentError> {
-        self.engage_in(t_s, &Common(|_| RefSample::default()), m)
+        match self.plan.take() {
+            Some(plan) => {
+                let r = self.engage_in(t_s, &plan, m);
+                self.plan = Some(plan);
+                r
+            }
+            None => self.engage_in(t_s, &Common(|_| RefSample::default()), m),
+        }
     }
 
     /// Engages at law time `t_s` and measurement `m` with the vehicle's error from its place in
@@ -274,12 +290,73 @@ impl<T: StateTransport> Agent<T> {
     }
 
     /// Takes in what the transport has received (before [`Self::exchange`], so that a lockstep
-    /// driver can let every agent receive before any publishes the next exchange).
+    /// driver can let every agent receive before any publishes the next exchange): law states
+    /// into the neighbour table, plans into the agent's plan (counted and ignored without one).
     pub fn receive(&mut self) {
-        let table = &mut self.neighbours;
+        let (table, plan, ignored) = (
+            &mut self.neighbours,
+            &mut self.plan,
+            &mut self.plans_ignored,
+        );
         self.transport.poll(&mut |b| {
-            table.receive_bytes(b);
+            if b.get(..2) == Some(&PLAN_MAGIC[..]) {
+                match plan {
+                    Some(p) => {
+                        p.receive_bytes(b);
+                    }
+                    None => *ignored += 1,
+                }
+            } else {
+                table.receive_bytes(b);
+            }
         });
+    }
+
+    /// Gives the agent a plan of its own, which the station's plan messages change
+    /// ([`AgentPlan`]) and which [`Self::engage`], [`Self::begin_planned_step`],
+    /// [`Self::end_planned_step`] and [`Self::evaluate_engaged_planned`] fly.
+    pub fn set_plan(&mut self, plan: AgentPlan) {
+        self.plan = Some(plan);
+    }
+
+    pub fn plan(&self) -> Option<&AgentPlan> {
+        self.plan.as_ref()
+    }
+
+    /// Plan messages received while the agent had no plan of its own.
+    pub fn plans_ignored(&self) -> u64 {
+        self.plans_ignored
+    }
+
+    /// [`Self::evaluate_engaged`] in the agent's own plan.
+    pub fn evaluate_engaged_planned(&mut self, t_s: f64) -> Result<(), AgentError> {
+        let plan = self.plan.take().ok_or(AgentError::NoPlan)?;
+        let r = self.evaluate_engaged(t_s, &plan);
+        self.plan = Some(plan);
+        r
+    }
+
+    /// [`Self::begin_step`] in the agent's own plan, after applying every plan change whose
+    /// switch falls by the step's end (each at exactly its switch time, [`AgentPlan::advance`]).
+    pub fn begin_planned_step(
+        &mut self,
+        t_s: f64,
+        dt_s: f64,
+        m: Measurement,
+    ) -> Result<(), AgentError> {
+        let mut plan = self.plan.take().ok_or(AgentError::NoPlan)?;
+        plan.advance(t_s, t_s + dt_s);
+        let r = self.begin_step(t_s, dt_s, &plan, m);
+        self.plan = Some(plan);
+        r
+    }
+
+    /// [`Self::end_step`] in the agent's own plan.
+    pub fn end_planned_step(&mut self) -> Result<(), AgentError> {
+        let plan = self.plan.take().ok_or(AgentError::NoPlan)?;
+        let r = self.end_step(&plan);
+        self.plan = Some(plan);
+        r
     }
 
     /// Advances the step by one exchange with the neighbours' newest fresh `ξ` and publishes

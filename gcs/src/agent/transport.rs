@@ -1,5 +1,6 @@
-//! The neighbour-state transport: how a vehicle's law state reaches its neighbours. One trait,
-//! two implementations: [`MemoryBus`] for lockstep tests (delivery after a delay in law time,
+//! The neighbour-state transport: how a vehicle's law state reaches its neighbours, and the
+//! operator's station's plans reach every vehicle (docs/design.md §16.6). One trait, two
+//! implementations: [`MemoryBus`] for lockstep tests (delivery after a delay in law time,
 //! seeded loss, per receiver), and `ZenohTransport` (peer mode, explicit endpoints, no
 //! multicast scouting; cargo feature `zenoh`) for processes.
 //!
@@ -10,6 +11,7 @@
 use std::collections::VecDeque;
 use std::sync::{Arc, Mutex};
 
+use super::plan::{PlanDecodeError, PlanMsg};
 use super::state::{self, FleetError, LawState};
 
 /// Why a transport could not be opened or could not publish.
@@ -19,6 +21,12 @@ pub enum TransportError {
     Key(#[from] FleetError),
     #[error("encoding the law state: {0}")]
     Encode(#[from] state::EncodeError),
+    #[error("encoding the plan: {0}")]
+    Plan(#[from] PlanDecodeError),
+    #[error("this transport does not publish plans (open it as the station's)")]
+    NoPlanPublisher,
+    #[error("this transport publishes no vehicle state (it is the station's)")]
+    NoStatePublisher,
     #[error("zenoh: {0}")]
     Zenoh(String),
 }
@@ -27,8 +35,14 @@ pub enum TransportError {
 pub trait StateTransport {
     /// Publishes `msg` on this vehicle's key.
     fn publish(&mut self, msg: &LawState) -> Result<(), TransportError>;
-    /// Hands every message received since the last call to `sink`, oldest first, as bytes.
+    /// Hands every message received since the last call to `sink`, oldest first, as bytes:
+    /// law states and plans alike (the receiver tells them apart by their magic).
     fn poll(&mut self, sink: &mut dyn FnMut(&[u8]));
+    /// Publishes a plan on the fleet's plan key (the operator's station only).
+    fn publish_plan(&mut self, msg: &PlanMsg) -> Result<(), TransportError> {
+        let _ = msg;
+        Err(TransportError::NoPlanPublisher)
+    }
 }
 
 /// How one receiver's inbound messages are degraded on the in-memory bus.
@@ -133,10 +147,9 @@ fn next_unit(rng: &mut u64) -> f64 {
     (*rng >> 11) as f64 / (1u64 << 53) as f64
 }
 
-impl StateTransport for MemoryTransport {
-    fn publish(&mut self, msg: &LawState) -> Result<(), TransportError> {
-        self.buf.clear();
-        msg.encode_into(&mut self.buf)?;
+impl MemoryTransport {
+    /// Sends `self.buf` to every other endpoint, delayed and thinned per receiver.
+    fn broadcast(&mut self) {
         let mut bus = self.bus.0.lock().expect("bus lock");
         let now_s = bus.now_s;
         for (i, e) in bus.endpoints.iter_mut().enumerate() {
@@ -151,6 +164,20 @@ impl StateTransport for MemoryTransport {
             e.queue
                 .push_back((now_s + e.inbound.delay_s, self.buf.clone()));
         }
+    }
+}
+
+impl StateTransport for MemoryTransport {
+    fn publish(&mut self, msg: &LawState) -> Result<(), TransportError> {
+        self.buf.clear();
+        msg.encode_into(&mut self.buf)?;
+        self.broadcast();
+        Ok(())
+    }
+
+    fn publish_plan(&mut self, msg: &PlanMsg) -> Result<(), TransportError> {
+        self.buf = msg.encode()?;
+        self.broadcast();
         Ok(())
     }
 
@@ -178,12 +205,17 @@ pub struct ZenohEndpoints {
 }
 
 #[cfg(feature = "zenoh")]
-/// A vehicle's Zenoh session: one publisher on its own key, one subscriber on the fleet's.
+/// A vehicle's Zenoh session: one publisher on its own key, one subscriber on the fleet's
+/// states and one on its plan; or the station's: a publisher on the plan key and a subscriber
+/// on the fleet's states.
 pub struct ZenohTransport {
     session: zenoh::Session,
-    publisher: zenoh::pubsub::Publisher<'static>,
-    subscriber:
-        zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
+    /// The vehicle's state key (none for the station).
+    publisher: Option<zenoh::pubsub::Publisher<'static>>,
+    /// The plan key (the station only).
+    plan_publisher: Option<zenoh::pubsub::Publisher<'static>>,
+    subscribers:
+        Vec<zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>>,
     buf: Vec<u8>,
 }
 
@@ -195,8 +227,9 @@ fn zerr(e: impl std::fmt::Display) -> TransportError {
 #[cfg(feature = "zenoh")]
 impl ZenohTransport {
     /// Opens a peer session and declares the publisher on `formation/<fleet>/<vehicle>/state`
-    /// and the subscriber on `formation/<fleet>/*/state`. Blocking (Zenoh's `wait`): call it
-    /// from a plain thread or a multi-threaded tokio runtime's blocking section.
+    /// and the subscribers on `formation/<fleet>/*/state` and `formation/<fleet>/plan`.
+    /// Blocking (Zenoh's `wait`): call it from a plain thread or a multi-threaded tokio
+    /// runtime's blocking section.
     pub fn open(
         fleet: &str,
         vehicle: &str,
@@ -204,6 +237,31 @@ impl ZenohTransport {
     ) -> Result<Self, TransportError> {
         use zenoh::Wait;
         let own_key = state::state_key(fleet, vehicle)?;
+        let plan_key = super::plan::plan_key(fleet)?;
+        let mut t = Self::session(fleet, endpoints)?;
+        t.publisher = Some(t.session.declare_publisher(own_key).wait().map_err(zerr)?);
+        let plans = t
+            .session
+            .declare_subscriber(plan_key)
+            .wait()
+            .map_err(zerr)?;
+        t.subscribers.push(plans);
+        Ok(t)
+    }
+
+    /// Opens the operator's station's session: a publisher on `formation/<fleet>/plan` and a
+    /// subscriber on every vehicle's state. Blocking, as [`Self::open`].
+    pub fn open_station(fleet: &str, endpoints: &ZenohEndpoints) -> Result<Self, TransportError> {
+        use zenoh::Wait;
+        let plan_key = super::plan::plan_key(fleet)?;
+        let mut t = Self::session(fleet, endpoints)?;
+        t.plan_publisher = Some(t.session.declare_publisher(plan_key).wait().map_err(zerr)?);
+        Ok(t)
+    }
+
+    /// A peer session subscribed to the fleet's states.
+    fn session(fleet: &str, endpoints: &ZenohEndpoints) -> Result<Self, TransportError> {
+        use zenoh::Wait;
         let fleet_key = state::fleet_states_key(fleet)?;
         let mut config = zenoh::Config::default();
         let json = |v: &[String]| serde_json::to_string(v).expect("strings serialise");
@@ -216,12 +274,12 @@ impl ZenohTransport {
             config.insert_json5(key, &value).map_err(zerr)?;
         }
         let session = zenoh::open(config).wait().map_err(zerr)?;
-        let publisher = session.declare_publisher(own_key).wait().map_err(zerr)?;
         let subscriber = session.declare_subscriber(fleet_key).wait().map_err(zerr)?;
         Ok(Self {
             session,
-            publisher,
-            subscriber,
+            publisher: None,
+            plan_publisher: None,
+            subscribers: vec![subscriber],
             buf: Vec::new(),
         })
     }
@@ -239,13 +297,26 @@ impl StateTransport for ZenohTransport {
         use zenoh::Wait;
         self.buf.clear();
         msg.encode_into(&mut self.buf)?;
-        self.publisher.put(self.buf.as_slice()).wait().map_err(zerr)
+        let Some(p) = &self.publisher else {
+            return Err(TransportError::NoStatePublisher);
+        };
+        p.put(self.buf.as_slice()).wait().map_err(zerr)
     }
 
     fn poll(&mut self, sink: &mut dyn FnMut(&[u8])) {
-        while let Ok(Some(sample)) = self.subscriber.try_recv() {
-            sink(&sample.payload().to_bytes());
+        for s in &self.subscribers {
+            while let Ok(Some(sample)) = s.try_recv() {
+                sink(&sample.payload().to_bytes());
+            }
         }
+    }
+
+    fn publish_plan(&mut self, msg: &PlanMsg) -> Result<(), TransportError> {
+        use zenoh::Wait;
+        let Some(p) = &self.plan_publisher else {
+            return Err(TransportError::NoPlanPublisher);
+        };
+        p.put(msg.encode()?).wait().map_err(zerr)
     }
 }
 

@@ -1,0 +1,201 @@
+//! The operator's station of the decentralised mode (docs/design.md §16.6): it hears every
+//! agent's law state (for the API and the dashboard) and publishes the plan changes, each with a
+//! switch-over law time. Not in the control loop: the agents fly the formation without it, and a
+//! station that dies and comes back only stops and resumes showing them and republishing the
+//! plan. Pure, like the agent: no clock and no sockets of its own; the caller says the law time.
+//!
+//! The station republishes its newest plan every `republish_s` of law time, so that an agent
+//! that lost the message, or started after it (a restarted agent), still gets it; agents drop a
+//! republication as not newer. A restarted station does not know the fleet's newest sequence
+//! number: it is told where to start (its process starts from its clock, in ms since the UNIX
+//! epoch, above anything an earlier station can have sent at one plan per ms).
+
+use nalgebra::Vector3;
+
+use super::plan::{FleetMode, PlanMsg};
+use super::state::{check_id, FleetError, LawState, MAGIC};
+use super::transport::{StateTransport, TransportError};
+use gcs_law::ReferenceKind;
+
+type V3 = Vector3<f64>;
+
+/// What the station shows of one vehicle: its newest law state.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Shown {
+    pub state: LawState,
+    /// Law time at which the station received it, s.
+    pub received_at_s: f64,
+}
+
+/// Messages the station dropped, by reason.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct StationDropped {
+    /// Neither a law state nor a plan of this layout, or a law state that does not decode.
+    pub undecodable: u64,
+    pub other_fleet: u64,
+    /// A vehicle index outside the fleet.
+    pub unknown_vehicle: u64,
+    /// Not newer than the state shown.
+    pub stale: u64,
+}
+
+/// The operator's station: every vehicle's newest state, and the plan it publishes.
+pub struct Station<T: StateTransport> {
+    fleet: String,
+    transport: T,
+    shown: Vec<Option<Shown>>,
+    next_seq: u64,
+    newest: Option<PlanMsg>,
+    republish_s: f64,
+    last_published_s: f64,
+    dropped: StationDropped,
+    plans_heard: u64,
+}
+
+impl<T: StateTransport> Station<T> {
+    /// A station for `vehicles` vehicles whose first plan gets sequence number `first_seq`.
+    pub fn new(
+        fleet: &str,
+        vehicles: usize,
+        transport: T,
+        first_seq: u64,
+        republish_s: f64,
+    ) -> Result<Self, FleetError> {
+        check_id(fleet)?;
+        Ok(Self {
+            fleet: fleet.to_string(),
+            transport,
+            shown: vec![None; vehicles],
+            next_seq: first_seq,
+            newest: None,
+            republish_s,
+            last_published_s: f64::NEG_INFINITY,
+            dropped: StationDropped::default(),
+            plans_heard: 0,
+        })
+    }
+
+    /// Takes in what the transport received at law time `now_s`, then republishes the newest
+    /// plan if `republish_s` has passed since it last went out.
+    pub fn tick(&mut self, now_s: f64) -> Result<(), TransportError> {
+        let (shown, dropped, fleet, plans) = (
+            &mut self.shown,
+            &mut self.dropped,
+            &self.fleet,
+            &mut self.plans_heard,
+        );
+        self.transport.poll(&mut |b| {
+            if b.get(..2) != Some(&MAGIC[..]) {
+                // Plans (another station's, or our own echoed by Zenoh) are not shown.
+                if b.get(..2) == Some(&super::plan::PLAN_MAGIC[..]) {
+                    *plans += 1;
+                } else {
+                    dropped.undecodable += 1;
+                }
+                return;
+            }
+            let Ok(m) = LawState::decode(b) else {
+                dropped.undecodable += 1;
+                return;
+            };
+            if &m.fleet != fleet {
+                dropped.other_fleet += 1;
+                return;
+            }
+            let Some(slot) = shown.get_mut(m.vehicle as usize) else {
+                dropped.unknown_vehicle += 1;
+                return;
+            };
+            if let Some(kept) = slot {
+                let k = &kept.state;
+                let newer = m.law_time_s > k.law_time_s
+                    || (m.law_time_s == k.law_time_s && (m.seq, m.exchange) > (k.seq, k.exchange));
+                if !newer {
+                    dropped.stale += 1;
+                    return;
+                }
+            }
+            *slot = Some(Shown {
+                state: m,
+                received_at_s: now_s,
+            });
+        });
+        if self.newest.is_some() && now_s - self.last_published_s >= self.republish_s {
+            self.send(now_s)?;
+        }
+        Ok(())
+    }
+
+    /// Publishes a plan that takes over at law time `switch_at_s`, blending over
+    /// `transition_s`; returns its sequence number. Checks nothing of the law's conditions
+    /// ((26), separations): the caller plans with `gcs::plan::FlightPlan`'s checks first.
+    pub fn publish_plan(
+        &mut self,
+        now_s: f64,
+        switch_at_s: f64,
+        transition_s: f64,
+        mode: FleetMode,
+        reference: ReferenceKind,
+        offsets_m: Vec<V3>,
+    ) -> Result<u64, TransportError> {
+        let msg = PlanMsg {
+            fleet: self.fleet.clone(),
+            seq: self.next_seq,
+            switch_at_s,
+            transition_s,
+            sent_unix_ns: 0,
+            mode,
+            reference,
+            offsets_m,
+        };
+        msg.encode()?;
+        self.newest = Some(msg);
+        self.next_seq += 1;
+        self.send(now_s)?;
+        Ok(self.next_seq - 1)
+    }
+
+    fn send(&mut self, now_s: f64) -> Result<(), TransportError> {
+        let Some(m) = &mut self.newest else {
+            return Ok(());
+        };
+        m.sent_unix_ns = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_nanos() as u64);
+        self.transport.publish_plan(m)?;
+        self.last_published_s = now_s;
+        Ok(())
+    }
+
+    /// Every vehicle's newest state, by graph index (`None`: never heard).
+    pub fn shown(&self) -> &[Option<Shown>] {
+        &self.shown
+    }
+
+    /// How many vehicles the station has heard from within `max_age_s` of law time `now_s`.
+    pub fn shown_fresh(&self, now_s: f64, max_age_s: f64) -> usize {
+        self.shown
+            .iter()
+            .flatten()
+            .filter(|s| (now_s - s.state.law_time_s).abs() <= max_age_s)
+            .count()
+    }
+
+    /// The newest plan published, if any.
+    pub fn newest_plan(&self) -> Option<&PlanMsg> {
+        self.newest.as_ref()
+    }
+
+    pub fn dropped(&self) -> StationDropped {
+        self.dropped
+    }
+
+    /// Plan messages heard (our own echoed, or another station's): not shown.
+    pub fn plans_heard(&self) -> u64 {
+        self.plans_heard
+    }
+
+    pub fn transport(&self) -> &T {
+        &self.transport
+    }
+}
