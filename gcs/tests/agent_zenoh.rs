@@ -3,13 +3,27 @@
 //! intact and in order, paced messages all arrive (their one-way latency is printed), a
 //! session's own publications come back to it and the receiver's table drops them as its own,
 //! and an agent's session closed and reopened is heard again.
+//!
+//! Then the lockstep flights of `agent_lockstep.rs` (`support/agent_run.rs`) over Zenoh, one
+//! session per agent and one for the station, a full mesh of explicit loopback endpoints:
+//! without degradation the flight is the in-memory bus's to the bit; agent 0's inbound 20 ms
+//! late and 10 % lost (degraded on arrival, in law time, as the in-memory bus does) still
+//! converges; plan changes, a late plan, an agent and the station killed and restarted.
 
+#[path = "support/agent_run.rs"]
+mod agent_run;
+
+use std::collections::{HashMap, HashSet, VecDeque};
 use std::net::TcpListener;
+use std::sync::{Arc, Mutex, Weak};
 use std::time::{Duration, Instant};
 
+use agent_run::{fly_run, late_and_lossy, settled_error_m, MemoryNet, Net, Run, SECONDS};
 use gcs::agent::neighbours::Neighbours;
+use gcs::agent::plan::{FleetMode, PlanMsg, PLAN_MAGIC};
 use gcs::agent::state::LawState;
-use gcs::agent::transport::{StateTransport, ZenohEndpoints, ZenohTransport};
+use gcs::agent::transport::{Inbound, StateTransport, ZenohEndpoints, ZenohTransport};
+use gcs::law::ReferenceKind;
 use nalgebra::Vector3;
 
 /// A loopback port nobody listens on now.
@@ -153,4 +167,316 @@ fn states_travel_between_peer_sessions_over_loopback() {
     exchange_until_heard(&mut b, 1, &mut a, &mut again, 0, &mut seq_b);
     b.close().unwrap();
     a.close().unwrap();
+}
+
+/// The id the station's session probes with.
+const STATION_ID: u16 = 1000;
+/// The fleet id of connection probes: never delivered to the agent or the station.
+const PROBE_FLEET: &str = "probe";
+/// How long a settle or a connection waits before giving up.
+const BUDGET: Duration = Duration::from_secs(10);
+
+/// xorshift64, as the in-memory bus draws its losses.
+fn next_unit(rng: &mut u64) -> f64 {
+    *rng ^= *rng << 13;
+    *rng ^= *rng >> 7;
+    *rng ^= *rng << 17;
+    (*rng >> 11) as f64 / (1u64 << 53) as f64
+}
+
+struct Inner {
+    zenoh: ZenohTransport,
+    inbound: Inbound,
+    rng: u64,
+    /// (deliver at, bytes): the inbound delay in law time, as the in-memory bus has it.
+    queue: VecDeque<(f64, Vec<u8>)>,
+    /// Newest `sent_unix_ns` of each vehicle's state that came in from the network.
+    heard_ns: HashMap<u16, u64>,
+    /// Probes heard, by id.
+    probes: HashSet<u16>,
+    passed: u64,
+    lost: u64,
+}
+
+/// A Zenoh session whose inbound messages are thinned and delayed on arrival (in law time), and
+/// which can tell the driver what came in from the network before the degradation.
+struct Degraded {
+    inner: Arc<Mutex<Inner>>,
+    id: u16,
+    clock: Arc<Mutex<f64>>,
+}
+
+impl Degraded {
+    /// Takes in what the session received: probes and counts noted, the rest thinned and queued.
+    fn pump(&self) {
+        let now_s = *self.clock.lock().unwrap();
+        let mut g = self.inner.lock().unwrap();
+        let Inner {
+            zenoh,
+            inbound,
+            rng,
+            queue,
+            heard_ns,
+            probes,
+            passed,
+            lost,
+        } = &mut *g;
+        zenoh.poll(&mut |b| {
+            if let Ok(m) = LawState::decode(b) {
+                if m.fleet == PROBE_FLEET {
+                    probes.insert(m.vehicle);
+                    return;
+                }
+                let e = heard_ns.entry(m.vehicle).or_insert(0);
+                *e = (*e).max(m.sent_unix_ns);
+            } else if b.get(..2) == Some(&PLAN_MAGIC[..]) {
+                if let Ok(p) = PlanMsg::decode(b) {
+                    if p.fleet == PROBE_FLEET {
+                        probes.insert(STATION_ID);
+                        return;
+                    }
+                }
+            }
+            if inbound.loss > 0.0 && next_unit(rng) < inbound.loss {
+                *lost += 1;
+                return;
+            }
+            *passed += 1;
+            queue.push_back((now_s + inbound.delay_s, b.to_vec()));
+        });
+    }
+
+    fn probe(&self) {
+        let mut g = self.inner.lock().unwrap();
+        if self.id == STATION_ID {
+            let msg = PlanMsg {
+                fleet: PROBE_FLEET.into(),
+                seq: 0,
+                switch_at_s: 0.0,
+                transition_s: 0.0,
+                sent_unix_ns: 0,
+                mode: FleetMode::Fly,
+                reference: ReferenceKind::Hold,
+                offsets_m: vec![Vector3::zeros()],
+            };
+            g.zenoh.publish_plan(&msg).unwrap();
+        } else {
+            g.zenoh
+                .publish(&LawState {
+                    fleet: PROBE_FLEET.into(),
+                    ..state(self.id, 0)
+                })
+                .unwrap();
+        }
+    }
+}
+
+impl StateTransport for Degraded {
+    fn publish(&mut self, msg: &LawState) -> Result<(), gcs::agent::transport::TransportError> {
+        self.inner.lock().unwrap().zenoh.publish(msg)
+    }
+
+    fn poll(&mut self, sink: &mut dyn FnMut(&[u8])) {
+        self.pump();
+        let now_s = *self.clock.lock().unwrap();
+        let mut g = self.inner.lock().unwrap();
+        // A tolerance of a nanosecond, as the in-memory bus: a delay of whole ticks arrives on
+        // its tick.
+        while g.queue.front().is_some_and(|(at, _)| *at <= now_s + 1e-9) {
+            let (_, bytes) = g.queue.pop_front().unwrap();
+            sink(&bytes);
+        }
+    }
+
+    fn publish_plan(&mut self, msg: &PlanMsg) -> Result<(), gcs::agent::transport::TransportError> {
+        self.inner.lock().unwrap().zenoh.publish_plan(msg)
+    }
+}
+
+/// Zenoh sessions in this process: each listens on its own loopback port and connects to every
+/// live one opened before it (a full mesh, nothing left to scouting).
+#[derive(Default)]
+struct ZenohNet {
+    clock: Arc<Mutex<f64>>,
+    live: Vec<(String, Weak<Mutex<Inner>>)>,
+    /// Rounds whose budget ran out before every message was in.
+    timeouts: u64,
+}
+
+impl Net for ZenohNet {
+    type T = Degraded;
+
+    fn endpoint(&mut self, vehicle: Option<usize>, inbound: Inbound) -> Degraded {
+        self.live.retain(|(_, w)| w.strong_count() > 0);
+        let listen = format!("tcp/127.0.0.1:{}", free_port());
+        let endpoints = ZenohEndpoints {
+            listen: vec![listen.clone()],
+            connect: self.live.iter().map(|(e, _)| e.clone()).collect(),
+        };
+        let (zenoh, id) = match vehicle {
+            Some(j) => (
+                ZenohTransport::open("paper", &format!("uav{}", j + 1), &endpoints).unwrap(),
+                j as u16,
+            ),
+            None => (
+                ZenohTransport::open_station("paper", &endpoints).unwrap(),
+                STATION_ID,
+            ),
+        };
+        let inner = Arc::new(Mutex::new(Inner {
+            zenoh,
+            inbound,
+            rng: inbound.seed.max(1),
+            queue: VecDeque::new(),
+            heard_ns: HashMap::new(),
+            probes: HashSet::new(),
+            passed: 0,
+            lost: 0,
+        }));
+        self.live.push((listen, Arc::downgrade(&inner)));
+        Degraded {
+            inner,
+            id,
+            clock: self.clock.clone(),
+        }
+    }
+
+    fn set_time(&mut self, t_s: f64) {
+        *self.clock.lock().unwrap() = t_s;
+    }
+
+    fn settle(&mut self, waiting: &[(&Degraded, Vec<usize>)], since_unix_ns: u64) {
+        let start = Instant::now();
+        for (t, from) in waiting {
+            loop {
+                t.pump();
+                let g = t.inner.lock().unwrap();
+                let all = from.iter().all(|&k| {
+                    g.heard_ns
+                        .get(&(k as u16))
+                        .is_some_and(|&ns| ns >= since_unix_ns)
+                });
+                drop(g);
+                if all {
+                    break;
+                }
+                if start.elapsed() > BUDGET {
+                    self.timeouts += 1;
+                    break;
+                }
+                std::thread::sleep(Duration::from_micros(20));
+            }
+        }
+    }
+
+    fn ready(&mut self, transports: &[&Degraded]) {
+        let start = Instant::now();
+        let ids: Vec<u16> = transports.iter().map(|t| t.id).collect();
+        loop {
+            for t in transports {
+                t.probe();
+            }
+            std::thread::sleep(Duration::from_millis(10));
+            let mut all = true;
+            for t in transports {
+                t.pump();
+                let g = t.inner.lock().unwrap();
+                all &= ids.iter().all(|id| *id == t.id || g.probes.contains(id));
+            }
+            if all {
+                // Probes leave nothing behind: only states and plans are queued.
+                return;
+            }
+            assert!(
+                start.elapsed() < BUDGET,
+                "sessions {ids:?} not connected in {BUDGET:?}"
+            );
+        }
+    }
+
+    fn counts(&self, t: &Degraded) -> (u64, u64) {
+        let g = t.inner.lock().unwrap();
+        (g.passed, g.lost)
+    }
+}
+
+/// Without degradation, the flight over Zenoh is the in-memory bus's to the bit: lockstep, every
+/// message of a round is in before anyone steps, and the agents' tables order what they get by
+/// law time, not by arrival.
+#[test]
+fn the_flight_over_zenoh_is_the_in_memory_flight_to_the_bit() {
+    let run = Run {
+        inbound: [Inbound::PERFECT; 4],
+        seconds: SECONDS,
+        changes: vec![],
+        kill_agent: None,
+        kill_station: None,
+    };
+    let start = Instant::now();
+    let mut zn = ZenohNet::default();
+    let over_zenoh = fly_run(&mut zn, &run);
+    let wall = start.elapsed();
+    let in_memory = fly_run(&mut MemoryNet::default(), &run);
+    assert_eq!(zn.timeouts, 0);
+    assert_eq!(over_zenoh.track, in_memory.track);
+    let settled = settled_error_m(&over_zenoh.track);
+    eprintln!(
+        "over Zenoh: {} ticks in {wall:.1?} ({:.2} ms per lockstep tick), formation error over \
+         40-60 s {settled:.2e} m",
+        over_zenoh.track.len(),
+        wall.as_secs_f64() * 1e3 / over_zenoh.track.len() as f64
+    );
+    assert!(settled < 1e-3, "{settled} m");
+}
+
+/// The issue's test over Zenoh: one exchange per tick, agent 0's inbound 20 ms late and 10 %
+/// lost: truth < 5 cm over 40-60 s.
+#[test]
+fn over_zenoh_one_agent_hearing_late_and_lossy_still_converges() {
+    let run = Run {
+        inbound: late_and_lossy(),
+        seconds: SECONDS,
+        changes: vec![],
+        kill_agent: None,
+        kill_station: None,
+    };
+    let mut zn = ZenohNet::default();
+    let f = fly_run(&mut zn, &run);
+    let worst = settled_error_m(&f.track);
+    let (passed, lost) = zn.counts(f.agents[0].transport());
+    let fraction = lost as f64 / (passed + lost) as f64;
+    eprintln!("over Zenoh, late and lossy: {worst:.4} m over 40-60 s, lost {fraction:.3}");
+    assert_eq!(zn.timeouts, 0);
+    assert!(worst < 0.05, "{worst} m");
+    assert!((0.07..0.13).contains(&fraction), "lost {fraction}");
+}
+
+#[test]
+fn over_zenoh_a_plan_change_reaches_every_agent_and_switches_at_the_same_law_time() {
+    let mut zn = ZenohNet::default();
+    agent_run::a_plan_change_reaches_every_agent_and_switches_at_the_same_law_time(&mut zn);
+    assert_eq!(zn.timeouts, 0);
+}
+
+#[test]
+fn over_zenoh_a_plan_arriving_after_its_switch_applies_as_of_its_switch_time() {
+    let mut zn = ZenohNet::default();
+    agent_run::a_plan_arriving_after_its_switch_applies_as_of_its_switch_time(&mut zn);
+    assert_eq!(zn.timeouts, 0);
+}
+
+#[test]
+fn over_zenoh_an_agent_killed_and_restarted_rejoins_and_the_formation_reforms() {
+    let mut zn = ZenohNet::default();
+    agent_run::an_agent_killed_and_restarted_rejoins_and_the_formation_reforms(&mut zn);
+    assert_eq!(zn.timeouts, 0);
+}
+
+#[test]
+fn over_zenoh_the_station_killed_mid_flight_changes_nothing_and_a_new_one_shows_every_vehicle() {
+    let mut zn = ZenohNet::default();
+    agent_run::the_station_killed_mid_flight_changes_nothing_and_a_new_one_shows_every_vehicle(
+        &mut zn,
+    );
+    assert_eq!(zn.timeouts, 0);
 }
