@@ -1,4 +1,4 @@
-//! The plan of the decentralised mode (docs/design.md §16.6): the operator's station publishes
+//! The plan of the decentralised mode (docs/design.md §16.5): the operator's station publishes
 //! plan changes on `formation/<fleet>/plan`, each with a sequence number and a switch-over law
 //! time `switch_at_s`, and every agent applies each at exactly that law time, so that the whole
 //! formation blends at the same instant. Pure: no I/O, no clock.
@@ -7,7 +7,7 @@
 //! received after others were lost still says everything: the fleet's mode (fly, hold, land:
 //! the law flies only `Fly`; the others are for the agent's process to carry out), the
 //! reference `v_d`, every vehicle's offset `δ_j`, and how long the blend to them lasts. Gains
-//! do not travel yet (docs/design.md §16.7).
+//! do not travel yet (docs/design.md §16.9).
 //!
 //! Layout, little-endian, version 1:
 //!
@@ -409,7 +409,7 @@ impl AgentPlan {
     /// `switch_at_s`, so that a switch inside the step is seen by the stages after it. A plan
     /// whose switch has already passed (it arrived late) is applied as of its switch time:
     /// from now on this agent samples the same plan as every other, and its own offsets jump
-    /// by what the blend has covered since (docs/design.md §16.6).
+    /// by what the blend has covered since (docs/design.md §16.5).
     pub fn advance(&mut self, t_now_s: f64, t_end_s: f64) {
         while self
             .pending
@@ -587,6 +587,39 @@ mod tests {
             .unwrap_err(),
             PlanDecodeError::Fleet(_)
         ));
+    }
+
+    /// Every truncation is refused as truncated, and corrupted bytes never panic (they decode to
+    /// an error or to a message that passes every check).
+    #[test]
+    fn truncated_or_corrupted_bytes_never_panic() {
+        let good = msg().encode().unwrap();
+        for n in 0..good.len() {
+            assert!(
+                matches!(
+                    PlanMsg::decode(&good[..n]),
+                    Err(PlanDecodeError::Truncated { .. })
+                ),
+                "{n} bytes"
+            );
+        }
+        let mut rng = 0x9e37_79b9_7f4a_7c15u64;
+        let mut next = || {
+            rng ^= rng << 13;
+            rng ^= rng >> 7;
+            rng ^= rng << 17;
+            rng
+        };
+        for _ in 0..20_000 {
+            let mut b = good.clone();
+            for _ in 0..1 + next() % 4 {
+                let i = (next() % b.len() as u64) as usize;
+                b[i] = next() as u8;
+            }
+            if let Ok(m) = PlanMsg::decode(&b) {
+                assert_eq!(m.check(), Ok(()));
+            }
+        }
     }
 
     fn agent_plan() -> AgentPlan {

@@ -1,4 +1,4 @@
-//! The operator's station of the decentralised mode (docs/design.md §16.6): it hears every
+//! The operator's station of the decentralised mode (docs/design.md §16.5): it hears every
 //! agent's law state (for the API and the dashboard) and publishes the plan changes, each with a
 //! switch-over law time. Not in the control loop: the agents fly the formation without it, and a
 //! station that dies and comes back only stops and resumes showing them and republishing the

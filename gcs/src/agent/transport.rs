@@ -1,5 +1,5 @@
 //! The neighbour-state transport: how a vehicle's law state reaches its neighbours, and the
-//! operator's station's plans reach every vehicle (docs/design.md §16.6). One trait, two
+//! operator's station's plans reach every vehicle (docs/design.md §16.5). One trait, two
 //! implementations: [`MemoryBus`] for lockstep tests (delivery after a delay in law time,
 //! seeded loss, per receiver), and `ZenohTransport` (peer mode, explicit endpoints, no
 //! multicast scouting; cargo feature `zenoh`) for processes.
