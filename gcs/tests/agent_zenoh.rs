@@ -258,6 +258,7 @@ impl Degraded {
                 mode: FleetMode::Fly,
                 reference: ReferenceKind::Hold,
                 offsets_m: vec![Vector3::zeros()],
+                gains: None,
             };
             g.zenoh.publish_plan(&msg).unwrap();
         } else {

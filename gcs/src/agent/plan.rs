@@ -6,8 +6,9 @@
 //! A plan message carries the whole plan from its switch on (not a difference), so that one
 //! received after others were lost still says everything: the fleet's mode (fly, hold, land:
 //! the law flies only `Fly`; the others are for the agent's process to carry out), the
-//! reference `v_d`, every vehicle's offset `δ_j`, and how long the blend to them lasts. Gains
-//! do not travel yet (docs/design.md §16.9).
+//! reference `v_d`, every vehicle's offset `δ_j`, how long the blend to them lasts, and
+//! optionally the law's gains (which take over at the first tick at or after the switch: a
+//! gain is not a function of law time inside a step).
 //!
 //! Layout, little-endian, version 1:
 //!
@@ -17,18 +18,20 @@
 //! | 1 | version (1) |
 //! | 1 | fleet mode: 0 fly, 1 hold, 2 land |
 //! | 1 | reference kind: 0 hold, 1 constant, 2 the paper's sinusoid, 3 a sinusoid |
+//! | 1 | flags: bit 0 gains follow the reference's parameters; others 0 |
 //! | 1 | fleet id length `L` (1..=32), then `L` bytes `[A-Za-z0-9_-]` |
 //! | 8 | sequence number, u64, strictly increasing over the fleet's plans |
 //! | 8 | `switch_at_s`, law time, f64 |
 //! | 8 | `transition_s`, the blend's duration, f64 (0: offsets stepped; the reference needs > 0 to change) |
 //! | 8 | sender's clock at publication, ns since the UNIX epoch, u64 (not the law's) |
 //! | 0, 24, 0, 96 | the reference's parameters by kind: none; `v` (3 × f64); none; offset, amplitude, ω, phase (4 × 3 × f64) |
+//! | 0 or 80 | gains (flag bit 0): λ, L_p, L_v, k_d, k_β, k_q, k_Ω, k_θ1, k_θ2, g (10 × f64) |
 //! | 2 | vehicles `N` (1..=[`PLAN_MAX_VEHICLES`]) |
 //! | 24 N | `δ_j`, 3 × f64 each, in the graph's order |
 //!
 //! Decoding refuses anything else, each with its own error.
 
-use gcs_law::{Plan, RefSample, ReferenceKind};
+use gcs_law::{Gains, Plan, RefSample, ReferenceKind};
 use nalgebra::Vector3;
 
 use super::state::{check_id, FleetError};
@@ -70,6 +73,31 @@ pub struct PlanMsg {
     pub reference: ReferenceKind,
     /// `δ_j`, m, one per vehicle of the graph.
     pub offsets_m: Vec<V3>,
+    /// The law's gains from the switch on (`None`: unchanged).
+    pub gains: Option<Gains>,
+}
+
+const FLAG_GAINS: u8 = 1;
+
+fn gains_array(g: &Gains) -> [f64; 10] {
+    [
+        g.lambda, g.l_p, g.l_v, g.k_d, g.k_beta, g.k_q, g.k_omega, g.k_theta1, g.k_theta2, g.g_mps2,
+    ]
+}
+
+fn gains_of(a: [f64; 10]) -> Gains {
+    Gains {
+        lambda: a[0],
+        l_p: a[1],
+        l_v: a[2],
+        k_d: a[3],
+        k_beta: a[4],
+        k_q: a[5],
+        k_omega: a[6],
+        k_theta1: a[7],
+        k_theta2: a[8],
+        g_mps2: a[9],
+    }
 }
 
 /// Why a buffer is not a plan message.
@@ -85,6 +113,10 @@ pub enum PlanDecodeError {
     Mode(u8),
     #[error("unknown reference kind {0}")]
     ReferenceKind(u8),
+    #[error("unknown flags {0:#04x}")]
+    Flags(u8),
+    #[error("gains: {0}")]
+    Gains(String),
     #[error("fleet id: {0}")]
     Fleet(FleetError),
     #[error("{0} is not finite")]
@@ -148,6 +180,7 @@ impl PlanMsg {
                     .collect()
             }
         };
+        out.push(if self.gains.is_some() { FLAG_GAINS } else { 0 });
         // check_id bounds the length by FLEET_MAX_LEN, which fits a byte.
         out.push(self.fleet.len() as u8);
         out.extend_from_slice(self.fleet.as_bytes());
@@ -155,7 +188,8 @@ impl PlanMsg {
         out.extend_from_slice(&self.switch_at_s.to_le_bytes());
         out.extend_from_slice(&self.transition_s.to_le_bytes());
         out.extend_from_slice(&self.sent_unix_ns.to_le_bytes());
-        for x in params {
+        let gains = self.gains.as_ref().map(gains_array);
+        for x in params.into_iter().chain(gains.into_iter().flatten()) {
             out.extend_from_slice(&x.to_le_bytes());
         }
         // check() bounds the count by PLAN_MAX_VEHICLES, which fits two bytes.
@@ -202,6 +236,10 @@ impl PlanMsg {
         if !finite {
             return Err(PlanDecodeError::NonFinite("reference"));
         }
+        if let Some(g) = &self.gains {
+            g.validate()
+                .map_err(|e| PlanDecodeError::Gains(e.to_string()))?;
+        }
         Ok(())
     }
 
@@ -225,6 +263,10 @@ impl PlanMsg {
         let kind = r.u8()?;
         if kind > 3 {
             return Err(PlanDecodeError::ReferenceKind(kind));
+        }
+        let flags = r.u8()?;
+        if flags & !FLAG_GAINS != 0 {
+            return Err(PlanDecodeError::Flags(flags));
         }
         let len = r.u8()? as usize;
         let fleet = std::str::from_utf8(r.take(len)?)
@@ -251,6 +293,15 @@ impl PlanMsg {
                 phase_rad: a3(&mut r)?,
             },
         };
+        let gains = if flags & FLAG_GAINS != 0 {
+            let mut a = [0.0; 10];
+            for x in a.iter_mut() {
+                *x = r.f64()?;
+            }
+            Some(gains_of(a))
+        } else {
+            None
+        };
         let n = u16::from_le_bytes([r.u8()?, r.u8()?]) as usize;
         if n == 0 || n > PLAN_MAX_VEHICLES {
             return Err(PlanDecodeError::Vehicles(n));
@@ -274,6 +325,7 @@ impl PlanMsg {
             mode,
             reference,
             offsets_m,
+            gains,
         };
         m.check()?;
         Ok(m)
@@ -353,6 +405,8 @@ pub struct AgentPlan {
     last_switch_s: f64,
     /// (from law time, mode), in order.
     modes: Vec<(f64, FleetMode)>,
+    /// (from law time, gains), in order, for plans that carry gains.
+    gains: Vec<(f64, Gains)>,
     switches: Vec<Switch>,
     dropped: PlanDropped,
 }
@@ -368,6 +422,7 @@ impl AgentPlan {
             pending: Vec::new(),
             last_switch_s: f64::NEG_INFINITY,
             modes: vec![(f64::NEG_INFINITY, FleetMode::Fly)],
+            gains: Vec::new(),
             switches: Vec::new(),
             dropped: PlanDropped::default(),
         })
@@ -423,6 +478,9 @@ impl AgentPlan {
             }
             self.last_switch_s = m.switch_at_s;
             self.modes.push((m.switch_at_s, m.mode));
+            if let Some(g) = m.gains {
+                self.gains.push((m.switch_at_s, g));
+            }
             self.switches.push(Switch {
                 seq: m.seq,
                 switch_at_s: m.switch_at_s,
@@ -461,6 +519,16 @@ impl AgentPlan {
             .rev()
             .find(|(from, _)| *from <= t_s)
             .map_or(FleetMode::Fly, |(_, m)| *m)
+    }
+
+    /// The gains of the newest plan carrying gains that switched at or before `t_s` (`None`:
+    /// the configuration's).
+    pub fn gains_at(&self, t_s: f64) -> Option<&Gains> {
+        self.gains
+            .iter()
+            .rev()
+            .find(|(from, _)| *from <= t_s)
+            .map(|(_, g)| g)
     }
 
     /// The plans applied, in order.
@@ -504,6 +572,7 @@ mod tests {
                 phase_rad: [0.0, 0.5, 0.0],
             },
             offsets_m: vec![V3::new(1.0, 2.0, 3.0), V3::new(-1.0, 0.0, 0.5)],
+            gains: None,
         }
     }
 
@@ -518,12 +587,25 @@ mod tests {
             msg().reference,
         ] {
             for mode in [FleetMode::Fly, FleetMode::Hold, FleetMode::Land] {
-                let m = PlanMsg {
-                    reference: reference.clone(),
-                    mode,
-                    ..msg()
-                };
-                assert_eq!(PlanMsg::decode(&m.encode().unwrap()).unwrap(), m);
+                for gains in [None, Some(Gains::paper())] {
+                    let m = PlanMsg {
+                        reference: reference.clone(),
+                        mode,
+                        gains,
+                        ..msg()
+                    };
+                    let bytes = m.encode().unwrap();
+                    assert_eq!(PlanMsg::decode(&bytes).unwrap(), m);
+                    // The documented length: 41 bytes, the fleet id, the reference's parameters,
+                    // the gains, 24 per vehicle.
+                    let params = match &m.reference {
+                        ReferenceKind::Constant { .. } => 24,
+                        ReferenceKind::Sinusoid { .. } => 96,
+                        _ => 0,
+                    };
+                    let g = if gains.is_some() { 80 } else { 0 };
+                    assert_eq!(bytes.len(), 41 + 1 + params + g + 24 * 2);
+                }
             }
         }
     }
@@ -546,23 +628,45 @@ mod tests {
         assert_eq!(err(&with(2, 2)), PlanDecodeError::Version { got: 2 });
         assert_eq!(err(&with(3, 3)), PlanDecodeError::Mode(3));
         assert_eq!(err(&with(4, 9)), PlanDecodeError::ReferenceKind(9));
-        assert!(matches!(err(&with(5, 0)), PlanDecodeError::Fleet(_)));
-        assert!(matches!(err(&with(6, b'/')), PlanDecodeError::Fleet(_)));
+        assert_eq!(err(&with(5, 2)), PlanDecodeError::Flags(2));
+        assert!(matches!(err(&with(6, 0)), PlanDecodeError::Fleet(_)));
+        assert!(matches!(err(&with(7, b'/')), PlanDecodeError::Fleet(_)));
         let mut long = good.clone();
         long.push(0);
         assert_eq!(err(&long), PlanDecodeError::Trailing { extra: 1 });
-        // Fields: magic 2, version, mode, kind, len, "f" = 7 bytes, then seq at 7, switch at 15,
-        // transition at 23.
+        // Fields: magic 2, version, mode, kind, flags, len, "f" = 8 bytes, then seq at 8, switch
+        // at 16, transition at 24.
         let mut nan = good.clone();
-        nan[15..23].copy_from_slice(&f64::NAN.to_le_bytes());
+        nan[16..24].copy_from_slice(&f64::NAN.to_le_bytes());
         assert_eq!(err(&nan), PlanDecodeError::NonFinite("switch_at_s"));
         let mut negative = good.clone();
-        negative[23..31].copy_from_slice(&(-1.0f64).to_le_bytes());
+        negative[24..32].copy_from_slice(&(-1.0f64).to_le_bytes());
         assert_eq!(err(&negative), PlanDecodeError::Transition(-1.0));
         let mut inf_offset = good.clone();
         let at = good.len() - 8;
         inf_offset[at..].copy_from_slice(&f64::INFINITY.to_le_bytes());
         assert_eq!(err(&inf_offset), PlanDecodeError::NonFinite("offset"));
+        let bad_gains = PlanMsg {
+            gains: Some(Gains {
+                k_d: -1.0,
+                ..Gains::paper()
+            }),
+            ..msg()
+        };
+        assert!(matches!(
+            bad_gains.encode().unwrap_err(),
+            PlanDecodeError::Gains(_)
+        ));
+        let mut bytes = PlanMsg {
+            gains: Some(Gains::paper()),
+            ..msg()
+        }
+        .encode()
+        .unwrap();
+        // k_d is the fourth gain, after the 96 bytes of the sinusoid's parameters from 40 on.
+        let at = 40 + 96 + 3 * 8;
+        bytes[at..at + 8].copy_from_slice(&(-1.0f64).to_le_bytes());
+        assert!(matches!(err(&bytes), PlanDecodeError::Gains(_)));
         let none = PlanMsg {
             offsets_m: vec![],
             ..msg()
@@ -695,7 +799,7 @@ mod tests {
     }
 
     /// A plan switching before the one applied before it is refused (counted), and the fleet
-    /// mode follows the switches.
+    /// mode and the gains follow the switches.
     #[test]
     fn plans_switch_in_order_and_carry_the_mode() {
         let mut p = agent_plan();
@@ -708,6 +812,10 @@ mod tests {
             seq: 1,
             switch_at_s: 5.0,
             mode: FleetMode::Hold,
+            gains: Some(Gains {
+                k_d: 7.0,
+                ..Gains::paper()
+            }),
             ..base.clone()
         });
         p.advance(5.0, 5.02);
@@ -722,5 +830,7 @@ mod tests {
         assert_eq!(p.mode_at(4.9), FleetMode::Fly);
         assert_eq!(p.mode_at(5.0), FleetMode::Hold);
         assert_eq!(p.switches().len(), 1);
+        assert_eq!(p.gains_at(4.9), None);
+        assert_eq!(p.gains_at(5.0).map(|g| g.k_d), Some(7.0));
     }
 }

@@ -15,7 +15,7 @@ use nalgebra::Vector3;
 use super::plan::{FleetMode, PlanMsg};
 use super::state::{check_id, FleetError, LawState, MAGIC};
 use super::transport::{StateTransport, TransportError};
-use gcs_law::ReferenceKind;
+use gcs_law::{Gains, ReferenceKind};
 
 type V3 = Vector3<f64>;
 
@@ -127,8 +127,10 @@ impl<T: StateTransport> Station<T> {
     }
 
     /// Publishes a plan that takes over at law time `switch_at_s`, blending over
-    /// `transition_s`; returns its sequence number. Checks nothing of the law's conditions
-    /// ((26), separations): the caller plans with `gcs::plan::FlightPlan`'s checks first.
+    /// `transition_s` (`gains`: new gains from the first tick at or after the switch, `None`
+    /// unchanged); returns its sequence number. Checks nothing of the law's conditions ((26),
+    /// (28), separations): the caller plans with `gcs::plan::FlightPlan`'s checks first.
+    #[allow(clippy::too_many_arguments)]
     pub fn publish_plan(
         &mut self,
         now_s: f64,
@@ -137,6 +139,7 @@ impl<T: StateTransport> Station<T> {
         mode: FleetMode,
         reference: ReferenceKind,
         offsets_m: Vec<V3>,
+        gains: Option<Gains>,
     ) -> Result<u64, TransportError> {
         let msg = PlanMsg {
             fleet: self.fleet.clone(),
@@ -147,6 +150,7 @@ impl<T: StateTransport> Station<T> {
             mode,
             reference,
             offsets_m,
+            gains,
         };
         msg.encode()?;
         self.newest = Some(msg);

@@ -337,7 +337,10 @@ impl<T: StateTransport> Agent<T> {
     }
 
     /// [`Self::begin_step`] in the agent's own plan, after applying every plan change whose
-    /// switch falls by the step's end (each at exactly its switch time, [`AgentPlan::advance`]).
+    /// switch falls by the step's end (each at exactly its switch time, [`AgentPlan::advance`]),
+    /// with the gains of the newest plan carrying gains that switched by `t_s` (a gain is not a
+    /// function of law time inside a step: it takes over at the first tick at or after its
+    /// switch, the same tick on every agent).
     pub fn begin_planned_step(
         &mut self,
         t_s: f64,
@@ -346,7 +349,15 @@ impl<T: StateTransport> Agent<T> {
     ) -> Result<(), AgentError> {
         let mut plan = self.plan.take().ok_or(AgentError::NoPlan)?;
         plan.advance(t_s, t_s + dt_s);
-        let r = self.begin_step(t_s, dt_s, &plan, m);
+        let gains = plan
+            .gains_at(t_s)
+            .filter(|g| *g != self.law.gains())
+            .copied();
+        let r = match gains {
+            Some(g) => self.law.set_gains(g).map_err(AgentError::from),
+            None => Ok(()),
+        };
+        let r = r.and_then(|()| self.begin_step(t_s, dt_s, &plan, m));
         self.plan = Some(plan);
         r
     }

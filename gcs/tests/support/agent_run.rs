@@ -12,7 +12,7 @@ use gcs::agent::plan::{AgentPlan, FleetMode};
 use gcs::agent::station::Station;
 use gcs::agent::step::Agent;
 use gcs::agent::transport::{Inbound, MemoryBus, MemoryTransport, StateTransport};
-use gcs::law::{FormationLaw, Measurement, VehicleModel};
+use gcs::law::{FormationLaw, Gains, Measurement, VehicleModel};
 use gcs::paper::{measure, table_i};
 use gcs::plan::FlightPlan;
 use nalgebra::{Quaternion, Vector3};
@@ -114,6 +114,8 @@ pub struct Change {
     pub switch_at_s: f64,
     pub transition_s: f64,
     pub offsets_m: Vec<V3>,
+    /// New gains (`None`: unchanged).
+    pub gains: Option<Gains>,
 }
 
 /// A lockstep flight with the operator's station, one exchange per tick, each agent flying its
@@ -357,6 +359,7 @@ pub fn fly_run<N: Net>(net: &mut N, run: &Run) -> Flown<N::T> {
                     FleetMode::Fly,
                     sc.reference.clone(),
                     c.offsets_m.clone(),
+                    c.gains,
                 )
                 .unwrap();
             }
@@ -450,10 +453,19 @@ pub fn diamond() -> Vec<V3> {
     ]
 }
 
+/// Table I's gains with `k_d` of (13) 1.5 times as large.
+pub fn faster_gains() -> Gains {
+    let g = Gains::paper();
+    Gains {
+        k_d: 1.5 * g.k_d,
+        ..g
+    }
+}
+
 /// A plan change published by the station 1 s before its switch reaches every agent (agent 0's
 /// inbound 20 ms late and 10 % lost, the station republishing every 0.2 s) and every agent
 /// applies it at the same law time, in time; the old formation is flown until then and the new
-/// one after (truth < 5 cm).
+/// one after (truth < 5 cm), with the plan's gains.
 pub fn a_plan_change_reaches_every_agent_and_switches_at_the_same_law_time<N: Net>(net: &mut N) {
     let run = Run {
         inbound: late_and_lossy(),
@@ -463,6 +475,7 @@ pub fn a_plan_change_reaches_every_agent_and_switches_at_the_same_law_time<N: Ne
             switch_at_s: 31.0,
             transition_s: 5.0,
             offsets_m: wide_square(),
+            gains: Some(faster_gains()),
         }],
         kill_agent: None,
         kill_station: None,
@@ -496,6 +509,9 @@ pub fn a_plan_change_reaches_every_agent_and_switches_at_the_same_law_time<N: Ne
     // The station showed every vehicle and republished the plan: agents dropped the copies.
     assert_eq!(f.station.shown_fresh(59.98, 0.1), 4);
     assert!(f.agents[1].plan().unwrap().dropped().old > 50);
+    for a in &f.agents {
+        assert_eq!(a.law().gains(), &faster_gains());
+    }
     // The degradation happened: agent 0 lost about a tenth of its inbound messages.
     let (passed, lost) = net.counts(f.agents[0].transport());
     let fraction = lost as f64 / (passed + lost) as f64;
@@ -516,12 +532,14 @@ pub fn a_plan_arriving_after_its_switch_applies_as_of_its_switch_time<N: Net>(ne
                 switch_at_s: 24.99,
                 transition_s: 3.0,
                 offsets_m: wide_square(),
+                gains: None,
             },
             Change {
                 publish_at_s: 35.0,
                 switch_at_s: 34.0,
                 transition_s: 4.0,
                 offsets_m: diamond(),
+                gains: None,
             },
         ],
         kill_agent: None,
@@ -570,6 +588,7 @@ pub fn an_agent_killed_and_restarted_rejoins_and_the_formation_reforms<N: Net>(n
             switch_at_s: 11.0,
             transition_s: 3.0,
             offsets_m: wide_square(),
+            gains: None,
         }],
         kill_agent: Some((1, 25.0, 28.0)),
         kill_station: None,
@@ -619,6 +638,7 @@ pub fn the_station_killed_mid_flight_changes_nothing_and_a_new_one_shows_every_v
             switch_at_s: 45.5,
             transition_s: 3.0,
             offsets_m: diamond(),
+            gains: None,
         }],
         kill_agent: None,
         kill_station: Some((30.0, 40.0)),
