@@ -44,6 +44,8 @@ pub enum AgentError {
     NoStep,
     #[error("the agent has no plan of its own (Agent::set_plan)")]
     NoPlan,
+    #[error("vehicle {0}'s measurement is not finite")]
+    Measurement(usize),
 }
 
 /// One vehicle's law, stepped from its own entries and its neighbours' messages.
@@ -188,6 +190,9 @@ impl<T: StateTransport> Agent<T> {
         m: Measurement,
     ) -> Result<(), AgentError> {
         let j = self.vehicle;
+        if !m.is_finite() {
+            return Err(AgentError::Measurement(j));
+        }
         self.offsets.copy_from_slice(self.law.graph().offsets());
         plan.sample_into(t_s, &mut self.refs, &mut self.offsets);
         let (offsets_now, v_dj) = (self.offsets.clone(), self.refs[j].v);
@@ -235,6 +240,9 @@ impl<T: StateTransport> Agent<T> {
     /// Publishes the vehicle's position as a state out of the law (`ξ = p`), so that neighbours
     /// engaging at the same time can fit themselves as a group with it ([`Self::engage_in`]).
     pub fn announce(&mut self, t_s: f64, m: Measurement) -> Result<(), AgentError> {
+        if !m.is_finite() {
+            return Err(AgentError::Measurement(self.vehicle));
+        }
         self.publish(0, t_s, m.p_m, false)
     }
 
@@ -280,6 +288,9 @@ impl<T: StateTransport> Agent<T> {
         plan: &P,
         m: Measurement,
     ) -> Result<(), AgentError> {
+        if !m.is_finite() {
+            return Err(AgentError::Measurement(self.vehicle));
+        }
         self.meas[self.vehicle] = m;
         let (step, xi) =
             self.law
@@ -499,5 +510,64 @@ impl<T: StateTransport> Agent<T> {
 
     pub fn transport(&self) -> &T {
         &self.transport
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::agent::transport::{Inbound, MemoryBus};
+    use gcs_law::VehicleModel;
+
+    fn agent(bus: &MemoryBus) -> Agent<crate::agent::transport::MemoryTransport> {
+        let sc = crate::paper::table_i();
+        let models = vec![
+            VehicleModel {
+                mass_kg: 3.0,
+                inertia_kgm2: sc.vehicles[0].inertia_kgm2,
+                thrust_max_n: f64::INFINITY,
+            };
+            4
+        ];
+        let law = FormationLaw::new(sc.graph, sc.gains, models).unwrap();
+        Agent::new("f", 0, law, bus.endpoint(Inbound::PERFECT), 0.1).unwrap()
+    }
+
+    /// A non-finite measurement is refused before anything changes or is published.
+    #[test]
+    fn a_non_finite_measurement_is_refused_and_changes_nothing() {
+        let bus = MemoryBus::new();
+        let mut a = agent(&bus);
+        let mut other = bus.endpoint(Inbound::PERFECT);
+        let good = Measurement {
+            p_m: V3::new(1.0, 2.0, -3.0),
+            q: gcs_law::Quat::IDENTITY,
+            omega_radps: V3::zeros(),
+            position_age_s: None,
+        };
+        a.engage(0.0, good).unwrap();
+        let before = *a.state();
+        let bad = Measurement {
+            p_m: V3::new(f64::NAN, 0.0, 0.0),
+            ..good
+        };
+        let plan = Common(|_| RefSample::default());
+        assert!(matches!(
+            a.engage(0.0, bad),
+            Err(AgentError::Measurement(0))
+        ));
+        assert!(matches!(
+            a.announce(0.0, bad),
+            Err(AgentError::Measurement(0))
+        ));
+        assert!(matches!(
+            a.begin_step(0.0, 0.02, &plan, bad),
+            Err(AgentError::Measurement(0))
+        ));
+        assert_eq!(a.state(), &before);
+        let mut published = 0;
+        other.poll(&mut |_| published += 1);
+        assert_eq!(published, 1, "only the good engagement went out");
+        assert!(matches!(a.end_step(&plan), Err(AgentError::NoStep)));
     }
 }
