@@ -375,8 +375,9 @@ pub struct PlanDropped {
     pub old: u64,
     /// Offsets for another number of vehicles than the graph's.
     pub wrong_len: u64,
-    /// Switching before the plan applied before it, or a reference change the reference
-    /// generator refuses (every agent refuses it alike: they hold the same plan).
+    /// Switching before the plan applied before it, changing the offsets or the reference while
+    /// the offsets move, or a reference change the reference generator refuses (every agent
+    /// refuses it alike: they hold the same plan).
     pub refused: u64,
 }
 
@@ -496,7 +497,15 @@ impl AgentPlan {
         // The generators commit only at or before a start: a late plan is committed as of its
         // switch, which gives the same function of law time as a commit in time.
         let at = t_now_s.min(t0);
-        if &m.reference != self.flight.reference.target() {
+        let offsets_change = m.offsets_m.as_slice() != self.flight.offsets.target();
+        let reference_change = &m.reference != self.flight.reference.target();
+        // As the centralised plan: no change of the offsets or the reference while the offsets
+        // move (a blend from the sampled offsets would break (26)'s check); a plan that changes
+        // only the mode or the gains goes through, the blend under way going on.
+        if (offsets_change || reference_change) && self.flight.offsets.transition(t0).is_some() {
+            return Err(());
+        }
+        if reference_change {
             let planned = self
                 .flight
                 .reference
@@ -504,11 +513,13 @@ impl AgentPlan {
                 .map_err(|_| ())?;
             self.flight.reference.commit(at, planned).map_err(|_| ())?;
         }
-        let next = self
-            .flight
-            .offsets
-            .planned_smooth(t0, m.offsets_m.clone(), m.transition_s);
-        self.flight.offsets.commit(at, next);
+        if offsets_change {
+            let next = self
+                .flight
+                .offsets
+                .planned_smooth(t0, m.offsets_m.clone(), m.transition_s);
+            self.flight.offsets.commit(at, next);
+        }
         Ok(())
     }
 
@@ -796,6 +807,45 @@ mod tests {
                 refused: 0,
             }
         );
+    }
+
+    /// A plan changing the offsets while they move is refused, as the centralised plan refuses
+    /// it; one that changes only the mode goes through and the blend goes on.
+    #[test]
+    fn no_new_offsets_while_they_move_but_a_mode_change_goes_through() {
+        let mut p = agent_plan();
+        let base = PlanMsg {
+            reference: ReferenceKind::Hold,
+            transition_s: 5.0,
+            offsets_m: vec![V3::zeros(), V3::new(0.0, 5.0, 0.0)],
+            ..msg()
+        };
+        p.receive(PlanMsg {
+            seq: 1,
+            switch_at_s: 10.0,
+            ..base.clone()
+        });
+        p.advance(10.0, 10.02);
+        let blend_at_14 = offsets_at(&p, 14.0);
+        p.receive(PlanMsg {
+            seq: 2,
+            switch_at_s: 12.0,
+            offsets_m: vec![V3::zeros(), V3::new(9.0, 0.0, 0.0)],
+            ..base.clone()
+        });
+        p.advance(12.0, 12.02);
+        assert_eq!(p.dropped().refused, 1);
+        p.receive(PlanMsg {
+            seq: 3,
+            switch_at_s: 13.0,
+            mode: FleetMode::Land,
+            ..base.clone()
+        });
+        p.advance(13.0, 13.02);
+        assert_eq!(p.dropped().refused, 1);
+        assert_eq!(p.mode_at(13.0), FleetMode::Land);
+        assert_eq!(offsets_at(&p, 14.0), blend_at_14);
+        assert_eq!(offsets_at(&p, 20.0)[1], V3::new(0.0, 5.0, 0.0));
     }
 
     /// A plan switching before the one applied before it is refused (counted), and the fleet
