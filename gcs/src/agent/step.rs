@@ -88,7 +88,7 @@ pub enum Extrapolation {
     ToStage,
 }
 
-/// `∫_a^b v_dk dt` by Simpson's rule on the plan's samples (exact to `O((b − a)⁵)`); zero, to
+/// `∫_a^b v_dk dt` by Simpson's rule on the plan's samples (error `O((b − a)⁵)`); zero, to
 /// the bit, when `a = b`.
 fn reference_integral<P: Plan + ?Sized>(
     plan: &P,
