@@ -221,12 +221,15 @@ fn validate(args: &[String]) -> Result<(), String> {
         Command::Replay(a) => a.validate().map_err(|e| e.to_string()),
         // `gcs gains` takes a path and a flag: no number to check.
         Command::Gains(_) => Ok(()),
+        #[cfg(feature = "zenoh")]
+        Command::Agent(a) => a.validate().map_err(|e| e.to_string()),
     }
 }
 
 #[test]
 fn every_numeric_cli_option_refuses_bad_numbers_by_name() {
-    let cases: [(&str, &[&str], &[&str]); 4] = [
+    #[allow(unused_mut)]
+    let mut cases: Vec<(&str, &[&str], &[&str])> = vec![
         (
             "run",
             &[
@@ -251,6 +254,26 @@ fn every_numeric_cli_option_refuses_bad_numbers_by_name() {
             &["rec"],
         ),
     ];
+    #[cfg(feature = "zenoh")]
+    cases.push((
+        "agent",
+        &[
+            "config",
+            "vehicle",
+            "listen",
+            "connect",
+            "fleet",
+            "stats-json",
+        ],
+        &[
+            "--config",
+            "x.toml",
+            "--vehicle",
+            "uav1",
+            "--epoch-unix-s",
+            "1.8e9",
+        ],
+    ));
     let mut tried = 0;
     for (sub, words, required) in cases {
         let opts = numeric_options(sub, words);

@@ -4,6 +4,8 @@
 //! accepted range in the error ([`RunArgs::validate`](run::RunArgs::validate) and its siblings),
 //! and `gcs run` / `gcs demo` end with an [`Exit`] code that says how the flight went.
 
+#[cfg(feature = "zenoh")]
+pub mod agent;
 pub mod demo;
 pub mod gains;
 pub mod paper;
@@ -34,7 +36,9 @@ use crate::service::Service;
         "lost, failed or never flew (the others are down); 4 a landing was not confirmed ",
         "(timeout, or a second Ctrl-C). `gains`: 0 the configuration is accepted as `run` accepts it; ",
         "1 it is refused (the key at fault and why are printed). `replay`: 0 stopped by Ctrl-C; 1 the ",
-        "recording cannot be read or the API cannot listen."
+        "recording cannot be read or the API cannot listen. `agent` (with the zenoh feature): 0 its ",
+        "vehicle flew and is down; 1 an error; 2 a command-line error; 3 its vehicle was lost, ",
+        "failed or never flew; 4 the landing was not confirmed (timeout, or a second signal)."
     )
 )]
 pub struct Cli {
@@ -59,6 +63,11 @@ pub enum Command {
     /// flight's tlog) with play, pause, speed and a time slider; read-only: every request
     /// that would change a flight is refused.
     Replay(replay::ReplayArgs),
+    /// One vehicle's law as a process next to its autopilot (decentralised mode): one MAVLink
+    /// link to its vehicle, its neighbours' law states over a Zenoh peer session, law time
+    /// from a shared epoch. Built with the cargo feature `zenoh`.
+    #[cfg(feature = "zenoh")]
+    Agent(agent::AgentArgs),
 }
 
 /// How a flight ended, as the process's exit status.
@@ -85,6 +94,8 @@ pub fn main() -> std::process::ExitCode {
         Command::Paper(args) => paper::main(args).map(|()| Exit::Ok),
         Command::Gains(args) => gains::main(args),
         Command::Replay(args) => replay::main(args),
+        #[cfg(feature = "zenoh")]
+        Command::Agent(args) => agent::main(args),
     };
     match result {
         Ok(exit) => std::process::ExitCode::from(exit as u8),

@@ -19,6 +19,33 @@ pub struct Setpoint {
     pub from_law: bool,
 }
 
+impl Setpoint {
+    /// The setpoint for a thrust and body rates from the law or a hover: the thrust normalised
+    /// by `thrust_max_n` and clamped to [0, 1] (`clamped` says it had to be), the rates scaled
+    /// down to `max_rate_radps` in norm. Both the service's tick and `gcs agent` send these.
+    pub fn shaped(
+        thrust_n: f64,
+        rates_radps: Vector3<f64>,
+        thrust_max_n: f64,
+        max_rate_radps: f64,
+        from_law: bool,
+    ) -> Self {
+        let norm = thrust_n / thrust_max_n;
+        let rate_norm = rates_radps.norm();
+        let rates_radps = if rate_norm > max_rate_radps {
+            rates_radps * (max_rate_radps / rate_norm)
+        } else {
+            rates_radps
+        };
+        Self {
+            thrust_norm: norm.clamp(0.0, 1.0),
+            rates_radps,
+            clamped: !(0.0..=1.0).contains(&norm),
+            from_law,
+        }
+    }
+}
+
 /// SET_ATTITUDE_TARGET with body rates and thrust, attitude ignored (type_mask 128 exactly).
 pub fn setpoint_message(v: &VehicleConfig, sp: &Setpoint, boot_ms: u32) -> MavMessage {
     MavMessage::SET_ATTITUDE_TARGET(SET_ATTITUDE_TARGET_DATA {

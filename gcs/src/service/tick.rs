@@ -909,10 +909,15 @@ impl Controller {
                 self.settle_membership();
                 continue;
             }
-            let norm = thrust_n / v.thrust_max_n;
-            let clamped = !(0.0..=1.0).contains(&norm);
+            let sp = Setpoint::shaped(
+                thrust_n,
+                rates,
+                v.thrust_max_n,
+                self.cfg.max_rate_radps,
+                in_law,
+            );
             let was_clamped = self.outbox[j].is_some_and(|s| s.clamped);
-            if clamped {
+            if sp.clamped {
                 self.clamp_count[j] += 1;
                 if !was_clamped {
                     self.emit(
@@ -924,18 +929,7 @@ impl Controller {
                     );
                 }
             }
-            let rate_norm = rates.norm();
-            let rates = if rate_norm > self.cfg.max_rate_radps {
-                rates * (self.cfg.max_rate_radps / rate_norm)
-            } else {
-                rates
-            };
-            self.outbox[j] = Some(Setpoint {
-                thrust_norm: norm.clamp(0.0, 1.0),
-                rates_radps: rates,
-                clamped,
-                from_law: in_law,
-            });
+            self.outbox[j] = Some(sp);
         }
     }
 
@@ -990,7 +984,7 @@ impl Controller {
 /// at 1.5 rad/s would turn on for that second, 90° (a stale attitude at its engagement, in the
 /// model-based test). Zero rates stop it where it is; PX4's failsafe or the Hold sent then
 /// levels it.
-const NEUTRAL_AFTER_LAW_S: f64 = 0.2;
+pub const NEUTRAL_AFTER_LAW_S: f64 = 0.2;
 
 /// How far inside the guard's envelope a formation fitted at engagement is placed, m.
 const ENGAGE_INSIDE_M: f64 = 2.0;

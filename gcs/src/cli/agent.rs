@@ -1,0 +1,1027 @@
+//! `gcs agent --config FILE --vehicle NAME`: one vehicle's law as a process next to its
+//! autopilot (docs/design.md §17), as a companion computer would run it. One MAVLink link to its
+//! own vehicle, the whole formation's law built from the same configuration as `gcs run`, its
+//! neighbours' law states over a Zenoh peer session, law time from an epoch every agent of the
+//! fleet shares.
+//!
+//! What it reuses of the service, for one vehicle: the link (`service::link`: socket, GCS
+//! heartbeat, receive path, signing), the telemetry store, the flight sequence
+//! (`service::machine`: ready, warm-up, offboard and arming, hold on stale telemetry, land),
+//! the command queue with its acks and retries, the safety guard on its own vehicle, the event
+//! log, and the setpoint's shaping and encoding. What is its own: the membership (it engages
+//! when its vehicle is ready, with whichever neighbours it hears), law time from the epoch, and
+//! the law stepped by `agent::step::Agent`, which only [`LawSide`] calls.
+
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicU8, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+use anyhow::Context;
+use clap::Args;
+use hdrhistogram::Histogram;
+use mavlink::dialects::common::MavResult;
+use nalgebra::Vector3;
+use serde::Serialize;
+
+use super::{check, Exit, DURATION, LAND_TIMEOUT};
+use crate::agent::state::{check_id, LawState};
+use crate::agent::step::{Agent, AgentError};
+use crate::agent::transport::{StateTransport, TransportError, ZenohEndpoints, ZenohTransport};
+use crate::law::{FormationLaw, LawError, Measurement, Quat};
+use crate::plan::FlightPlan;
+use crate::service::commands::{command_message, CommandQueue};
+use crate::service::config::Range;
+use crate::service::events::{EventKind, Events};
+use crate::service::guard::{Breach, Guard, GuardInput};
+use crate::service::handle::VehicleAction;
+use crate::service::link::Link;
+use crate::service::machine::{
+    self, Action, Command, Heartbeat, Landed, Machine, Membership, Mode, Outcome, Phase, Seen,
+    Timing,
+};
+use crate::service::outbox::{setpoint_message, Setpoint};
+use crate::service::telemetry::{Store, VehicleSnapshot};
+use crate::service::tick::{airborne_phase, NEUTRAL_AFTER_LAW_S};
+use crate::service::{process_cpu_s, Config};
+
+type V3 = Vector3<f64>;
+
+/// Options of `gcs agent`.
+#[derive(Debug, Args)]
+pub struct AgentArgs {
+    /// The flight configuration (TOML) of the whole formation, the same file for every agent
+    /// of the fleet: vehicles and links, graph, offsets, gains, rate, reference.
+    #[arg(long)]
+    pub config: PathBuf,
+    /// The vehicle this agent flies: a `[[vehicle]] name` of the configuration. Its link is the
+    /// one the configuration gives it; the others' links are not opened.
+    #[arg(long, value_name = "NAME")]
+    pub vehicle: String,
+    /// Law time zero, s since the UNIX epoch (UTC). Every agent of a fleet must be given the
+    /// same value: law time is this machine's clock less the epoch, so agents on one machine
+    /// agree on it, and across machines their clocks must agree (NTP or PTP), to well under a
+    /// tick. Before the epoch the vehicle waits, armed in OFFBOARD on hover setpoints.
+    #[arg(long, value_name = "S")]
+    pub epoch_unix_s: f64,
+    /// A Zenoh endpoint this agent listens on, `tcp/IP:PORT` (repeatable). Peer mode without
+    /// multicast scouting: every agent must listen or connect explicitly.
+    #[arg(long, value_name = "ENDPOINT")]
+    pub listen: Vec<String>,
+    /// A Zenoh endpoint to connect to, `tcp/IP:PORT`: another agent's `--listen`, or a router
+    /// (repeatable).
+    #[arg(long, value_name = "ENDPOINT")]
+    pub connect: Vec<String>,
+    /// The fleet id of the keys, `formation/<fleet>/<vehicle>/state`: 1-32 of [A-Za-z0-9_-].
+    #[arg(long, default_value = "fleet", value_name = "ID")]
+    pub fleet: String,
+    /// A neighbour whose newest state is older than this (law time) is left out of the law
+    /// until it is heard again, s, in (0, 60] (default: five ticks of the configuration's rate).
+    #[arg(long, value_name = "S")]
+    pub neighbour_max_age_s: Option<f64>,
+    /// Land and exit after this many seconds, in (0, 1e7] (default: fly until SIGINT or
+    /// SIGTERM, which land too; a second one exits at once).
+    #[arg(long, value_name = "S")]
+    pub duration_s: Option<f64>,
+    /// Land when law time reaches this, s, in (0, 1e7]: given to every agent of a fleet, the
+    /// whole fleet leaves the law in the same tick (with `--duration-s` each agent counts from
+    /// its own start).
+    #[arg(long, value_name = "S")]
+    pub land_at_law_s: Option<f64>,
+    /// Longest the landing may take before the agent exits with status 4, s, in (0, 86400].
+    #[arg(long, default_value_t = 60.0, value_name = "S")]
+    pub land_timeout_s: f64,
+    /// Write the run's figures (ticks, law step time, CPU, each neighbour's apparent clock
+    /// offset plus latency and its missing spells) as JSON to FILE at the end.
+    #[arg(long, value_name = "FILE")]
+    pub stats_json: Option<PathBuf>,
+}
+
+/// Accepted `--epoch-unix-s`: after 1970, before about the year 5000.
+const EPOCH: Range = Range::above(0.0, 1e11);
+/// Accepted `--neighbour-max-age-s`.
+const MAX_AGE: Range = Range::above(0.0, 60.0);
+/// Neighbour ages allowed by default, in ticks.
+const DEFAULT_MAX_AGE_TICKS: f64 = 5.0;
+
+impl AgentArgs {
+    /// Range-checks every number and the endpoints before anything starts.
+    pub fn validate(&self) -> anyhow::Result<()> {
+        check("--epoch-unix-s", self.epoch_unix_s, EPOCH)?;
+        if let Some(a) = self.neighbour_max_age_s {
+            check("--neighbour-max-age-s", a, MAX_AGE)?;
+        }
+        if let Some(d) = self.duration_s {
+            check("--duration-s", d, DURATION)?;
+        }
+        if let Some(t) = self.land_at_law_s {
+            check("--land-at-law-s", t, DURATION)?;
+        }
+        check("--land-timeout-s", self.land_timeout_s, LAND_TIMEOUT)?;
+        check_id(&self.fleet).map_err(|e| anyhow::anyhow!("--fleet: {e}"))?;
+        for (option, list) in [("--listen", &self.listen), ("--connect", &self.connect)] {
+            for e in list {
+                let ok = e
+                    .strip_prefix("tcp/")
+                    .is_some_and(|a| a.parse::<std::net::SocketAddr>().is_ok());
+                if !ok {
+                    anyhow::bail!("{option} {e:?}: expected tcp/IP:PORT (this build has TCP only)");
+                }
+            }
+        }
+        if self.listen.is_empty() && self.connect.is_empty() {
+            anyhow::bail!(
+                "no Zenoh endpoint: give --listen tcp/IP:PORT and/or --connect tcp/IP:PORT \
+                 (multicast scouting is off, so an agent without either hears nobody)"
+            );
+        }
+        Ok(())
+    }
+}
+
+/// The vehicle's index in the configuration, or an error listing the names there are.
+pub fn vehicle_index(cfg: &Config, name: &str) -> anyhow::Result<usize> {
+    cfg.vehicles
+        .iter()
+        .position(|v| v.name == name)
+        .ok_or_else(|| {
+            let names: Vec<&str> = cfg.vehicles.iter().map(|v| v.name.as_str()).collect();
+            anyhow::anyhow!(
+                "--vehicle {name:?} is not in the configuration; its vehicles are: {}",
+                names.join(", ")
+            )
+        })
+}
+
+/// Seconds since the UNIX epoch now, by this machine's clock.
+fn unix_now_s() -> f64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0.0, |d| d.as_secs_f64())
+}
+
+fn unix_now_ns() -> u64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos() as u64)
+}
+
+fn histogram() -> Histogram<u64> {
+    // 1 µs to 1000 s at three significant digits.
+    Histogram::new_with_bounds(1, 1_000_000_000, 3).expect("static bounds are valid")
+}
+
+/// What one neighbour's messages tell of the clocks: the receiver's clock at arrival less the
+/// sender's at publication, which is the clock offset between the two machines plus the
+/// one-way latency (on one machine the offset is zero and it is the latency).
+#[derive(Debug, Clone)]
+struct ClockSeen {
+    apparent_us: Histogram<u64>,
+    /// Arrivals that came before their publication by the receiver's clock (an offset larger
+    /// than the latency, the other way), not in the histogram.
+    negative: u64,
+    /// The smallest value seen, µs, signed.
+    min_us: i64,
+}
+
+impl ClockSeen {
+    fn new() -> Self {
+        Self {
+            apparent_us: histogram(),
+            negative: 0,
+            min_us: i64::MAX,
+        }
+    }
+
+    fn record(&mut self, recv_ns: u64, sent_ns: u64) {
+        let d_us = (recv_ns as i128 - sent_ns as i128) / 1000;
+        let d_us = d_us.clamp(i64::MIN as i128, i64::MAX as i128) as i64;
+        self.min_us = self.min_us.min(d_us);
+        if d_us < 0 {
+            self.negative += 1;
+        } else {
+            self.apparent_us.saturating_record(d_us.max(1) as u64);
+        }
+    }
+}
+
+/// The transport as the agent uses it, with each received message's apparent clock offset
+/// plus latency noted per sender on the way (the agent's own table still does every check).
+struct Measured<T> {
+    inner: T,
+    seen: Arc<Mutex<Vec<ClockSeen>>>,
+}
+
+impl<T: StateTransport> StateTransport for Measured<T> {
+    fn publish(&mut self, msg: &LawState) -> Result<(), TransportError> {
+        self.inner.publish(msg)
+    }
+
+    fn poll(&mut self, sink: &mut dyn FnMut(&[u8])) {
+        let recv_ns = unix_now_ns();
+        let seen = &self.seen;
+        self.inner.poll(&mut |b| {
+            if let Ok(m) = LawState::decode(b) {
+                let mut s = seen.lock().unwrap_or_else(|p| p.into_inner());
+                if let Some(c) = s.get_mut(m.vehicle as usize) {
+                    c.record(recv_ns, m.sent_unix_ns);
+                }
+            }
+            sink(b);
+        });
+    }
+}
+
+/// The law side of the agent: the only code that calls [`Agent`], so that its stepping
+/// (today five exchanges per tick, each with the neighbours' newest `ξ`, no waiting) can be
+/// changed in one place.
+struct LawSide {
+    agent: Agent<Measured<ZenohTransport>>,
+    vehicle: usize,
+}
+
+impl LawSide {
+    /// Engages at law time `t_s` from `m` and evaluates the first setpoints with the
+    /// neighbours heard so far.
+    fn engage(&mut self, t_s: f64, m: Measurement, plan: &FlightPlan) -> Result<(), AgentError> {
+        self.agent.engage(t_s, m)?;
+        self.agent.receive();
+        self.agent.evaluate_engaged(t_s, plan)
+    }
+
+    /// One step from law time `t_s` by `dt_s` with the new measurement `m`: every exchange
+    /// publishes this vehicle's `ξ` and reads whatever its neighbours published last, without
+    /// waiting for them (their newest `ξ` of any exchange, docs/design.md §17.3).
+    fn step(
+        &mut self,
+        t_s: f64,
+        dt_s: f64,
+        plan: &FlightPlan,
+        m: Measurement,
+    ) -> Result<(), AgentError> {
+        self.agent.begin_step(t_s, dt_s, plan, m)?;
+        loop {
+            self.agent.receive();
+            if self.agent.exchange()? {
+                return Ok(());
+            }
+        }
+    }
+
+    /// Takes in what arrived without stepping (while out of the law), so that the clock
+    /// figures and the neighbours' freshness stay current.
+    fn listen(&mut self) {
+        self.agent.receive();
+    }
+
+    /// Thrust, N, and body rates, rad/s, of the last step or engagement.
+    fn output(&self) -> (f64, V3) {
+        let e = &self.agent.law().evals()[self.vehicle];
+        (e.thrust_n, e.rate_sp)
+    }
+
+    /// The neighbours' graph indices, in the graph's order.
+    fn neighbours(&self) -> Vec<usize> {
+        self.agent.neighbours().indices().to_vec()
+    }
+
+    /// Whether the `slot`-th neighbour's newest state is fresh at law time `t_s` (used by the
+    /// law) or missing (left out of it).
+    fn fresh(&self, slot: usize, t_s: f64) -> bool {
+        self.agent.neighbours().fresh(slot, t_s).is_some()
+    }
+
+    fn dropped(&self) -> crate::agent::neighbours::Dropped {
+        self.agent.neighbours().dropped()
+    }
+
+    /// The vehicle's controller state (the guard's law-state rule reads it).
+    fn state(&self) -> &crate::law::CtrlState {
+        self.agent.state()
+    }
+}
+
+/// One neighbour's figures at the end.
+#[derive(Debug, Clone, Serialize)]
+pub struct NeighbourSummary {
+    pub name: String,
+    /// Messages whose apparent offset + latency was measured.
+    pub messages: u64,
+    /// Receiver's clock at arrival less sender's at publication, ms: clock offset plus
+    /// one-way latency (on one machine, the latency).
+    pub apparent_offset_latency_p50_ms: f64,
+    pub apparent_offset_latency_p99_ms: f64,
+    pub apparent_offset_latency_max_ms: f64,
+    pub apparent_offset_latency_min_ms: f64,
+    /// Arrivals that came before their publication by this machine's clock.
+    pub negative: u64,
+    /// Times it went missing (no fresh state) while this vehicle was in the law.
+    pub missing_spells: u64,
+    /// Missing at this vehicle's last tick in the law.
+    pub missing_when_last_in_law: bool,
+    /// Ticks in the law during which it was missing.
+    pub ticks_missing: u64,
+}
+
+/// What `gcs agent` reports when it stops (and writes with `--stats-json`).
+#[derive(Debug, Clone, Serialize)]
+pub struct AgentSummary {
+    pub vehicle: String,
+    pub fleet: String,
+    pub rate_hz: f64,
+    pub wall_s: f64,
+    pub cpu_s: f64,
+    pub ticks: u64,
+    pub ticks_in_law: u64,
+    /// The law's work per tick in the law (engagement or step with its exchanges), ms.
+    pub law_p50_ms: f64,
+    pub law_p99_ms: f64,
+    /// How late the tick started against its schedule, ms.
+    pub tick_late_p99_ms: f64,
+    pub flew: bool,
+    pub phase: &'static str,
+    pub law_errors: u64,
+    pub dropped_states: DroppedSummary,
+    pub neighbours: Vec<NeighbourSummary>,
+}
+
+/// The agent's drop counts of received law states (`agent::neighbours::Dropped`).
+#[derive(Debug, Clone, Serialize)]
+pub struct DroppedSummary {
+    pub undecodable: u64,
+    pub other_fleet: u64,
+    pub own: u64,
+    pub not_neighbour: u64,
+    pub stale: u64,
+}
+
+/// When the flight ends: `--duration-s`, `--land-at-law-s`, `--land-timeout-s`.
+struct Ends {
+    duration_s: Option<f64>,
+    land_at_law_s: Option<f64>,
+    land_timeout_s: f64,
+}
+
+/// Asked of the control thread from outside: nothing, land, exit now.
+const RUN: u8 = 0;
+const LAND: u8 = 1;
+const EXIT_NOW: u8 = 2;
+
+/// Everything the control thread owns.
+struct Flight {
+    cfg: Config,
+    j: usize,
+    name: String,
+    t0: Instant,
+    epoch_unix_s: f64,
+    link: Arc<Link>,
+    store: Arc<Store>,
+    events: Arc<Events>,
+    machine: Machine,
+    commands: CommandQueue,
+    guard: Guard,
+    law: LawSide,
+    plan: FlightPlan,
+    clocks: Arc<Mutex<Vec<ClockSeen>>>,
+    neighbour_idx: Vec<usize>,
+    /// Per neighbour slot: missing now, spells, ticks missing in the law.
+    missing: Vec<(bool, u64, u64)>,
+    meas: Measurement,
+    has_meas: bool,
+    in_law: bool,
+    /// Law time of the last step's end (the next step starts there).
+    t_law_prev_s: f64,
+    left_law_s: f64,
+    snaps: Vec<VehicleSnapshot>,
+    acks: Vec<(usize, u32, MavResult)>,
+    actions: Vec<Action>,
+    done: Vec<(Command, Outcome)>,
+    breaches: Vec<Breach>,
+    ticks: u64,
+    ticks_in_law: u64,
+    law_errors: u64,
+    law_us: Histogram<u64>,
+    late_us: Histogram<u64>,
+    now_s: f64,
+    /// A neighbour's state older than this (law time) is missing, s.
+    law_max_age_s: f64,
+}
+
+impl Flight {
+    fn emit(&self, kind: EventKind) {
+        self.events.emit_at(self.now_s, Some(&self.name), kind);
+    }
+
+    fn info(&self, text: String) {
+        self.emit(EventKind::Info { text });
+    }
+
+    fn law_time_s(&self) -> f64 {
+        unix_now_s() - self.epoch_unix_s
+    }
+
+    /// As the service's tick: the heartbeat, believed, shows OFFBOARD.
+    fn offboard(&self) -> bool {
+        let s = &self.snaps[self.j];
+        s.heartbeat_age_s < machine::HEARTBEAT_TRUSTED_S
+            && s.heartbeat
+                .is_some_and(|h| Mode::Offboard.is(h.px4_main_mode(), h.px4_sub_mode()))
+    }
+
+    fn apply(&mut self) {
+        let mut actions = std::mem::take(&mut self.actions);
+        for a in actions.drain(..) {
+            match a {
+                Action::Send(c) => self.commands.push(c),
+                Action::Emit(kind) => self.emit(kind),
+                // No operator orders wait here: the agent's only order is its own landing.
+                Action::Answer { .. } => {}
+            }
+        }
+        self.actions = actions;
+    }
+
+    fn finish_commands(&mut self) {
+        let mut done = std::mem::take(&mut self.done);
+        for (cmd, outcome) in done.drain(..) {
+            let result = outcome.text();
+            self.emit(EventKind::CommandResult {
+                command: cmd.name().into(),
+                result: result.clone(),
+            });
+            if outcome != Outcome::Accepted {
+                self.emit(EventKind::CommandFailed {
+                    command: cmd.name().into(),
+                    reason: format!("{}: {result}", cmd.name()),
+                });
+            }
+            self.machine
+                .on_done(self.now_s, cmd, &outcome, &mut self.actions);
+            self.apply();
+        }
+        self.done = done;
+    }
+
+    fn poll_commands(&mut self) {
+        let v = &self.cfg.vehicles[self.j];
+        let (sys, comp) = (v.system_id, v.component_id);
+        let link = &self.link;
+        self.commands.poll(
+            self.now_s,
+            |c, confirmation| link.send(&command_message(c, sys, comp, confirmation)),
+            &mut self.done,
+        );
+        self.finish_commands();
+    }
+
+    /// The agent's own membership: in the law while the sequence says Flying. Engaged afresh
+    /// (`θ = 0` today) whenever it enters.
+    fn sync_law(&mut self, t_law_s: f64) {
+        let flying = self.machine.in_law();
+        if flying && !self.in_law {
+            let started = Instant::now();
+            match self.law.engage(t_law_s, self.meas, &self.plan) {
+                Ok(()) => {
+                    self.in_law = true;
+                    self.t_law_prev_s = t_law_s;
+                    self.info(format!("engaged at law time {t_law_s:.3} s"));
+                }
+                Err(e) => self.law_error(e.to_string()),
+            }
+            self.law_us
+                .saturating_record(started.elapsed().as_micros().max(1) as u64);
+        } else if !flying && self.in_law {
+            self.in_law = false;
+            self.left_law_s = self.now_s;
+        }
+    }
+
+    fn law_error(&mut self, reason: String) {
+        self.law_errors += 1;
+        let offboard = self.offboard();
+        self.machine
+            .on_law_error(self.now_s, reason, offboard, &mut self.actions);
+        self.apply();
+        self.in_law = false;
+        self.left_law_s = self.now_s;
+    }
+
+    fn check_guard(&mut self) {
+        let s = &self.snaps[self.j];
+        let fresh = s.age_s <= self.cfg.stale_after_s;
+        let measured = self.has_meas && fresh;
+        let input = GuardInput {
+            in_law: self.in_law,
+            airborne: self.machine.flown() && fresh && airborne_phase(self.machine.phase()),
+            p_m: measured.then_some(&self.meas.p_m),
+            q: measured.then_some(&self.meas.q),
+            state: self.in_law.then(|| self.law.state()),
+        };
+        let mut breaches = std::mem::take(&mut self.breaches);
+        self.guard.check(self.now_s, &[input], &mut breaches);
+        let land = self.cfg.safety.land;
+        for b in breaches.drain(..) {
+            let offboard = self.offboard();
+            self.machine.on_breach(
+                self.now_s,
+                b.rule,
+                b.detail,
+                land,
+                offboard,
+                &mut self.actions,
+            );
+            self.apply();
+        }
+        self.breaches = breaches;
+    }
+
+    /// Each neighbour's freshness at law time `t_s` while this vehicle is in the law (out of
+    /// it, nobody here needs them, and the neighbours of a landed vehicle stop publishing
+    /// too), reported when it changes.
+    fn watch_neighbours(&mut self, t_s: f64) {
+        if !self.in_law {
+            return;
+        }
+        for slot in 0..self.neighbour_idx.len() {
+            let missing = !self.law.fresh(slot, t_s);
+            let name = self.cfg.vehicles[self.neighbour_idx[slot]].name.clone();
+            let was = self.missing[slot].0;
+            if missing {
+                self.missing[slot].2 += 1;
+            }
+            if missing != was {
+                self.missing[slot].0 = missing;
+                if missing {
+                    self.missing[slot].1 += 1;
+                    self.info(format!(
+                        "neighbour {name} missing: no state within {:.3} s of law time, left out of the law",
+                        self.max_age_s()
+                    ));
+                } else {
+                    self.info(format!("neighbour {name} heard: back in the law"));
+                }
+            }
+        }
+    }
+
+    fn max_age_s(&self) -> f64 {
+        self.law_max_age_s
+    }
+
+    /// One control tick.
+    fn tick(&mut self) {
+        self.ticks += 1;
+        let now = Instant::now();
+        self.now_s = now.saturating_duration_since(self.t0).as_secs_f64();
+        let t_law_s = self.law_time_s();
+        let mut snaps = std::mem::take(&mut self.snaps);
+        self.store.snapshot_into(now, &mut snaps);
+        self.snaps = snaps;
+        let s = self.snaps[self.j];
+        // Position and attitude only: nothing here reads a velocity field.
+        if let (Some(p), Some(a)) = (s.position_local_m, s.attitude) {
+            self.meas = Measurement {
+                p_m: p + self.cfg.vehicles[self.j].origin_ned_m,
+                q: a.q,
+                omega_radps: a.omega_radps,
+                position_age_s: Some(s.position_age_s),
+            };
+            self.has_meas = true;
+        }
+        let mut acks = std::mem::take(&mut self.acks);
+        self.store.take_acks_into(&mut acks);
+        for &(k, command, result) in &acks {
+            if k == self.j {
+                self.commands
+                    .on_ack(self.now_s, command, result, &mut self.done);
+                self.finish_commands();
+            }
+        }
+        self.acks = acks;
+        self.poll_commands();
+        let seen = Seen {
+            now_s: self.now_s,
+            heartbeat: s.heartbeat.map(|h| Heartbeat {
+                main_mode: h.px4_main_mode(),
+                sub_mode: h.px4_sub_mode(),
+                armed: h.armed(),
+                age_s: s.heartbeat_age_s,
+                mode_name: h.mode_name(),
+            }),
+            telemetry_age_s: s.age_s,
+            position_seen: s.position_local_m.is_some(),
+            attitude_seen: s.attitude.is_some(),
+            landed: s.landed_state.map(Landed::from_mav),
+            altitude_m: s.position_local_m.map(|p| -p.z),
+        };
+        self.machine.on_tick(&seen, &mut self.actions);
+        self.apply();
+        let fresh = s.age_s <= self.cfg.stale_after_s;
+        if self.machine.phase() == Phase::Ready && fresh && t_law_s >= 0.0 {
+            let offboard = self.offboard();
+            self.machine
+                .on_membership(self.now_s, Membership::Engage, offboard, &mut self.actions);
+            self.apply();
+        }
+        let was_in_law = self.in_law;
+        self.sync_law(t_law_s);
+        self.check_guard();
+        self.sync_law(t_law_s);
+        if self.in_law && was_in_law {
+            self.step_law(t_law_s);
+        } else if !self.in_law {
+            self.law.listen();
+        }
+        self.watch_neighbours(t_law_s);
+        self.send_setpoint();
+        self.poll_commands();
+    }
+
+    fn step_law(&mut self, t_law_s: f64) {
+        let dt_s = t_law_s - self.t_law_prev_s;
+        let started = Instant::now();
+        // A clock that stepped back, or a pause longer than telemetry may be old: the held
+        // measurements say nothing about the interval, so re-engage from here (as the
+        // service does after a stall).
+        let r = if dt_s <= 0.0 || dt_s > self.cfg.stale_after_s {
+            self.emit(EventKind::Stall { interval_s: dt_s });
+            self.law.engage(t_law_s, self.meas, &self.plan)
+        } else {
+            self.law
+                .step(self.t_law_prev_s, dt_s, &self.plan, self.meas)
+        };
+        self.law_us
+            .saturating_record(started.elapsed().as_micros().max(1) as u64);
+        match r {
+            Ok(()) => {
+                self.t_law_prev_s = t_law_s;
+                self.ticks_in_law += 1;
+            }
+            Err(e @ AgentError::Law(LawError::Extraction { .. } | LawError::NonFinite { .. })) => {
+                self.law_error(e.to_string());
+            }
+            Err(e) => self.law_error(format!("the agent's step failed: {e}")),
+        }
+    }
+
+    /// The law's setpoint while in the law, hover while the sequence streams it and for a
+    /// moment after leaving the law (the service's [`NEUTRAL_AFTER_LAW_S`]), else nothing.
+    fn send_setpoint(&mut self) {
+        let v = &self.cfg.vehicles[self.j];
+        let (thrust_n, rates) = if self.in_law {
+            self.law.output()
+        } else if self.machine.phase().streams_hover()
+            || self.now_s - self.left_law_s < NEUTRAL_AFTER_LAW_S
+        {
+            (v.mass_kg * self.cfg.gains.g_mps2, V3::zeros())
+        } else {
+            return;
+        };
+        if !(thrust_n.is_finite() && rates.iter().all(|x| x.is_finite())) {
+            self.law_error(format!(
+                "the setpoint is not finite (thrust {thrust_n} N, rates {:?} rad/s)",
+                rates.as_slice()
+            ));
+            return;
+        }
+        let sp = Setpoint::shaped(
+            thrust_n,
+            rates,
+            v.thrust_max_n,
+            self.cfg.max_rate_radps,
+            self.in_law,
+        );
+        let msg = setpoint_message(v, &sp, (self.now_s * 1e3) as u32);
+        self.link.send(&msg);
+    }
+
+    fn status_line(&self) {
+        let s = &self.snaps[self.j];
+        let heard: Vec<String> = self
+            .neighbour_idx
+            .iter()
+            .zip(&self.missing)
+            .map(|(&k, m)| {
+                format!(
+                    "{}{}",
+                    self.cfg.vehicles[k].name,
+                    if m.0 { " missing" } else { "" }
+                )
+            })
+            .collect();
+        tracing::info!(
+            "{} {} {} alt {} law t {:.1} s |θ| {:.3} m neighbours [{}]",
+            self.name,
+            self.machine.phase().name(),
+            s.heartbeat.map_or("-", |h| h.mode_name()),
+            s.position_local_m
+                .map_or("-".to_string(), |p| format!("{:.1} m", -p.z)),
+            self.law_time_s(),
+            self.law.state().theta.norm(),
+            heard.join(", ")
+        );
+    }
+
+    /// Ticks at the configuration's rate until landed (after `stop` says land) or told to
+    /// exit; returns how it ended.
+    fn run(mut self, stop: Arc<AtomicU8>, ends: Ends) -> (Exit, AgentSummary) {
+        let Ends {
+            duration_s,
+            land_at_law_s,
+            land_timeout_s,
+        } = ends;
+        let period = Duration::from_secs_f64(1.0 / self.cfg.rate_hz);
+        let status_every = Duration::from_secs_f64(self.cfg.status_every_s);
+        let mut next = Instant::now();
+        let mut next_status = next + status_every;
+        let mut landing_since: Option<Instant> = None;
+        let exit = loop {
+            let now = Instant::now();
+            if now < next {
+                std::thread::sleep(next - now);
+            }
+            let late = Instant::now().saturating_duration_since(next);
+            self.late_us
+                .saturating_record(late.as_micros().max(1) as u64);
+            next += period;
+            // A tick that fell more than a period behind starts the schedule again rather than
+            // running the missed ones back to back.
+            if Instant::now() > next + period {
+                next = Instant::now() + period;
+            }
+            self.tick();
+            if Instant::now() >= next_status {
+                self.status_line();
+                next_status += status_every;
+            }
+            let asked = stop.load(Ordering::Relaxed);
+            let timed_out = duration_s.is_some_and(|d| self.now_s >= d)
+                || land_at_law_s.is_some_and(|t| self.law_time_s() >= t);
+            if asked == EXIT_NOW {
+                break Exit::LandingIncomplete;
+            }
+            if landing_since.is_none() && (asked == LAND || timed_out) {
+                landing_since = Some(Instant::now());
+                self.info(if timed_out {
+                    "duration or landing time reached: landing".into()
+                } else {
+                    "signal: landing (again to exit now)".into()
+                });
+                let offboard = self.offboard();
+                if let Err(why) = self.machine.on_operator(
+                    self.now_s,
+                    VehicleAction::Land,
+                    offboard,
+                    &mut self.actions,
+                ) {
+                    self.info(format!("no landing: {} {why}", self.name));
+                }
+                self.apply();
+                self.sync_law(self.law_time_s());
+            }
+            if let Some(since) = landing_since {
+                if !self.machine.phase().airborne_possible() {
+                    break if self.machine.troubled()
+                        || !self.machine.flown()
+                        || self.machine.phase() == Phase::Failed
+                    {
+                        Exit::VehicleTrouble
+                    } else {
+                        Exit::Ok
+                    };
+                }
+                if since.elapsed().as_secs_f64() > land_timeout_s {
+                    self.info(format!("landing not confirmed within {land_timeout_s} s"));
+                    break Exit::LandingIncomplete;
+                }
+            }
+        };
+        let summary = self.summary();
+        (exit, summary)
+    }
+
+    fn summary(&self) -> AgentSummary {
+        let clocks = self.clocks.lock().unwrap_or_else(|p| p.into_inner());
+        let ms = |us: u64| us as f64 / 1e3;
+        let neighbours = self
+            .neighbour_idx
+            .iter()
+            .zip(&self.missing)
+            .map(|(&k, m)| {
+                let c = &clocks[k];
+                let h = &c.apparent_us;
+                NeighbourSummary {
+                    name: self.cfg.vehicles[k].name.clone(),
+                    messages: h.len() + c.negative,
+                    apparent_offset_latency_p50_ms: ms(h.value_at_quantile(0.5)),
+                    apparent_offset_latency_p99_ms: ms(h.value_at_quantile(0.99)),
+                    apparent_offset_latency_max_ms: ms(h.max()),
+                    apparent_offset_latency_min_ms: if c.min_us == i64::MAX {
+                        0.0
+                    } else {
+                        c.min_us as f64 / 1e3
+                    },
+                    negative: c.negative,
+                    missing_spells: m.1,
+                    missing_when_last_in_law: m.0,
+                    ticks_missing: m.2,
+                }
+            })
+            .collect();
+        let d = self.law.dropped();
+        AgentSummary {
+            vehicle: self.name.clone(),
+            fleet: String::new(),
+            rate_hz: self.cfg.rate_hz,
+            wall_s: self.t0.elapsed().as_secs_f64(),
+            cpu_s: process_cpu_s(),
+            ticks: self.ticks,
+            ticks_in_law: self.ticks_in_law,
+            law_p50_ms: ms(self.law_us.value_at_quantile(0.5)),
+            law_p99_ms: ms(self.law_us.value_at_quantile(0.99)),
+            tick_late_p99_ms: ms(self.late_us.value_at_quantile(0.99)),
+            flew: self.machine.flown(),
+            phase: self.machine.phase().name(),
+            law_errors: self.law_errors,
+            dropped_states: DroppedSummary {
+                undecodable: d.undecodable,
+                other_fleet: d.other_fleet,
+                own: d.own,
+                not_neighbour: d.not_neighbour,
+                stale: d.stale,
+            },
+            neighbours,
+        }
+    }
+}
+
+pub fn main(args: AgentArgs) -> anyhow::Result<Exit> {
+    super::init_tracing();
+    args.validate()?;
+    let cfg = Config::load(&args.config)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", args.config.display()))?;
+    let j = vehicle_index(&cfg, &args.vehicle)?;
+    check_id(&args.vehicle).map_err(|e| anyhow::anyhow!("--vehicle (its state key): {e}"))?;
+    let n = cfg.vehicles.len();
+    let max_age_s = args
+        .neighbour_max_age_s
+        .unwrap_or(DEFAULT_MAX_AGE_TICKS / cfg.rate_hz);
+    // The whole formation's law, as `gcs run` builds it (service::tick::Controller::new); the
+    // agent steps only its own vehicle with it.
+    let mut law = FormationLaw::new(cfg.graph.clone(), cfg.gains, cfg.models())?;
+    law.set_observer(cfg.observer)?;
+    let mut plan = FlightPlan::new(
+        cfg.reference.clone(),
+        cfg.accel_limit_mps2(),
+        cfg.graph.names().to_vec(),
+        cfg.graph.offsets().to_vec(),
+    )?;
+    plan.set_max_transition_s(cfg.max_transition_s)?;
+    let endpoints = ZenohEndpoints {
+        listen: args.listen.clone(),
+        connect: args.connect.clone(),
+    };
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .context("starting the async runtime")?;
+    rt.block_on(async move {
+        let t0 = Instant::now();
+        let events = Arc::new(Events::new(t0));
+        tokio::spawn(Events::log_all(events.subscribe()));
+        let v = &cfg.vehicles[j];
+        let link = Link::open(j, v, cfg.gcs_system_id, cfg.gcs_component_id, None).await?;
+        tracing::info!(
+            "{}: link {} (system id {}), law time from epoch {} s (now {:.3} s)",
+            v.name,
+            v.address,
+            v.system_id,
+            args.epoch_unix_s,
+            unix_now_s() - args.epoch_unix_s
+        );
+        let store = Arc::new(Store::new(n));
+        let receive = tokio::spawn(link.clone().receive_loop(store.clone(), events.clone()));
+        let heartbeat = tokio::spawn(link.clone().heartbeat_loop());
+        let (fleet, name) = (args.fleet.clone(), args.vehicle.clone());
+        let transport = tokio::task::spawn_blocking(move || {
+            ZenohTransport::open(&fleet, &name, &endpoints)
+        })
+        .await?
+        .map_err(|e| anyhow::anyhow!("Zenoh session: {e}"))?;
+        tracing::info!(
+            "zenoh peer: listen {:?}, connect {:?}, key formation/{}/{}/state, neighbours older than {max_age_s} s are left out",
+            args.listen,
+            args.connect,
+            args.fleet,
+            args.vehicle
+        );
+        let clocks = Arc::new(Mutex::new(vec![ClockSeen::new(); n]));
+        let agent = Agent::new(
+            &args.fleet,
+            j,
+            law,
+            Measured {
+                inner: transport,
+                seen: clocks.clone(),
+            },
+            max_age_s,
+        )?;
+        let law = LawSide { agent, vehicle: j };
+        let neighbour_idx = law.neighbours();
+        let timing = Timing {
+            telemetry_rate_hz: cfg.telemetry_rate_hz,
+            warmup_s: cfg.setpoint_warmup_s,
+            ready_timeout_s: cfg.ready_timeout_s,
+            stale_after_s: cfg.stale_after_s,
+            land_timeout_s: args.land_timeout_s,
+            autostart: true,
+            takeoff: cfg.takeoff,
+        };
+        let flight = Flight {
+            j,
+            name: args.vehicle.clone(),
+            t0,
+            epoch_unix_s: args.epoch_unix_s,
+            link,
+            store,
+            events: events.clone(),
+            machine: Machine::new(timing),
+            commands: CommandQueue::new(cfg.command_timeout_s, cfg.command_retries),
+            guard: Guard::new(cfg.safety, 1),
+            law,
+            plan,
+            clocks,
+            missing: vec![(false, 0, 0); neighbour_idx.len()],
+            neighbour_idx,
+            meas: Measurement {
+                p_m: V3::zeros(),
+                q: Quat::IDENTITY,
+                omega_radps: V3::zeros(),
+                position_age_s: None,
+            },
+            has_meas: false,
+            in_law: false,
+            t_law_prev_s: 0.0,
+            left_law_s: f64::NEG_INFINITY,
+            snaps: Vec::with_capacity(n),
+            acks: Vec::new(),
+            actions: Vec::new(),
+            done: Vec::new(),
+            breaches: Vec::new(),
+            ticks: 0,
+            ticks_in_law: 0,
+            law_errors: 0,
+            law_us: histogram(),
+            late_us: histogram(),
+            now_s: 0.0,
+            cfg,
+            law_max_age_s: max_age_s,
+        };
+        let stop = Arc::new(AtomicU8::new(RUN));
+        let (done_tx, mut done_rx) = tokio::sync::oneshot::channel();
+        let thread = {
+            let stop = stop.clone();
+            let ends = Ends {
+                duration_s: args.duration_s,
+                land_at_law_s: args.land_at_law_s,
+                land_timeout_s: args.land_timeout_s,
+            };
+            std::thread::Builder::new()
+                .name("agent".into())
+                .spawn(move || {
+                    let r = flight.run(stop, ends);
+                    let _ = done_tx.send(());
+                    r
+                })
+                .context("starting the control thread")?
+        };
+        let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
+            .context("SIGTERM handler")?;
+        loop {
+            tokio::select! {
+                _ = tokio::signal::ctrl_c() => {}
+                _ = term.recv() => {}
+                _ = &mut done_rx => break,
+            }
+            let was = stop.load(Ordering::Relaxed);
+            stop.store(if was == RUN { LAND } else { EXIT_NOW }, Ordering::Relaxed);
+        }
+        let (exit, mut summary) = tokio::task::spawn_blocking(move || thread.join())
+            .await?
+            .map_err(|_| anyhow::anyhow!("the control thread panicked"))?;
+        receive.abort();
+        heartbeat.abort();
+        summary.fleet = args.fleet.clone();
+        let text = serde_json::to_string(&summary)?;
+        println!("agent summary: {text}");
+        if let Some(path) = &args.stats_json {
+            std::fs::write(path, serde_json::to_string_pretty(&summary)?)
+                .map_err(|e| anyhow::anyhow!("--stats-json {}: {e}", path.display()))?;
+        }
+        if exit != Exit::Ok {
+            eprintln!("exit {}: {} is {}", exit as u8, summary.vehicle, summary.phase);
+        }
+        Ok(exit)
+    })
+}
