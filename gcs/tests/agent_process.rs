@@ -193,6 +193,34 @@ impl Proc {
     }
 }
 
+/// One line of an agent's figures: CPU, the law's time per tick, and per neighbour the
+/// apparent offset + latency (publication to pickup by this agent's tick).
+fn figures(name: &str, s: &serde_json::Value) -> String {
+    let f = |v: &serde_json::Value| v.as_f64().unwrap_or(f64::NAN);
+    let mut line = format!(
+        "{name}: CPU {:.2} s over {:.1} s ({:.1} % of a core), law p50 {:.3} ms p99 {:.3} ms, tick late p99 {:.3} ms;",
+        f(&s["cpu_s"]),
+        f(&s["wall_s"]),
+        100.0 * f(&s["cpu_s"]) / f(&s["wall_s"]),
+        f(&s["law_p50_ms"]),
+        f(&s["law_p99_ms"]),
+        f(&s["tick_late_p99_ms"])
+    );
+    for nb in s["neighbours"].as_array().unwrap() {
+        line += &format!(
+            " {} p50 {:.2} p99 {:.2} max {:.2} min {:.2} ms ({} msgs, {} missing spells)",
+            nb["name"].as_str().unwrap(),
+            f(&nb["apparent_offset_latency_p50_ms"]),
+            f(&nb["apparent_offset_latency_p99_ms"]),
+            f(&nb["apparent_offset_latency_max_ms"]),
+            f(&nb["apparent_offset_latency_min_ms"]),
+            nb["messages"],
+            nb["missing_spells"]
+        );
+    }
+    line
+}
+
 impl Drop for Proc {
     fn drop(&mut self) {
         let _ = self.child.kill();
@@ -405,7 +433,7 @@ fn four_agent_processes_fly_the_formation_and_land() {
     assert!(worst < 0.05, "{worst} m");
     for (j, end) in ends.into_iter().enumerate() {
         let (status, summary) = end.unwrap();
-        eprintln!("{}: {summary}", NAMES[j]);
+        eprintln!("{}", figures(NAMES[j], &summary));
         assert!(status.success(), "{}: {status}\n{}", NAMES[j], fleet.log(j));
         assert_eq!(summary["flew"], true, "{summary}");
         assert_eq!(summary["phase"], "landed", "{summary}");
@@ -471,7 +499,7 @@ fn an_agent_killed_mid_flight_is_left_out_and_the_others_fly_on() {
         let Some((status, summary)) = end else {
             continue;
         };
-        eprintln!("{}: {summary}", NAMES[j]);
+        eprintln!("{}", figures(NAMES[j], &summary));
         assert!(status.success(), "{}: {status}\n{}", NAMES[j], fleet.log(j));
         assert_eq!(summary["phase"], "landed", "{summary}");
         for nb in summary["neighbours"].as_array().unwrap() {

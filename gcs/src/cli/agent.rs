@@ -68,8 +68,8 @@ pub struct AgentArgs {
     /// multicast scouting: every agent must listen or connect explicitly.
     #[arg(long, value_name = "ENDPOINT")]
     pub listen: Vec<String>,
-    /// A Zenoh endpoint to connect to, `tcp/IP:PORT`: another agent's `--listen`, or a router
-    /// (repeatable).
+    /// A Zenoh endpoint to connect to, `tcp/IP:PORT`: another agent's `--listen` (repeatable;
+    /// a router, `zenohd`, would be one too, untested).
     #[arg(long, value_name = "ENDPOINT")]
     pub connect: Vec<String>,
     /// The fleet id of the keys, `formation/<fleet>/<vehicle>/state`: 1-32 of [A-Za-z0-9_-].
@@ -218,9 +218,11 @@ impl<T: StateTransport> StateTransport for Measured<T> {
     }
 
     fn poll(&mut self, sink: &mut dyn FnMut(&[u8])) {
-        let recv_ns = unix_now_ns();
         let seen = &self.seen;
         self.inner.poll(&mut |b| {
+            // Per message: one clock reading for the whole batch would come before the
+            // publication of a message that arrives while the batch is drained.
+            let recv_ns = unix_now_ns();
             if let Ok(m) = LawState::decode(b) {
                 let mut s = seen.lock().unwrap_or_else(|p| p.into_inner());
                 if let Some(c) = s.get_mut(m.vehicle as usize) {
@@ -336,7 +338,7 @@ pub struct AgentSummary {
     /// The law's work per tick in the law (engagement or step with its exchanges), ms.
     pub law_p50_ms: f64,
     pub law_p99_ms: f64,
-    /// How late the tick started against its schedule, ms.
+    /// How late the tick started after its instant on law time's grid, ms.
     pub tick_late_p99_ms: f64,
     pub flew: bool,
     pub phase: &'static str,
@@ -730,25 +732,22 @@ impl Flight {
             land_at_law_s,
             land_timeout_s,
         } = ends;
-        let period = Duration::from_secs_f64(1.0 / self.cfg.rate_hz);
+        let period_s = 1.0 / self.cfg.rate_hz;
         let status_every = Duration::from_secs_f64(self.cfg.status_every_s);
-        let mut next = Instant::now();
-        let mut next_status = next + status_every;
+        let mut next_status = Instant::now() + status_every;
         let mut landing_since: Option<Instant> = None;
         let exit = loop {
-            let now = Instant::now();
-            if now < next {
-                std::thread::sleep(next - now);
-            }
-            let late = Instant::now().saturating_duration_since(next);
+            // Ticks on law time's grid, k periods after the epoch: every agent of the fleet
+            // ticks at the same instant (to its clock's agreement and its scheduling), so that
+            // a neighbour's newest state is always the one of its previous tick rather than of
+            // a tick phase that differs from pair to pair (docs/design.md §17.3). A tick that
+            // is late skips to the next grid instant instead of running the missed ones.
+            let t = self.law_time_s();
+            let due = ((t / period_s).floor() + 1.0) * period_s;
+            std::thread::sleep(Duration::from_secs_f64((due - t).max(0.0)));
+            let late_s = self.law_time_s() - due;
             self.late_us
-                .saturating_record(late.as_micros().max(1) as u64);
-            next += period;
-            // A tick that fell more than a period behind starts the schedule again rather than
-            // running the missed ones back to back.
-            if Instant::now() > next + period {
-                next = Instant::now() + period;
-            }
+                .saturating_record((late_s * 1e6).max(1.0) as u64);
             self.tick();
             if Instant::now() >= next_status {
                 self.status_line();
