@@ -75,9 +75,12 @@ for n in "${SIZES[@]}"; do
         --ready-delay-s 0.5 --status-period-s 0 --onboard-local-base 0 \
         --onboard-remote-base "$udp_base" >"$dir/sim.log" 2>&1 &
     sim=$!
+    # Whatever ends this script ends its processes too.
+    trap 'kill -KILL "${pids[@]}" "$sim" 2>/dev/null || true' EXIT
     failed=0
     for p in "${pids[@]}"; do wait "$p" || failed=$((failed + 1)); done
     kill -TERM "$sim" && wait "$sim" || true
+    trap - EXIT
     python3 - "$dir" "$n" "$failed" <<'EOF'
 import json, sys, pathlib, statistics
 d, n, failed = pathlib.Path(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3])

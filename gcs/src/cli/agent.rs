@@ -246,6 +246,7 @@ impl LawSide {
     /// Engages at law time `t_s` from `m` and evaluates the first setpoints with the
     /// neighbours heard so far.
     fn engage(&mut self, t_s: f64, m: Measurement, plan: &FlightPlan) -> Result<(), AgentError> {
+        self.agent.receive();
         self.agent.engage(t_s, m)?;
         self.agent.receive();
         self.agent.evaluate_engaged(t_s, plan)
@@ -261,6 +262,11 @@ impl LawSide {
         plan: &FlightPlan,
         m: Measurement,
     ) -> Result<(), AgentError> {
+        // Drained before every publication, not only between exchanges: a Zenoh session
+        // delivers its own publications to its own subscriber, whose FIFO (256 samples) is
+        // drained only here; a publication into a FIFO filled by the fleet while this thread
+        // was held up would wait on this very thread for ever (seen with 16 agents on 2 cores).
+        self.agent.receive();
         self.agent.begin_step(t_s, dt_s, plan, m)?;
         loop {
             self.agent.receive();
