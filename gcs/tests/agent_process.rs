@@ -516,3 +516,47 @@ fn an_agent_killed_mid_flight_is_left_out_and_the_others_fly_on() {
         }
     }
 }
+
+/// `gcs agent` refuses, before opening anything, a vehicle the configuration does not have
+/// (naming the ones it has) and an endpoint that is not `tcp/IP:PORT`.
+#[test]
+fn an_unknown_vehicle_or_endpoint_is_refused_with_what_is_accepted() {
+    let dir = std::env::temp_dir().join(format!("gcs-agent-args-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let _dir = TempDir(dir.clone());
+    let config = dir.join("fleet.toml");
+    std::fs::write(&config, config_text(free_udp_range(N as u16))).unwrap();
+    let run = |vehicle: &str, listen: &str| {
+        let out = Command::new(env!("CARGO_BIN_EXE_gcs"))
+            .args(["agent", "--config"])
+            .arg(&config)
+            .args([
+                "--vehicle",
+                vehicle,
+                "--epoch-unix-s",
+                "1.8e9",
+                "--listen",
+                listen,
+            ])
+            .output()
+            .unwrap();
+        (
+            out.status.code(),
+            String::from_utf8_lossy(&out.stderr).into_owned(),
+        )
+    };
+    let (code, err) = run("uav9", "tcp/127.0.0.1:7447");
+    assert_eq!(code, Some(1), "{err}");
+    assert!(
+        err.contains(
+            "\"uav9\" is not in the configuration; its vehicles are: uav1, uav2, uav3, uav4"
+        ),
+        "{err}"
+    );
+    let (code, err) = run("uav1", "udp/127.0.0.1:7447");
+    assert_eq!(code, Some(1), "{err}");
+    assert!(
+        err.contains("--listen \"udp/127.0.0.1:7447\": expected tcp/IP:PORT"),
+        "{err}"
+    );
+}
