@@ -6,9 +6,11 @@
 //!
 //! - All four fly: each engages, the truth formation error (the simulator's own positions) is
 //!   under 5 cm once converged, and each process lands its vehicle and exits with status 0.
-//! - One agent killed (SIGKILL) mid-flight: the other three keep flying their formation (truth
-//!   under 5 cm among them), the killed one's two neighbours report it missing, and they land
-//!   and exit with status 0.
+//! - One agent killed (SIGKILL) mid-flight and started again a second later: while it is gone
+//!   the other three keep their formation (truth under 5 cm among them) and its two neighbours
+//!   report it missing; the new agent takes its vehicle back from the failsafe's Hold into
+//!   OFFBOARD, its neighbours hear it again, and all four are under 5 cm again 10 s later; every
+//!   process lands and exits with status 0.
 //!
 //! Ports are picked by the test (free UDP and TCP ports of 127.0.0.1, never 8080 or
 //! 14540-14543). The two tests fly one after the other (a lock): each is five processes
@@ -288,6 +290,8 @@ fn in_offboard(step: &Step, j: usize) -> bool {
 struct Fleet {
     sim: Proc,
     agents: Vec<Option<Proc>>,
+    /// Each agent's command line (after the binary), to restart one.
+    agent_args: Vec<Vec<String>>,
     truth: PathBuf,
     _dir: TempDir,
 }
@@ -298,6 +302,15 @@ impl Drop for TempDir {
     fn drop(&mut self) {
         let _ = std::fs::remove_dir_all(&self.0);
     }
+}
+
+fn start_agent(name: &str, args: &[String]) -> Proc {
+    Proc::start(
+        name,
+        Command::new(env!("CARGO_BIN_EXE_gcs"))
+            .args(args)
+            .env("RUST_LOG", "info"),
+    )
 }
 
 /// Starts the four agents (landing together at law time `duration_s`) and the simulator.
@@ -313,21 +326,34 @@ fn start_fleet(tag: &str, duration_s: f64) -> Fleet {
         .unwrap()
         .as_secs_f64();
     let mut agents = Vec::new();
+    let mut agent_args = Vec::new();
     for j in 0..N {
-        let mut cmd = Command::new(env!("CARGO_BIN_EXE_gcs"));
-        cmd.args(["agent", "--config"])
-            .arg(&config)
-            .args(["--vehicle", NAMES[j], "--fleet", "proc"])
-            .args(["--epoch-unix-s", &format!("{epoch_s:.6}")])
-            .args(["--land-at-law-s", &duration_s.to_string()])
-            .args(["--land-timeout-s", "40"])
-            .args(["--listen", &format!("tcp/127.0.0.1:{}", zenoh[j])]);
-        // A full mesh: each agent connects to every one started before it.
-        for port in &zenoh[..j] {
-            cmd.args(["--connect", &format!("tcp/127.0.0.1:{port}")]);
+        let mut args: Vec<String> = vec!["agent".into(), "--config".into()];
+        args.push(config.to_str().unwrap().into());
+        for a in [
+            "--vehicle",
+            NAMES[j],
+            "--fleet",
+            "proc",
+            "--epoch-unix-s",
+            &format!("{epoch_s:.6}"),
+            "--land-at-law-s",
+            &duration_s.to_string(),
+            "--land-timeout-s",
+            "40",
+            "--listen",
+            &format!("tcp/127.0.0.1:{}", zenoh[j]),
+        ] {
+            args.push(a.to_string());
         }
-        cmd.env("RUST_LOG", "info");
-        agents.push(Some(Proc::start(NAMES[j], &mut cmd)));
+        // A full mesh: each agent connects to every one started before it, and listens for
+        // those after it (a restarted agent connects to the same ones again).
+        for port in &zenoh[..j] {
+            args.push("--connect".into());
+            args.push(format!("tcp/127.0.0.1:{port}"));
+        }
+        agents.push(Some(start_agent(NAMES[j], &args)));
+        agent_args.push(args);
     }
     let truth = dir.join("truth.csv");
     let sim = Proc::start(
@@ -357,6 +383,7 @@ fn start_fleet(tag: &str, duration_s: f64) -> Fleet {
     Fleet {
         sim,
         agents,
+        agent_args,
         truth,
         _dir: TempDir(dir),
     }
@@ -423,7 +450,8 @@ fn four_agent_processes_fly_the_formation_and_land() {
     let (worst, samples) = worst_error_m(&steps, &all, t_on + 15.0, t_off);
     eprintln!(
         "all in OFFBOARD {t_on:.1}-{t_off:.1} s (sim time); formation error {start_error:.3} m at the start, \
-         {worst:.4} m at worst once converged ({samples} samples)"
+         {:.3} mm at worst once converged ({samples} samples)",
+        worst * 1e3
     );
     assert!(samples >= 50, "{samples} samples: the flight was too short");
     assert!(
@@ -459,12 +487,13 @@ fn four_agent_processes_fly_the_formation_and_land() {
 }
 
 #[test]
-fn an_agent_killed_mid_flight_is_left_out_and_the_others_fly_on() {
+fn an_agent_killed_mid_flight_is_left_out_and_restarted_rejoins() {
     let _one = ONE_FLIGHT_AT_A_TIME
         .lock()
         .unwrap_or_else(|p| p.into_inner());
-    let mut fleet = start_fleet("kill", 45.0);
-    // uav4 (neighbours uav2 and uav3) is killed once everyone has flown a while.
+    let mut fleet = start_fleet("kill", 50.0);
+    // uav4 (neighbours uav2 and uav3) is killed once everyone has flown a while, and started
+    // again a second later, while PX4's offboard-loss failsafe holds its vehicle.
     let killed = 3;
     std::thread::sleep(Duration::from_secs(22));
     let victim = fleet.agents[killed].take().unwrap();
@@ -475,43 +504,62 @@ fn an_agent_killed_mid_flight_is_left_out_and_the_others_fly_on() {
     );
     victim.signal("-KILL");
     drop(victim);
-    let killed_at = Instant::now();
+    std::thread::sleep(Duration::from_secs(1));
+    fleet.agents[killed] = Some(start_agent(NAMES[killed], &fleet.agent_args[killed]));
     let (ends, steps) = fleet.finish(Duration::from_secs(100));
-    let rest = [0, 1, 2];
-    let (t_on, _) = flying_window(&steps, &[0, 1, 2, 3]);
-    let (t_on3, t_off3) = flying_window(&steps, &rest);
-    assert!(t_on3 <= t_on);
-    // uav4 leaves OFFBOARD a moment after its agent died (PX4's offboard-loss failsafe).
+    let (rest, all) = ([0, 1, 2], [0, 1, 2, 3]);
+    let (t_on, _) = flying_window(&steps, &all);
+    // uav4 leaves OFFBOARD a moment after its agent died, and is back once the new one has it.
     let t_lost = steps
         .iter()
         .find(|s| s.0 > t_on && !in_offboard(s, killed))
         .expect("uav4 never left OFFBOARD")
         .0;
-    let (worst, samples) = worst_error_m(&steps, &rest, t_lost + 5.0, t_off3);
-    eprintln!(
-        "uav4 out of OFFBOARD at {t_lost:.1} s; the other three until {t_off3:.1} s, formation error \
-         among them {worst:.4} m at worst from 5 s after ({samples} samples); killed {:.0} s before the end",
-        killed_at.elapsed().as_secs_f64()
+    let t_back = steps
+        .iter()
+        .find(|s| s.0 > t_lost && in_offboard(s, killed))
+        .expect("uav4 never came back into OFFBOARD")
+        .0;
+    let (_, t_off) = flying_window(
+        &steps
+            .iter()
+            .filter(|s| s.0 >= t_back)
+            .cloned()
+            .collect::<Vec<_>>(),
+        &all,
     );
-    assert!(samples >= 50, "{samples} samples");
-    assert!(worst < 0.05, "{worst} m");
+    let (worst_rest, n_rest) = worst_error_m(&steps, &rest, t_lost, t_back);
+    let (worst_all, n_all) = worst_error_m(&steps, &all, t_back + 10.0, t_off);
+    eprintln!(
+        "uav4 out of OFFBOARD {t_lost:.1}-{t_back:.1} s: formation error among the others {:.3} mm \
+         at worst meanwhile ({n_rest} samples); all four from 10 s after its return until {t_off:.1} s: \
+         {:.3} mm at worst ({n_all} samples)",
+        worst_rest * 1e3,
+        worst_all * 1e3
+    );
+    assert!(n_rest >= 10 && n_all >= 50, "{n_rest}, {n_all} samples");
+    assert!(worst_rest < 0.05, "{worst_rest} m");
+    assert!(worst_all < 0.05, "{worst_all} m");
     for (j, end) in ends.into_iter().enumerate() {
-        let Some((status, summary)) = end else {
-            continue;
-        };
+        let (status, summary) = end.unwrap();
         eprintln!("{}", figures(NAMES[j], &summary));
         assert!(status.success(), "{}: {status}\n{}", NAMES[j], fleet.log(j));
         assert_eq!(summary["phase"], "landed", "{summary}");
+        assert_eq!(summary["flew"], true, "{summary}");
         for nb in summary["neighbours"].as_array().unwrap() {
-            let is_killed = nb["name"] == NAMES[killed];
-            assert_eq!(nb["missing_when_last_in_law"], is_killed, "{summary}");
-            if is_killed {
-                assert!(nb["missing_spells"].as_u64().unwrap() >= 1, "{summary}");
+            assert_eq!(nb["missing_when_last_in_law"], false, "{summary}");
+            if nb["name"] == NAMES[killed] {
+                // Left out while gone, heard again after.
+                let log = fleet.log(j);
+                let gone = log
+                    .rfind("neighbour uav4 missing")
+                    .unwrap_or_else(|| panic!("{} did not report uav4 missing:\n{log}", NAMES[j]));
                 assert!(
-                    fleet.log(j).contains("neighbour uav4 missing"),
-                    "{} did not report uav4 missing",
+                    log[gone..].contains("neighbour uav4 heard"),
+                    "{} did not hear uav4 again:\n{log}",
                     NAMES[j]
                 );
+                assert!(nb["missing_spells"].as_u64().unwrap() >= 1, "{summary}");
             }
         }
     }
