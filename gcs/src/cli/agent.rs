@@ -378,6 +378,7 @@ const EXIT_NOW: u8 = 2;
 /// Everything the control thread owns.
 struct Flight {
     cfg: Config,
+    fleet: String,
     j: usize,
     name: String,
     t0: Instant,
@@ -563,17 +564,13 @@ impl Flight {
                     self.missing[slot].1 += 1;
                     self.info(format!(
                         "neighbour {name} missing: no state within {:.3} s of law time, left out of the law",
-                        self.max_age_s()
+                        self.law_max_age_s
                     ));
                 } else {
                     self.info(format!("neighbour {name} heard: back in the law"));
                 }
             }
         }
-    }
-
-    fn max_age_s(&self) -> f64 {
-        self.law_max_age_s
     }
 
     /// One control tick.
@@ -836,7 +833,7 @@ impl Flight {
         let d = self.law.dropped();
         AgentSummary {
             vehicle: self.name.clone(),
-            fleet: String::new(),
+            fleet: self.fleet.clone(),
             rate_hz: self.cfg.rate_hz,
             wall_s: self.t0.elapsed().as_secs_f64(),
             cpu_s: process_cpu_s(),
@@ -944,6 +941,7 @@ pub fn main(args: AgentArgs) -> anyhow::Result<Exit> {
             takeoff: cfg.takeoff,
         };
         let flight = Flight {
+            fleet: args.fleet.clone(),
             j,
             name: args.vehicle.clone(),
             t0,
@@ -1012,12 +1010,11 @@ pub fn main(args: AgentArgs) -> anyhow::Result<Exit> {
             let was = stop.load(Ordering::Relaxed);
             stop.store(if was == RUN { LAND } else { EXIT_NOW }, Ordering::Relaxed);
         }
-        let (exit, mut summary) = tokio::task::spawn_blocking(move || thread.join())
+        let (exit, summary) = tokio::task::spawn_blocking(move || thread.join())
             .await?
             .map_err(|_| anyhow::anyhow!("the control thread panicked"))?;
         receive.abort();
         heartbeat.abort();
-        summary.fleet = args.fleet.clone();
         let text = serde_json::to_string(&summary)?;
         println!("agent summary: {text}");
         if let Some(path) = &args.stats_json {
