@@ -23,8 +23,6 @@ use std::process::{Child, Command, ExitStatus, Stdio};
 use std::sync::Mutex;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
-static ONE_FLIGHT_AT_A_TIME: Mutex<()> = Mutex::new(());
-
 const N: usize = 4;
 const NAMES: [&str; N] = ["uav1", "uav2", "uav3", "uav4"];
 /// The formation asked for: the same square at 3.5 m.
@@ -438,9 +436,6 @@ fn worst_error_m(steps: &[Step], among: &[usize], t0: f64, t1: f64) -> (f64, usi
 
 #[test]
 fn four_agent_processes_fly_the_formation_and_land() {
-    let _one = ONE_FLIGHT_AT_A_TIME
-        .lock()
-        .unwrap_or_else(|p| p.into_inner());
     let mut fleet = start_fleet("all", 35.0);
     let (ends, steps) = fleet.finish(Duration::from_secs(100));
     let all = [0, 1, 2, 3];
@@ -488,9 +483,6 @@ fn four_agent_processes_fly_the_formation_and_land() {
 
 #[test]
 fn an_agent_killed_mid_flight_is_left_out_and_restarted_rejoins() {
-    let _one = ONE_FLIGHT_AT_A_TIME
-        .lock()
-        .unwrap_or_else(|p| p.into_inner());
     let mut fleet = start_fleet("kill", 50.0);
     // uav4 (neighbours uav2 and uav3) is killed once everyone has flown a while, and started
     // again a second later, while PX4's offboard-loss failsafe holds its vehicle.

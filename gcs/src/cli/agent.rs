@@ -234,27 +234,28 @@ impl<T: StateTransport> StateTransport for Measured<T> {
     }
 }
 
-/// The law side of the agent: the only code that calls [`Agent`], so that its stepping
-/// (today five exchanges per tick, each with the neighbours' newest `ξ`, no waiting) can be
-/// changed in one place.
+/// The law side of the agent: the only code that calls [`Agent`], so that its stepping can be
+/// changed in one place. One exchange per tick (docs/design.md §16.4): the agent publishes its
+/// new `ξ` once per step, and each neighbour's newest `ξ` is carried to the tick along the
+/// plan's velocity, so nobody waits for anybody.
 struct LawSide {
     agent: Agent<Measured<ZenohTransport>>,
     vehicle: usize,
 }
 
 impl LawSide {
-    /// Engages at law time `t_s` from `m` and evaluates the first setpoints with the
-    /// neighbours heard so far.
+    /// Engages at law time `t_s` from `m` with the vehicle's error from its place in the
+    /// formation in `θ` (its place from its engaged neighbours' `ξ`, else from the positions
+    /// they announced, §16.4), and evaluates the first setpoints with the neighbours heard.
     fn engage(&mut self, t_s: f64, m: Measurement, plan: &FlightPlan) -> Result<(), AgentError> {
         self.agent.receive();
-        self.agent.engage(t_s, m)?;
+        self.agent.engage_in(t_s, plan, m)?;
         self.agent.receive();
         self.agent.evaluate_engaged(t_s, plan)
     }
 
-    /// One step from law time `t_s` by `dt_s` with the new measurement `m`: every exchange
-    /// publishes this vehicle's `ξ` and reads whatever its neighbours published last, without
-    /// waiting for them (their newest `ξ` of any exchange, docs/design.md §17.3).
+    /// One step from law time `t_s` by `dt_s` with the new measurement `m`, then the one
+    /// publication of the tick (the new `ξ`).
     fn step(
         &mut self,
         t_s: f64,
@@ -262,24 +263,26 @@ impl LawSide {
         plan: &FlightPlan,
         m: Measurement,
     ) -> Result<(), AgentError> {
-        // Drained before every publication, not only between exchanges: a Zenoh session
-        // delivers its own publications to its own subscriber, whose FIFO (256 samples) is
-        // drained only here; a publication into a FIFO filled by the fleet while this thread
-        // was held up would wait on this very thread for ever (seen with 16 agents on 2 cores).
+        // Drained before every publication: a Zenoh session delivers its own publications to
+        // its own subscriber, whose FIFO (256 samples) is drained only here; a publication into
+        // a FIFO filled by the fleet while this thread was held up would wait on this very
+        // thread for ever (seen with 16 agents on 2 cores).
         self.agent.receive();
         self.agent.begin_step(t_s, dt_s, plan, m)?;
-        loop {
-            self.agent.receive();
-            if self.agent.exchange()? {
-                return Ok(());
-            }
-        }
+        self.agent.receive();
+        self.agent.end_step(plan)
     }
 
     /// Takes in what arrived without stepping (while out of the law), so that the clock
-    /// figures and the neighbours' freshness stay current.
-    fn listen(&mut self) {
+    /// figures and the neighbours' freshness stay current, and announces the vehicle's
+    /// position when its telemetry is fresh (`m`), so that a neighbour engaging before it
+    /// can place itself in the formation.
+    fn listen(&mut self, t_s: f64, m: Option<Measurement>) -> Result<(), AgentError> {
         self.agent.receive();
+        match m {
+            Some(m) => self.agent.announce(t_s, m),
+            None => Ok(()),
+        }
     }
 
     /// Thrust, N, and body rates, rad/s, of the last step or engagement.
@@ -635,7 +638,10 @@ impl Flight {
         if self.in_law && was_in_law {
             self.step_law(t_law_s);
         } else if !self.in_law {
-            self.law.listen();
+            let m = fresh.then_some(self.meas);
+            if let Err(e) = self.law.listen(t_law_s, m) {
+                tracing::debug!("not announced: {e}");
+            }
         }
         self.watch_neighbours(t_law_s);
         self.send_setpoint();
