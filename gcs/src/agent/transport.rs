@@ -214,10 +214,19 @@ pub struct ZenohTransport {
     publisher: Option<zenoh::pubsub::Publisher<'static>>,
     /// The plan key (the station only).
     plan_publisher: Option<zenoh::pubsub::Publisher<'static>>,
+    /// Ring channels, not FIFOs: a session delivers its own publications to its own
+    /// subscriber, and a full FIFO would make a publication wait for the very thread that
+    /// drains it (four of sixteen `gcs agent`s hung so, docs/design.md §17.5); a ring drops its
+    /// oldest samples instead, and the neighbour table keeps only the newest anyway.
     subscribers:
-        Vec<zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>>,
+        Vec<zenoh::pubsub::Subscriber<zenoh::handlers::RingChannelHandler<zenoh::sample::Sample>>>,
     buf: Vec<u8>,
 }
+
+/// Samples a subscriber holds between polls: 256, as Zenoh's default FIFO, sixteen ticks
+/// of a 16-vehicle fleet's states at one message per vehicle and tick.
+#[cfg(feature = "zenoh")]
+const SUBSCRIBER_SAMPLES: usize = 256;
 
 #[cfg(feature = "zenoh")]
 fn zerr(e: impl std::fmt::Display) -> TransportError {
@@ -243,6 +252,7 @@ impl ZenohTransport {
         let plans = t
             .session
             .declare_subscriber(plan_key)
+            .with(zenoh::handlers::RingChannel::new(SUBSCRIBER_SAMPLES))
             .wait()
             .map_err(zerr)?;
         t.subscribers.push(plans);
@@ -274,7 +284,11 @@ impl ZenohTransport {
             config.insert_json5(key, &value).map_err(zerr)?;
         }
         let session = zenoh::open(config).wait().map_err(zerr)?;
-        let subscriber = session.declare_subscriber(fleet_key).wait().map_err(zerr)?;
+        let subscriber = session
+            .declare_subscriber(fleet_key)
+            .with(zenoh::handlers::RingChannel::new(SUBSCRIBER_SAMPLES))
+            .wait()
+            .map_err(zerr)?;
         Ok(Self {
             session,
             publisher: None,
