@@ -37,8 +37,7 @@ use crate::service::guard::{Breach, Guard, GuardInput};
 use crate::service::handle::VehicleAction;
 use crate::service::link::Link;
 use crate::service::machine::{
-    self, Action, Command, Heartbeat, Landed, Machine, Membership, Mode, Outcome, Phase, Seen,
-    Timing,
+    self, Action, Command, Machine, Membership, Mode, Outcome, Phase, Timing,
 };
 use crate::service::outbox::{setpoint_message, Setpoint};
 use crate::service::telemetry::{Store, VehicleSnapshot};
@@ -607,21 +606,7 @@ impl Flight {
         }
         self.acks = acks;
         self.poll_commands();
-        let seen = Seen {
-            now_s: self.now_s,
-            heartbeat: s.heartbeat.map(|h| Heartbeat {
-                main_mode: h.px4_main_mode(),
-                sub_mode: h.px4_sub_mode(),
-                armed: h.armed(),
-                age_s: s.heartbeat_age_s,
-                mode_name: h.mode_name(),
-            }),
-            telemetry_age_s: s.age_s,
-            position_seen: s.position_local_m.is_some(),
-            attitude_seen: s.attitude.is_some(),
-            landed: s.landed_state.map(Landed::from_mav),
-            altitude_m: s.position_local_m.map(|p| -p.z),
-        };
+        let seen = s.seen(self.now_s);
         self.machine.on_tick(&seen, &mut self.actions);
         self.apply();
         let fresh = s.age_s <= self.cfg.stale_after_s;

@@ -11,6 +11,7 @@ use std::time::Instant;
 use nalgebra::Vector3;
 use serde::Serialize;
 
+use super::machine::{Heartbeat, Landed, Seen};
 use crate::law::Quat;
 
 /// Largest `|‖q‖ − 1|` accepted from ATTITUDE_QUATERNION (f32 rounding is far below it).
@@ -174,6 +175,28 @@ pub struct VehicleSnapshot {
     pub landed_state: Option<u8>,
     pub frames_received: u64,
     pub drops: DropCounts,
+}
+
+impl VehicleSnapshot {
+    /// What the flight sequence (`machine::Machine::on_tick`) sees of this vehicle at `now_s`:
+    /// the service's tick and `gcs agent` build it the same way.
+    pub fn seen(&self, now_s: f64) -> Seen {
+        Seen {
+            now_s,
+            heartbeat: self.heartbeat.map(|h| Heartbeat {
+                main_mode: h.px4_main_mode(),
+                sub_mode: h.px4_sub_mode(),
+                armed: h.armed(),
+                age_s: self.heartbeat_age_s,
+                mode_name: h.mode_name(),
+            }),
+            telemetry_age_s: self.age_s,
+            position_seen: self.position_local_m.is_some(),
+            attitude_seen: self.attitude.is_some(),
+            landed: self.landed_state.map(Landed::from_mav),
+            altitude_m: self.position_local_m.map(|p| -p.z),
+        }
+    }
 }
 
 /// The telemetry of all vehicles under one lock.

@@ -24,9 +24,7 @@ use super::events::{EventKind, Events};
 use super::fleet::Fleet;
 use super::guard::{Breach, Guard, GuardInput, SafetyConfig};
 use super::handle::{CommandOutcome, CommandResult, ErrorKind, ServiceError, VehicleAction};
-use super::machine::{
-    self, Action, Command, Heartbeat, Landed, Machine, Mode, Outcome, Phase, Seen, Timing,
-};
+use super::machine::{self, Action, Command, Machine, Mode, Outcome, Phase, Seen, Timing};
 use super::membership::{Decision, Member, Membership};
 use super::outbox::Setpoint;
 use super::telemetry::VehicleSnapshot;
@@ -310,24 +308,7 @@ impl Controller {
         }
         self.poll_commands(wire);
         self.seen.clear();
-        for j in 0..n {
-            let s = &snap[j];
-            self.seen.push(Seen {
-                now_s,
-                heartbeat: s.heartbeat.map(|h| Heartbeat {
-                    main_mode: h.px4_main_mode(),
-                    sub_mode: h.px4_sub_mode(),
-                    armed: h.armed(),
-                    age_s: s.heartbeat_age_s,
-                    mode_name: h.mode_name(),
-                }),
-                telemetry_age_s: s.age_s,
-                position_seen: s.position_local_m.is_some(),
-                attitude_seen: s.attitude.is_some(),
-                landed: s.landed_state.map(Landed::from_mav),
-                altitude_m: s.position_local_m.map(|p| -p.z),
-            });
-        }
+        self.seen.extend(snap.iter().take(n).map(|s| s.seen(now_s)));
         for j in 0..n {
             let mut actions = std::mem::take(&mut self.actions);
             let seen = self.seen[j];
