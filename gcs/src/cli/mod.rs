@@ -36,7 +36,7 @@ use crate::service::Service;
         "lost, failed or never flew (the others are down); 4 a landing was not confirmed ",
         "(timeout, or a second Ctrl-C). `gains`: 0 the configuration is accepted as `run` accepts it; ",
         "1 it is refused (the key at fault and why are printed). `replay`: 0 stopped by Ctrl-C; 1 the ",
-        "recording cannot be read or the API cannot listen. `agent` (with the zenoh feature): 0 its ",
+        "recording cannot be read or the API cannot listen. `agent`: 0 its ",
         "vehicle flew and is down; 1 an error; 2 a command-line error; 3 its vehicle was lost, ",
         "failed or never flew; 4 the landing was not confirmed (timeout, or a second signal)."
     )
@@ -65,7 +65,7 @@ pub enum Command {
     Replay(replay::ReplayArgs),
     /// One vehicle's law as a process next to its autopilot (decentralised mode): one MAVLink
     /// link to its vehicle, its neighbours' law states over a Zenoh peer session, law time
-    /// from a shared epoch. Built with the cargo feature `zenoh`.
+    /// from a shared epoch. Absent from a build with `--no-default-features` (no Zenoh).
     #[cfg(feature = "zenoh")]
     Agent(agent::AgentArgs),
 }
