@@ -946,6 +946,18 @@ impl FormationLaw {
     ) -> Result<Option<V3>, LawError> {
         self.check_lengths(meas, states)?;
         let j = step.vehicle;
+        self.check_degree(j, neighbour_xi)?;
+        if step.done >= VEHICLE_STEP_EXCHANGES {
+            return Err(LawError::NotStepped { vehicle: j });
+        }
+        let mask = self.install_neighbour_xi(j, neighbour_xi);
+        let r = self.vehicle_exchange(step, meas, states);
+        self.restore_active(j, &mask);
+        r
+    }
+
+    /// The per-vehicle calls take one `ξ` (or `None`) per neighbour of `j`, in the graph's order.
+    fn check_degree(&self, j: usize, neighbour_xi: &[Option<V3>]) -> Result<(), LawError> {
         let degree = self.graph.neighbours(j).len();
         if neighbour_xi.len() != degree {
             return Err(LawError::Length {
@@ -954,12 +966,14 @@ impl FormationLaw {
                 got: neighbour_xi.len(),
             });
         }
-        if step.done >= VEHICLE_STEP_EXCHANGES {
-            return Err(LawError::NotStepped { vehicle: j });
-        }
-        // The neighbours' ξ where the formation step would read them; a missing one is out of
-        // this exchange's sums, and the mask is restored before returning.
-        let mask: Vec<bool> = self
+        Ok(())
+    }
+
+    /// Puts the neighbours' received `ξ` where the formation step reads them; a missing one is
+    /// left out of the sums by marking it inactive. Returns the neighbours' activity before,
+    /// for [`Self::restore_active`] once the call is done.
+    fn install_neighbour_xi(&mut self, j: usize, neighbour_xi: &[Option<V3>]) -> Vec<bool> {
+        let mask = self
             .graph
             .neighbours(j)
             .iter()
@@ -971,11 +985,13 @@ impl FormationLaw {
                 None => self.active[k] = false,
             }
         }
-        let r = self.vehicle_exchange(step, meas, states);
-        for (&(k, _), was) in self.graph.neighbours(j).iter().zip(mask.iter()) {
+        mask
+    }
+
+    fn restore_active(&mut self, j: usize, mask: &[bool]) {
+        for (&(k, _), was) in self.graph.neighbours(j).iter().zip(mask) {
             self.active[k] = *was;
         }
-        r
     }
 
     /// Evaluates vehicle `j` alone in rate mode at law time `t_s` (the first setpoints at
@@ -995,27 +1011,9 @@ impl FormationLaw {
         if j >= self.len() || !self.active[j] {
             return Err(LawError::NotStepped { vehicle: j });
         }
-        let degree = self.graph.neighbours(j).len();
-        if neighbour_xi.len() != degree {
-            return Err(LawError::Length {
-                what: "neighbour ξ",
-                expected: degree,
-                got: neighbour_xi.len(),
-            });
-        }
+        self.check_degree(j, neighbour_xi)?;
         self.sample_plan(plan, t_s);
-        let mask: Vec<bool> = self
-            .graph
-            .neighbours(j)
-            .iter()
-            .map(|&(k, _)| self.active[k])
-            .collect();
-        for (&(k, _), xi) in self.graph.neighbours(j).iter().zip(neighbour_xi) {
-            match xi {
-                Some(xi) => self.xi[k] = *xi,
-                None => self.active[k] = false,
-            }
-        }
+        let mask = self.install_neighbour_xi(j, neighbour_xi);
         self.xi[j] = meas[j].p_m - states[j].theta;
         let one = j..j + 1;
         let ctx = law_ctx!(self, meas, &self.refs, &self.offsets, 0.0, 0.0);
@@ -1029,9 +1027,7 @@ impl FormationLaw {
             &mut self.chi_t_omega[one.clone()],
             &mut self.z_lv[one],
         );
-        for (&(k, _), was) in self.graph.neighbours(j).iter().zip(mask.iter()) {
-            self.active[k] = *was;
-        }
+        self.restore_active(j, &mask);
         r?;
         self.flown_thrust_n[j] = self.evals[j]
             .thrust_n

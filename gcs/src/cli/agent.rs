@@ -863,13 +863,7 @@ pub fn main(args: AgentArgs) -> anyhow::Result<Exit> {
     // agent steps only its own vehicle with it.
     let mut law = FormationLaw::new(cfg.graph.clone(), cfg.gains, cfg.models())?;
     law.set_observer(cfg.observer)?;
-    let mut plan = FlightPlan::new(
-        cfg.reference.clone(),
-        cfg.accel_limit_mps2(),
-        cfg.graph.names().to_vec(),
-        cfg.graph.offsets().to_vec(),
-    )?;
-    plan.set_max_transition_s(cfg.max_transition_s)?;
+    let plan = cfg.flight_plan()?;
     let endpoints = ZenohEndpoints {
         listen: args.listen.clone(),
         connect: args.connect.clone(),

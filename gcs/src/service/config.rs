@@ -866,6 +866,19 @@ impl Config {
             .collect()
     }
 
+    /// The flight plan this configuration starts from (reference, offsets, transition limit),
+    /// as `gcs run` and `gcs agent` both fly it.
+    pub fn flight_plan(&self) -> Result<crate::plan::FlightPlan, crate::plan::PlanError> {
+        let mut plan = crate::plan::FlightPlan::new(
+            self.reference.clone(),
+            self.accel_limit_mps2(),
+            self.graph.names().to_vec(),
+            self.graph.offsets().to_vec(),
+        )?;
+        plan.set_max_transition_s(self.max_transition_s)?;
+        Ok(plan)
+    }
+
     /// `sup ‖v̇_dj‖` allowed: the (26) limit, less the disturbance compensation's share, less the
     /// margin.
     pub fn accel_limit_mps2(&self) -> f64 {

@@ -122,13 +122,7 @@ impl Controller {
         for j in 0..n {
             law.set_active(j, false);
         }
-        let mut plan = FlightPlan::new(
-            cfg.reference.clone(),
-            cfg.accel_limit_mps2(),
-            cfg.graph.names().to_vec(),
-            cfg.graph.offsets().to_vec(),
-        )?;
-        plan.set_max_transition_s(cfg.max_transition_s)?;
+        let plan = cfg.flight_plan()?;
         let timing = Timing {
             telemetry_rate_hz: cfg.telemetry_rate_hz,
             warmup_s: cfg.setpoint_warmup_s,
