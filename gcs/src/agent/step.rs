@@ -334,6 +334,12 @@ impl<T: StateTransport> Agent<T> {
         self.plan.as_ref()
     }
 
+    /// The agent's own plan, to advance it while the vehicle is out of the law (the fleet's
+    /// mode changes at its switch time whether or not the law steps).
+    pub fn plan_mut(&mut self) -> Option<&mut AgentPlan> {
+        self.plan.as_mut()
+    }
+
     /// Plan messages received while the agent had no plan of its own.
     pub fn plans_ignored(&self) -> u64 {
         self.plans_ignored

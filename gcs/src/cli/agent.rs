@@ -29,7 +29,7 @@ use crate::agent::state::{check_id, LawState};
 use crate::agent::step::{Agent, AgentError};
 use crate::agent::transport::{StateTransport, TransportError, ZenohEndpoints, ZenohTransport};
 use crate::law::{FormationLaw, LawError, Measurement, Quat};
-use crate::plan::FlightPlan;
+use crate::agent::plan::{AgentPlan, FleetMode, PlanDropped, Switch};
 use crate::service::commands::{command_message, CommandQueue};
 use crate::service::config::Range;
 use crate::service::events::{EventKind, Events};
@@ -37,7 +37,7 @@ use crate::service::guard::{Breach, Guard, GuardInput};
 use crate::service::handle::VehicleAction;
 use crate::service::link::Link;
 use crate::service::machine::{
-    self, Action, Command, Machine, Membership, Mode, Outcome, Phase, Timing,
+    self, Action, Command, HoldCause, Machine, Membership, Mode, Outcome, Phase, Timing,
 };
 use crate::service::outbox::{setpoint_message, Setpoint};
 use crate::service::telemetry::{Store, VehicleSnapshot};
@@ -236,7 +236,9 @@ impl<T: StateTransport> StateTransport for Measured<T> {
 /// The law side of the agent: the only code that calls [`Agent`], so that its stepping can be
 /// changed in one place. One exchange per tick (docs/design.md §16.4): the agent publishes its
 /// new `ξ` once per step, and each neighbour's newest `ξ` is carried to the tick along the
-/// plan's velocity, so nobody waits for anybody.
+/// plan's velocity, so nobody waits for anybody. The agent flies its own [`AgentPlan`]: the
+/// configuration's plan, changed by the station's plan messages (received with the neighbours'
+/// states), each at its switch law time (docs/design.md §19).
 struct LawSide {
     agent: Agent<Measured<ZenohTransport>>,
     vehicle: usize,
@@ -246,42 +248,58 @@ impl LawSide {
     /// Engages at law time `t_s` from `m` with the vehicle's error from its place in the
     /// formation in `θ` (its place from its engaged neighbours' `ξ`, else from the positions
     /// they announced, §16.4), and evaluates the first setpoints with the neighbours heard.
-    fn engage(&mut self, t_s: f64, m: Measurement, plan: &FlightPlan) -> Result<(), AgentError> {
+    fn engage(&mut self, t_s: f64, m: Measurement) -> Result<(), AgentError> {
         self.agent.receive();
-        self.agent.engage_in(t_s, plan, m)?;
+        self.agent.engage(t_s, m)?;
         self.agent.receive();
-        self.agent.evaluate_engaged(t_s, plan)
+        self.agent.evaluate_engaged_planned(t_s)
     }
 
     /// One step from law time `t_s` by `dt_s` with the new measurement `m`, then the one
-    /// publication of the tick (the new `ξ`).
-    fn step(
-        &mut self,
-        t_s: f64,
-        dt_s: f64,
-        plan: &FlightPlan,
-        m: Measurement,
-    ) -> Result<(), AgentError> {
+    /// publication of the tick (the new `ξ`); plan changes whose switch falls in the step are
+    /// applied first, at exactly their switch time.
+    fn step(&mut self, t_s: f64, dt_s: f64, m: Measurement) -> Result<(), AgentError> {
         // Drained before every publication: a Zenoh session delivers its own publications to
         // its own subscriber, whose FIFO (256 samples) is drained only here; a publication into
         // a FIFO filled by the fleet while this thread was held up would wait on this very
         // thread for ever (seen with 16 agents on 2 cores).
         self.agent.receive();
-        self.agent.begin_step(t_s, dt_s, plan, m)?;
+        self.agent.begin_planned_step(t_s, dt_s, m)?;
         self.agent.receive();
-        self.agent.end_step(plan)
+        self.agent.end_planned_step()
     }
 
     /// Takes in what arrived without stepping (while out of the law), so that the clock
-    /// figures and the neighbours' freshness stay current, and announces the vehicle's
-    /// position when its telemetry is fresh (`m`), so that a neighbour engaging before it
-    /// can place itself in the formation.
+    /// figures, the neighbours' freshness and the plan stay current (plans switching by
+    /// `t_s` are applied), and announces the vehicle's position when its telemetry is fresh
+    /// (`m`), so that a neighbour engaging before it can place itself in the formation.
     fn listen(&mut self, t_s: f64, m: Option<Measurement>) -> Result<(), AgentError> {
         self.agent.receive();
+        if let Some(p) = self.agent.plan_mut() {
+            p.advance(t_s, t_s);
+        }
         match m {
             Some(m) => self.agent.announce(t_s, m),
             None => Ok(()),
         }
+    }
+
+    /// The fleet's mode at law time `t_s` by the plans applied so far.
+    fn mode_at(&self, t_s: f64) -> FleetMode {
+        self.agent.plan().map_or(FleetMode::Fly, |p| p.mode_at(t_s))
+    }
+
+    /// The plans applied, in order, and those dropped or refused.
+    fn plan_record(&self) -> (&[Switch], PlanDropped) {
+        match self.agent.plan() {
+            Some(p) => (p.switches(), p.dropped()),
+            None => (&[], PlanDropped::default()),
+        }
+    }
+
+    /// Plan messages received with no plan to apply them to (none: the agent always has one).
+    fn plans_ignored(&self) -> u64 {
+        self.agent.plans_ignored()
     }
 
     /// Thrust, N, and body rates, rad/s, of the last step or engagement.
@@ -353,6 +371,32 @@ pub struct AgentSummary {
     pub law_errors: u64,
     pub dropped_states: DroppedSummary,
     pub neighbours: Vec<NeighbourSummary>,
+    /// The station's plans applied, in order (each at its switch law time).
+    pub plans_applied: Vec<PlanSwitchSummary>,
+    /// Plan messages not applied, by reason (`agent::plan::PlanDropped`).
+    pub plans_dropped: PlansDroppedSummary,
+}
+
+/// One plan applied (`agent::plan::Switch`).
+#[derive(Debug, Clone, Serialize)]
+pub struct PlanSwitchSummary {
+    pub seq: u64,
+    pub switch_at_s: f64,
+    pub committed_at_s: f64,
+    pub late: bool,
+}
+
+/// Plan messages dropped: undecodable, another fleet's, not newer, for another number of
+/// vehicles, refused by the plan (a switch before the previous one, a change while the offsets
+/// move, a reference the generator refuses); and received with no plan to apply them to.
+#[derive(Debug, Clone, Serialize)]
+pub struct PlansDroppedSummary {
+    pub undecodable: u64,
+    pub other_fleet: u64,
+    pub old: u64,
+    pub wrong_len: u64,
+    pub refused: u64,
+    pub ignored: u64,
 }
 
 /// The agent's drop counts of received law states (`agent::neighbours::Dropped`).
@@ -392,7 +436,12 @@ struct Flight {
     commands: CommandQueue,
     guard: Guard,
     law: LawSide,
-    plan: FlightPlan,
+    /// The fleet mode last carried out (the plan's, at its switch time).
+    mode: FleetMode,
+    /// Plans applied so far (reported as each applies).
+    switches_seen: usize,
+    /// A plan said land: the run loop lands and exits as at `--land-at-law-s`.
+    plan_land: bool,
     clocks: Arc<Mutex<Vec<ClockSeen>>>,
     neighbour_idx: Vec<usize>,
     /// Per neighbour slot: missing now, spells, ticks missing in the law.
@@ -491,7 +540,7 @@ impl Flight {
         let flying = self.machine.in_law();
         if flying && !self.in_law {
             let started = Instant::now();
-            match self.law.engage(t_law_s, self.meas, &self.plan) {
+            match self.law.engage(t_law_s, self.meas) {
                 Ok(()) => {
                     self.in_law = true;
                     self.t_law_prev_s = t_law_s;
@@ -610,7 +659,13 @@ impl Flight {
         self.machine.on_tick(&seen, &mut self.actions);
         self.apply();
         let fresh = s.age_s <= self.cfg.stale_after_s;
-        if self.machine.phase() == Phase::Ready && fresh && t_law_s >= 0.0 {
+        // Engaged only while the fleet flies: a vehicle ready while the plan holds the fleet
+        // waits in OFFBOARD on hover setpoints until the plan says fly again.
+        if self.machine.phase() == Phase::Ready
+            && fresh
+            && t_law_s >= 0.0
+            && self.law.mode_at(t_law_s) == FleetMode::Fly
+        {
             let offboard = self.offboard();
             self.machine
                 .on_membership(self.now_s, Membership::Engage, offboard, &mut self.actions);
@@ -628,9 +683,69 @@ impl Flight {
                 tracing::debug!("not announced: {e}");
             }
         }
+        self.follow_plan(t_law_s);
         self.watch_neighbours(t_law_s);
         self.send_setpoint();
         self.poll_commands();
+    }
+
+    /// Reports each plan as it applies, and carries out the fleet mode of the plans applied
+    /// by law time `t_law_s` (docs/design.md §19), in the tick at or after its switch, the
+    /// same tick on every agent (they tick on law time's grid): `Hold` takes the vehicle out
+    /// of the law into PX4's Hold, as the service's hold does; `Fly` after it resumes the
+    /// vehicle (warm-up, OFFBOARD, engaged again with its error from its place in `θ`, as the
+    /// service's resume); `Land` lands it and ends the agent, as `--land-at-law-s` does.
+    fn follow_plan(&mut self, t_law_s: f64) {
+        let (switches, _) = self.law.plan_record();
+        let new: Vec<Switch> = switches[self.switches_seen.min(switches.len())..].to_vec();
+        self.switches_seen = switches.len();
+        for s in new {
+            self.info(format!(
+                "plan {} applied: switch at law time {:.3} s{}",
+                s.seq,
+                s.switch_at_s,
+                if s.late {
+                    format!(" (arrived late, committed at {:.3} s)", s.committed_at_s)
+                } else {
+                    String::new()
+                }
+            ));
+        }
+        let mode = self.law.mode_at(t_law_s);
+        if mode == self.mode {
+            return;
+        }
+        self.info(format!("fleet mode {mode:?} from the plan at law time {t_law_s:.3} s"));
+        let offboard = self.offboard();
+        let r = match mode {
+            FleetMode::Hold => self.machine.on_operator(
+                self.now_s,
+                VehicleAction::Hold,
+                offboard,
+                &mut self.actions,
+            ),
+            // Only a vehicle the plan held comes back by itself: one held for a reason of its
+            // own (the pilot, the safety guard) stays held.
+            FleetMode::Fly if self.machine.hold_cause() == Some(HoldCause::Operator) => {
+                self.machine.on_operator(
+                    self.now_s,
+                    VehicleAction::Resume,
+                    offboard,
+                    &mut self.actions,
+                )
+            }
+            FleetMode::Fly => Ok(()),
+            FleetMode::Land => {
+                self.plan_land = true;
+                Ok(())
+            }
+        };
+        if let Err(why) = r {
+            self.info(format!("fleet mode {mode:?} not carried out: {} {why}", self.name));
+        }
+        self.mode = mode;
+        self.apply();
+        self.sync_law(t_law_s);
     }
 
     fn step_law(&mut self, t_law_s: f64) {
@@ -641,10 +756,10 @@ impl Flight {
         // service does after a stall).
         let r = if dt_s <= 0.0 || dt_s > self.cfg.stale_after_s {
             self.emit(EventKind::Stall { interval_s: dt_s });
-            self.law.engage(t_law_s, self.meas, &self.plan)
+            self.law.engage(t_law_s, self.meas)
         } else {
             self.law
-                .step(self.t_law_prev_s, dt_s, &self.plan, self.meas)
+                .step(self.t_law_prev_s, dt_s, self.meas)
         };
         self.law_us
             .saturating_record(started.elapsed().as_micros().max(1) as u64);
@@ -749,13 +864,16 @@ impl Flight {
             }
             let asked = stop.load(Ordering::Relaxed);
             let timed_out = duration_s.is_some_and(|d| self.now_s >= d)
-                || land_at_law_s.is_some_and(|t| self.law_time_s() >= t);
+                || land_at_law_s.is_some_and(|t| self.law_time_s() >= t)
+                || self.plan_land;
             if asked == EXIT_NOW {
                 break Exit::LandingIncomplete;
             }
             if landing_since.is_none() && (asked == LAND || timed_out) {
                 landing_since = Some(Instant::now());
-                self.info(if timed_out {
+                self.info(if self.plan_land {
+                    "the fleet's plan says land: landing".into()
+                } else if timed_out {
                     "duration or landing time reached: landing".into()
                 } else {
                     "signal: landing (again to exit now)".into()
@@ -822,6 +940,7 @@ impl Flight {
             })
             .collect();
         let d = self.law.dropped();
+        let (switches, pd) = self.law.plan_record();
         AgentSummary {
             vehicle: self.name.clone(),
             fleet: self.fleet.clone(),
@@ -844,6 +963,23 @@ impl Flight {
                 stale: d.stale,
             },
             neighbours,
+            plans_applied: switches
+                .iter()
+                .map(|s| PlanSwitchSummary {
+                    seq: s.seq,
+                    switch_at_s: s.switch_at_s,
+                    committed_at_s: s.committed_at_s,
+                    late: s.late,
+                })
+                .collect(),
+            plans_dropped: PlansDroppedSummary {
+                undecodable: pd.undecodable,
+                other_fleet: pd.other_fleet,
+                old: pd.old,
+                wrong_len: pd.wrong_len,
+                refused: pd.refused,
+                ignored: self.law.plans_ignored(),
+            },
         }
     }
 }
@@ -863,7 +999,8 @@ pub fn main(args: AgentArgs) -> anyhow::Result<Exit> {
     // agent steps only its own vehicle with it.
     let mut law = FormationLaw::new(cfg.graph.clone(), cfg.gains, cfg.models())?;
     law.set_observer(cfg.observer)?;
-    let plan = cfg.flight_plan()?;
+    // Every agent starts from the configuration's plan; the station's plan messages change it.
+    let plan = AgentPlan::new(&args.fleet, cfg.flight_plan()?)?;
     let endpoints = ZenohEndpoints {
         listen: args.listen.clone(),
         connect: args.connect.clone(),
@@ -904,7 +1041,7 @@ pub fn main(args: AgentArgs) -> anyhow::Result<Exit> {
             args.vehicle
         );
         let clocks = Arc::new(Mutex::new(vec![ClockSeen::new(); n]));
-        let agent = Agent::new(
+        let mut agent = Agent::new(
             &args.fleet,
             j,
             law,
@@ -914,6 +1051,7 @@ pub fn main(args: AgentArgs) -> anyhow::Result<Exit> {
             },
             max_age_s,
         )?;
+        agent.set_plan(plan);
         let law = LawSide { agent, vehicle: j };
         let neighbour_idx = law.neighbours();
         let timing = Timing {
@@ -938,7 +1076,9 @@ pub fn main(args: AgentArgs) -> anyhow::Result<Exit> {
             commands: CommandQueue::new(cfg.command_timeout_s, cfg.command_retries),
             guard: Guard::new(cfg.safety, 1),
             law,
-            plan,
+            mode: FleetMode::Fly,
+            switches_seen: 0,
+            plan_land: false,
             clocks,
             missing: vec![(false, 0, 0); neighbour_idx.len()],
             neighbour_idx,
