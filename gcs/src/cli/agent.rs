@@ -61,8 +61,9 @@ pub struct AgentArgs {
     /// same value: law time is this machine's clock less the epoch, so agents on one machine
     /// agree on it, and across machines their clocks must agree (NTP or PTP), to well under a
     /// tick. Before the epoch the vehicle waits, armed in OFFBOARD on hover setpoints.
+    /// Default: the configuration's `decentralised.epoch_unix_s`.
     #[arg(long, value_name = "S")]
-    pub epoch_unix_s: f64,
+    pub epoch_unix_s: Option<f64>,
     /// A Zenoh endpoint this agent listens on, `tcp/IP:PORT` (repeatable). Peer mode without
     /// multicast scouting: every agent must listen or connect explicitly.
     #[arg(long, value_name = "ENDPOINT")]
@@ -71,9 +72,10 @@ pub struct AgentArgs {
     /// a router, `zenohd`, would be one too, untested).
     #[arg(long, value_name = "ENDPOINT")]
     pub connect: Vec<String>,
-    /// The fleet id of the keys, `formation/<fleet>/<vehicle>/state`: 1-32 of [A-Za-z0-9_-].
-    #[arg(long, default_value = "fleet", value_name = "ID")]
-    pub fleet: String,
+    /// The fleet id of the keys, `formation/<fleet>/<vehicle>/state`: 1-32 of [A-Za-z0-9_-]
+    /// (default: the configuration's `decentralised.fleet`, else "fleet").
+    #[arg(long, value_name = "ID")]
+    pub fleet: Option<String>,
     /// A neighbour whose newest state is older than this (law time) is left out of the law
     /// until it is heard again, s, in (0, 60] (default: five ticks of the configuration's rate).
     #[arg(long, value_name = "S")]
@@ -97,7 +99,9 @@ pub struct AgentArgs {
 }
 
 /// Accepted `--epoch-unix-s`: after 1970, before about the year 5000.
-const EPOCH: Range = Range::above(0.0, 1e11);
+const EPOCH: Range = crate::service::config::EPOCH_UNIX_S;
+/// The fleet id without `--fleet` or a `[decentralised]` section.
+const DEFAULT_FLEET: &str = "fleet";
 /// Accepted `--neighbour-max-age-s`.
 const MAX_AGE: Range = Range::above(0.0, 60.0);
 /// Neighbour ages allowed by default, in ticks.
@@ -106,7 +110,9 @@ const DEFAULT_MAX_AGE_TICKS: f64 = 5.0;
 impl AgentArgs {
     /// Range-checks every number and the endpoints before anything starts.
     pub fn validate(&self) -> anyhow::Result<()> {
-        check("--epoch-unix-s", self.epoch_unix_s, EPOCH)?;
+        if let Some(e) = self.epoch_unix_s {
+            check("--epoch-unix-s", e, EPOCH)?;
+        }
         if let Some(a) = self.neighbour_max_age_s {
             check("--neighbour-max-age-s", a, MAX_AGE)?;
         }
@@ -117,7 +123,9 @@ impl AgentArgs {
             check("--land-at-law-s", t, DURATION)?;
         }
         check("--land-timeout-s", self.land_timeout_s, LAND_TIMEOUT)?;
-        check_id(&self.fleet).map_err(|e| anyhow::anyhow!("--fleet: {e}"))?;
+        if let Some(f) = &self.fleet {
+            check_id(f).map_err(|e| anyhow::anyhow!("--fleet: {e}"))?;
+        }
         for (option, list) in [("--listen", &self.listen), ("--connect", &self.connect)] {
             for e in list {
                 let ok = e
@@ -135,6 +143,27 @@ impl AgentArgs {
             );
         }
         Ok(())
+    }
+
+    /// The fleet id and the epoch: the flags, else the configuration's `[decentralised]`
+    /// section (already checked when it was loaded).
+    pub fn fleet_and_epoch(&self, cfg: &Config) -> anyhow::Result<(String, f64)> {
+        let d = cfg.decentralised.as_ref();
+        let fleet = self
+            .fleet
+            .clone()
+            .or_else(|| d.map(|d| d.fleet.clone()))
+            .unwrap_or_else(|| DEFAULT_FLEET.to_string());
+        let epoch = self
+            .epoch_unix_s
+            .or_else(|| d.map(|d| d.epoch_unix_s))
+            .ok_or_else(|| {
+                anyhow::anyhow!(
+                    "no epoch: give --epoch-unix-s S or decentralised.epoch_unix_s in the \
+                     configuration (every agent of a fleet and its station need the same one)"
+                )
+            })?;
+        Ok((fleet, epoch))
     }
 }
 
@@ -990,6 +1019,7 @@ pub fn main(args: AgentArgs) -> anyhow::Result<Exit> {
     let cfg = Config::load(&args.config)
         .map_err(|e| anyhow::anyhow!("{}: {e}", args.config.display()))?;
     let j = vehicle_index(&cfg, &args.vehicle)?;
+    let (fleet_id, epoch_unix_s) = args.fleet_and_epoch(&cfg)?;
     check_id(&args.vehicle).map_err(|e| anyhow::anyhow!("--vehicle (its state key): {e}"))?;
     let n = cfg.vehicles.len();
     let max_age_s = args
@@ -1000,7 +1030,7 @@ pub fn main(args: AgentArgs) -> anyhow::Result<Exit> {
     let mut law = FormationLaw::new(cfg.graph.clone(), cfg.gains, cfg.models())?;
     law.set_observer(cfg.observer)?;
     // Every agent starts from the configuration's plan; the station's plan messages change it.
-    let plan = AgentPlan::new(&args.fleet, cfg.flight_plan()?)?;
+    let plan = AgentPlan::new(&fleet_id, cfg.flight_plan()?)?;
     let endpoints = ZenohEndpoints {
         listen: args.listen.clone(),
         connect: args.connect.clone(),
@@ -1021,13 +1051,13 @@ pub fn main(args: AgentArgs) -> anyhow::Result<Exit> {
             v.name,
             v.address,
             v.system_id,
-            args.epoch_unix_s,
-            unix_now_s() - args.epoch_unix_s
+            epoch_unix_s,
+            unix_now_s() - epoch_unix_s
         );
         let store = Arc::new(Store::new(n));
         let receive = tokio::spawn(link.clone().receive_loop(store.clone(), events.clone()));
         let heartbeat = tokio::spawn(link.clone().heartbeat_loop());
-        let (fleet, name) = (args.fleet.clone(), args.vehicle.clone());
+        let (fleet, name) = (fleet_id.clone(), args.vehicle.clone());
         let transport = tokio::task::spawn_blocking(move || {
             ZenohTransport::open(&fleet, &name, &endpoints)
         })
@@ -1037,12 +1067,12 @@ pub fn main(args: AgentArgs) -> anyhow::Result<Exit> {
             "zenoh peer: listen {:?}, connect {:?}, key formation/{}/{}/state, neighbours older than {max_age_s} s are left out",
             args.listen,
             args.connect,
-            args.fleet,
+            fleet_id,
             args.vehicle
         );
         let clocks = Arc::new(Mutex::new(vec![ClockSeen::new(); n]));
         let mut agent = Agent::new(
-            &args.fleet,
+            &fleet_id,
             j,
             law,
             Measured {
@@ -1064,11 +1094,11 @@ pub fn main(args: AgentArgs) -> anyhow::Result<Exit> {
             takeoff: cfg.takeoff,
         };
         let flight = Flight {
-            fleet: args.fleet.clone(),
+            fleet: fleet_id.clone(),
             j,
             name: args.vehicle.clone(),
             t0,
-            epoch_unix_s: args.epoch_unix_s,
+            epoch_unix_s,
             link,
             store,
             events: events.clone(),

@@ -85,6 +85,80 @@ struct RawFile {
     vehicles: Vec<RawVehicle>,
     #[serde(default, rename = "edge")]
     edges: Vec<RawEdge>,
+    decentralised: Option<RawDecentralised>,
+}
+
+/// The `[decentralised]` section as written (docs/design.md §19).
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawDecentralised {
+    fleet: String,
+    epoch_unix_s: f64,
+    #[serde(default)]
+    listen: Vec<String>,
+    #[serde(default)]
+    connect: Vec<String>,
+}
+
+/// The decentralised mode (`[decentralised]`, docs/design.md §19): every vehicle's law runs in
+/// its own `gcs agent`, and `gcs run` is the operator's station (no MAVLink link of its own).
+/// `fleet` and `epoch_unix_s` are also `gcs agent`'s defaults (its flags override them).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Decentralised {
+    /// The fleet id of the Zenoh keys, `formation/<fleet>/...`: 1-32 of `[A-Za-z0-9_-]`.
+    pub fleet: String,
+    /// Law time zero, s since the UNIX epoch (UTC), shared by the agents and the station.
+    pub epoch_unix_s: f64,
+    /// The station's Zenoh endpoints, `tcp/IP:PORT` each: where it listens, whom it connects
+    /// to (the agents' or a router's listen endpoints).
+    pub listen: Vec<String>,
+    pub connect: Vec<String>,
+}
+
+/// Accepted `decentralised.epoch_unix_s` (and `gcs agent --epoch-unix-s`): after 1970, before
+/// about the year 5000.
+pub const EPOCH_UNIX_S: Range = Range::above(0.0, 1e11);
+
+/// Checks a Zenoh endpoint: `tcp/IP:PORT` (this build has TCP only).
+pub fn check_endpoint(key: &str, e: &str) -> Result<(), ConfigError> {
+    let ok = e
+        .strip_prefix("tcp/")
+        .is_some_and(|a| a.parse::<SocketAddr>().is_ok());
+    if ok {
+        Ok(())
+    } else {
+        Err(bad(
+            key,
+            format!("{e:?}: expected tcp/IP:PORT (this build has TCP only)"),
+        ))
+    }
+}
+
+fn parse_decentralised(r: &RawDecentralised) -> Result<Decentralised, ConfigError> {
+    crate::agent::state::check_id(&r.fleet)
+        .map_err(|e| bad("decentralised.fleet", e.to_string()))?;
+    let epoch_unix_s = EPOCH_UNIX_S.check("decentralised.epoch_unix_s", r.epoch_unix_s)?;
+    for (key, list) in [
+        ("decentralised.listen", &r.listen),
+        ("decentralised.connect", &r.connect),
+    ] {
+        for e in list {
+            check_endpoint(key, e)?;
+        }
+    }
+    if r.listen.is_empty() && r.connect.is_empty() {
+        return Err(bad(
+            "decentralised",
+            "no Zenoh endpoint for the station: give listen = [\"tcp/IP:PORT\"] and/or \
+             connect = [...] (multicast scouting is off, so a station without either hears nobody)",
+        ));
+    }
+    Ok(Decentralised {
+        fleet: r.fleet.clone(),
+        epoch_unix_s,
+        listen: r.listen.clone(),
+        connect: r.connect.clone(),
+    })
 }
 
 /// Integers are read wide so that an out-of-range id is reported with its key, not as a type
@@ -303,6 +377,8 @@ pub struct Config {
     pub law_threads: usize,
     /// What the gain design chose for `"auto"` values, and its trade-off (docs/disturbance.md §7).
     pub design: DesignState,
+    /// `[decentralised]`: the fleet flies with `gcs agent`s and `gcs run` is its station.
+    pub decentralised: Option<Decentralised>,
 }
 
 /// An accepted range of a number: `lo` (open or closed) to `hi` (closed).
@@ -771,7 +847,13 @@ impl Config {
             }
         }
 
+        let decentralised = raw
+            .decentralised
+            .as_ref()
+            .map(parse_decentralised)
+            .transpose()?;
         let cfg = Config {
+            decentralised,
             rate_hz,
             telemetry_rate_hz,
             gcs_system_id,
@@ -1019,6 +1101,62 @@ mod tests {
             assert_eq!(v.thrust_max_n, 20.0);
             assert_eq!(v.mass_kg, 1.0);
         }
+    }
+
+    /// `[decentralised]` is read and every field checked, each error naming its key.
+    #[test]
+    fn the_decentralised_section_is_checked_key_by_key() {
+        let with = |section: &str| Config::parse(&format!("{DEMO}\n[decentralised]\n{section}"));
+        assert!(Config::parse(DEMO).unwrap().decentralised.is_none());
+        let c = with(
+            "fleet = \"f-1\"\nepoch_unix_s = 1.8e9\nlisten = [\"tcp/127.0.0.1:7447\"]\n\
+             connect = [\"tcp/127.0.0.1:7448\", \"tcp/10.0.0.2:7447\"]",
+        )
+        .unwrap();
+        assert_eq!(
+            c.decentralised,
+            Some(Decentralised {
+                fleet: "f-1".into(),
+                epoch_unix_s: 1.8e9,
+                listen: vec!["tcp/127.0.0.1:7447".into()],
+                connect: vec!["tcp/127.0.0.1:7448".into(), "tcp/10.0.0.2:7447".into()],
+            })
+        );
+        for (section, key, says) in [
+            (
+                "fleet = \"a b\"\nepoch_unix_s = 1.8e9\nlisten = [\"tcp/127.0.0.1:1\"]",
+                "decentralised.fleet",
+                "only letters, digits",
+            ),
+            (
+                "fleet = \"f\"\nepoch_unix_s = -1.0\nlisten = [\"tcp/127.0.0.1:1\"]",
+                "decentralised.epoch_unix_s",
+                "",
+            ),
+            (
+                "fleet = \"f\"\nepoch_unix_s = 1.8e9\nlisten = [\"udp/127.0.0.1:1\"]",
+                "decentralised.listen",
+                "expected tcp/IP:PORT",
+            ),
+            (
+                "fleet = \"f\"\nepoch_unix_s = 1.8e9\nconnect = [\"tcp/localhost:1\"]",
+                "decentralised.connect",
+                "expected tcp/IP:PORT",
+            ),
+            (
+                "fleet = \"f\"\nepoch_unix_s = 1.8e9",
+                "decentralised",
+                "no Zenoh endpoint",
+            ),
+        ] {
+            let e = with(section).unwrap_err();
+            assert_eq!(e.key, key, "{section}: {e}");
+            assert!(e.reason.contains(says), "{section}: {e}");
+        }
+        let e = with("fleet = \"f\"\nepoch_unix_s = 1.8e9\nlisten = []\nrouter = 1").unwrap_err();
+        assert!(e.reason.contains("unknown field `router`"), "{e}");
+        let e = with("epoch_unix_s = 1.8e9\nlisten = [\"tcp/127.0.0.1:1\"]").unwrap_err();
+        assert!(e.reason.contains("missing field `fleet`"), "{e}");
     }
 
     #[test]
