@@ -46,6 +46,8 @@ fn state(vehicle: u16, seq: u64) -> LawState {
         active: true,
         xi_m: Vector3::new(vehicle as f64, seq as f64, -10.0),
         torque: None,
+        position_m: None,
+        echo: None,
     }
 }
 

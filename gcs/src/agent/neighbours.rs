@@ -136,6 +136,8 @@ mod tests {
             active: true,
             xi_m: Vector3::new(vehicle as f64, 0.0, 0.0),
             torque: None,
+            position_m: None,
+            echo: None,
         }
     }
 

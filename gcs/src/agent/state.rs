@@ -7,13 +7,13 @@
 //! (21)) and `ẑ_j + L_v ξ̃_j` (the formation term of the torque (24)). Nothing else of `j`
 //! enters a neighbour's evaluation.
 //!
-//! Layout, little-endian, version 1:
+//! Layout, little-endian, version 2:
 //!
 //! | bytes | field |
 //! | --- | --- |
 //! | 2 | magic `"FS"` |
-//! | 1 | version (1) |
-//! | 1 | flags: bit 0 torque terms follow `ξ`, bit 1 the vehicle is in the law; others 0 |
+//! | 1 | version (2) |
+//! | 1 | flags: bit 0 torque terms follow `ξ`, bit 1 the vehicle is in the law, bit 2 the position follows, bit 3 a clock echo follows; others 0 |
 //! | 1 | exchange within the step, 0..=4 (see below) |
 //! | 2 | vehicle index in the formation graph |
 //! | 1 | fleet id length `L` (1..=32), then `L` bytes `[A-Za-z0-9_-]` |
@@ -22,10 +22,19 @@
 //! | 8 | sender's clock at publication, ns since the UNIX epoch, u64 (latency, not the law) |
 //! | 24 | `ξ_j`, 3 × f64 |
 //! | 48 | torque mode only: `χ_jᵀ Ω_j`, then `ẑ_j + L_v ξ̃_j`, 3 × f64 each |
+//! | 24 | flag bit 2: the vehicle's position `p_j`, NED, 3 × f64 (for the operator's station) |
+//! | 18 | flag bit 3: a clock echo: the echoed vehicle's index (u16), the `sent_unix_ns` of its message (u64), and when this sender received it by its own clock (u64, ns) |
 //!
-//! 56 + L bytes in rate mode, 104 + L in torque mode. Decoding refuses anything else: a wrong
-//! magic or version, unknown flags, an exchange above 4, a truncated or over-long buffer, a
-//! non-finite number.
+//! 56 + L bytes in rate mode, 104 + L in torque mode, plus 24 with the position and 18 with an
+//! echo. Decoding refuses anything else: a wrong magic or version, unknown flags, an exchange
+//! above 4, a truncated or over-long buffer, a non-finite number.
+//!
+//! Version 2 added the position and the echo; a version-1 receiver refuses them by version,
+//! with its own error, not as garbage: every agent and the station of a fleet run one build.
+//!
+//! The position is not the law's (a neighbour's law reads only `ξ`): it is what the station
+//! shows. The echo is the clock offset estimation's (docs/design.md §17.2): with the four
+//! times of a round trip, the echoed vehicle learns its offset to this one.
 //!
 //! A rate-mode step of the formation is one RK4 over every vehicle, and each of its stages reads
 //! the neighbours' `ξ` of the same stage (gcs-law `FormationLaw::begin_vehicle_step`): a vehicle
@@ -41,13 +50,15 @@ type V3 = Vector3<f64>;
 /// The first bytes of every message.
 pub const MAGIC: [u8; 2] = *b"FS";
 /// The layout this module writes and reads.
-pub const VERSION: u8 = 1;
+pub const VERSION: u8 = 2;
 /// The longest fleet id, bytes.
 pub const FLEET_MAX_LEN: usize = 32;
 
 const FLAG_TORQUE: u8 = 1;
 const FLAG_ACTIVE: u8 = 2;
-const KNOWN_FLAGS: u8 = FLAG_TORQUE | FLAG_ACTIVE;
+const FLAG_POSITION: u8 = 4;
+const FLAG_ECHO: u8 = 8;
+const KNOWN_FLAGS: u8 = FLAG_TORQUE | FLAG_ACTIVE | FLAG_POSITION | FLAG_ECHO;
 /// Bytes before the fleet id.
 const HEAD_LEN: usize = 8;
 /// Exchanges per step: the largest `exchange` is one less.
@@ -55,6 +66,20 @@ pub const EXCHANGES: u8 = 5;
 /// Bytes after the fleet id in rate mode: sequence, law time, clock, `ξ`.
 const BODY_LEN: usize = 8 + 8 + 8 + 24;
 const TORQUE_LEN: usize = 48;
+const POSITION_LEN: usize = 24;
+const ECHO_LEN: usize = 2 + 8 + 8;
+
+/// One received message handed back to its sender with the time it arrived: the round trip
+/// that clock offset estimation needs (gcs/src/agent/clock.rs).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ClockEcho {
+    /// The vehicle whose message this echoes.
+    pub peer: u16,
+    /// That message's `sent_unix_ns`, by the peer's clock.
+    pub peer_sent_ns: u64,
+    /// When this sender received it, by its own clock, ns since the UNIX epoch.
+    pub received_ns: u64,
+}
 
 /// The neighbour terms only torque mode needs.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -86,6 +111,10 @@ pub struct LawState {
     pub xi_m: V3,
     /// Present in torque mode.
     pub torque: Option<TorqueTerms>,
+    /// The vehicle's position, NED, m: for the station to show, not for the law.
+    pub position_m: Option<V3>,
+    /// A neighbour's message echoed back, for the clock offset estimation.
+    pub echo: Option<ClockEcho>,
 }
 
 /// Why a buffer is not a law-state message.
@@ -149,7 +178,16 @@ pub fn fleet_states_key(fleet: &str) -> Result<String, FleetError> {
 impl LawState {
     /// The encoded length of this message.
     pub fn encoded_len(&self) -> usize {
-        HEAD_LEN + self.fleet.len() + BODY_LEN + if self.torque.is_some() { TORQUE_LEN } else { 0 }
+        HEAD_LEN
+            + self.fleet.len()
+            + BODY_LEN
+            + if self.torque.is_some() { TORQUE_LEN } else { 0 }
+            + if self.position_m.is_some() {
+                POSITION_LEN
+            } else {
+                0
+            }
+            + if self.echo.is_some() { ECHO_LEN } else { 0 }
     }
 
     /// Appends the message to `out`. Refuses what the receiver would refuse, so that a sender
@@ -170,6 +208,12 @@ impl LawState {
         if self.active {
             flags |= FLAG_ACTIVE;
         }
+        if self.position_m.is_some() {
+            flags |= FLAG_POSITION;
+        }
+        if self.echo.is_some() {
+            flags |= FLAG_ECHO;
+        }
         out.push(flags);
         out.push(self.exchange);
         out.extend_from_slice(&self.vehicle.to_le_bytes());
@@ -183,6 +227,14 @@ impl LawState {
         if let Some(t) = &self.torque {
             put_v3(out, &t.chi_t_omega);
             put_v3(out, &t.z_lv);
+        }
+        if let Some(p) = &self.position_m {
+            put_v3(out, p);
+        }
+        if let Some(e) = &self.echo {
+            out.extend_from_slice(&e.peer.to_le_bytes());
+            out.extend_from_slice(&e.peer_sent_ns.to_le_bytes());
+            out.extend_from_slice(&e.received_ns.to_le_bytes());
         }
         Ok(())
     }
@@ -235,6 +287,20 @@ impl LawState {
         } else {
             None
         };
+        let position_m = if flags & FLAG_POSITION != 0 {
+            Some(r.v3()?)
+        } else {
+            None
+        };
+        let echo = if flags & FLAG_ECHO != 0 {
+            Some(ClockEcho {
+                peer: u16::from_le_bytes(r.take::<2>()?),
+                peer_sent_ns: u64::from_le_bytes(r.take::<8>()?),
+                received_ns: u64::from_le_bytes(r.take::<8>()?),
+            })
+        } else {
+            None
+        };
         if r.at != buf.len() {
             return Err(DecodeError::Trailing {
                 extra: buf.len() - r.at,
@@ -250,6 +316,8 @@ impl LawState {
             active: flags & FLAG_ACTIVE != 0,
             xi_m,
             torque,
+            position_m,
+            echo,
         };
         msg.check_finite().map_err(DecodeError::NonFinite)?;
         Ok(msg)
@@ -262,6 +330,9 @@ impl LawState {
         }
         if !finite(&self.xi_m) {
             return Err("ξ");
+        }
+        if self.position_m.as_ref().is_some_and(|p| !finite(p)) {
+            return Err("position");
         }
         if let Some(t) = &self.torque {
             if !finite(&t.chi_t_omega) {
@@ -345,6 +416,21 @@ mod tests {
             active: true,
             xi_m: V3::new(1.5, -2.25, -10.0),
             torque: None,
+            position_m: None,
+            echo: None,
+        }
+    }
+
+    /// Every optional part at once: torque terms, the position and an echo.
+    fn full_msg() -> LawState {
+        LawState {
+            position_m: Some(V3::new(3.0, -4.5, -9.75)),
+            echo: Some(ClockEcho {
+                peer: 2,
+                peer_sent_ns: 1_798_000_000_100_000_000,
+                received_ns: 1_798_000_000_101_234_567,
+            }),
+            ..torque_msg()
         }
     }
 
@@ -361,7 +447,16 @@ mod tests {
 
     #[test]
     fn both_modes_round_trip_to_the_bit_at_their_documented_length() {
-        for (m, len) in [(rate_msg(), 56 + 5), (torque_msg(), 104 + 5)] {
+        let with_position = LawState {
+            position_m: Some(V3::new(1.0, 2.0, -3.0)),
+            ..rate_msg()
+        };
+        for (m, len) in [
+            (rate_msg(), 56 + 5),
+            (torque_msg(), 104 + 5),
+            (with_position, 56 + 5 + 24),
+            (full_msg(), 104 + 5 + 24 + 18),
+        ] {
             let bytes = m.encode().unwrap();
             assert_eq!(bytes.len(), len);
             assert_eq!(bytes.len(), m.encoded_len());
@@ -371,7 +466,7 @@ mod tests {
 
     #[test]
     fn every_truncation_is_refused_as_truncated() {
-        for m in [rate_msg(), torque_msg()] {
+        for m in [rate_msg(), torque_msg(), full_msg()] {
             let bytes = m.encode().unwrap();
             for cut in 0..bytes.len() {
                 match LawState::decode(&bytes[..cut]) {
@@ -399,10 +494,10 @@ mod tests {
         b[0] = b'X';
         assert_eq!(LawState::decode(&b), Err(DecodeError::Magic(*b"XS")));
         let mut b = good.clone();
-        b[2] = 2;
+        b[2] = 1;
         let e = LawState::decode(&b).unwrap_err();
-        assert_eq!(e, DecodeError::Version { got: 2 });
-        assert_eq!(e.to_string(), "law-state version 2 (this build reads 1)");
+        assert_eq!(e, DecodeError::Version { got: 1 });
+        assert_eq!(e.to_string(), "law-state version 1 (this build reads 2)");
         let mut b = good.clone();
         b[3] |= 0x80;
         assert!(matches!(LawState::decode(&b), Err(DecodeError::Flags(_))));
@@ -434,6 +529,20 @@ mod tests {
         let mut m = rate_msg();
         m.xi_m.y = f64::NAN;
         assert_eq!(m.encode(), Err(EncodeError::NonFinite("ξ")));
+        let full = full_msg().encode().unwrap();
+        let position_at = fleet_end + 24 + 24 + 48;
+        for i in 0..3 {
+            let mut b = full.clone();
+            let at = position_at + 8 * i;
+            b[at..at + 8].copy_from_slice(&f64::NAN.to_le_bytes());
+            assert_eq!(
+                LawState::decode(&b),
+                Err(DecodeError::NonFinite("position"))
+            );
+        }
+        let mut m = full_msg();
+        m.position_m = Some(V3::new(0.0, f64::INFINITY, 0.0));
+        assert_eq!(m.encode(), Err(EncodeError::NonFinite("position")));
     }
 
     #[test]
@@ -467,7 +576,7 @@ mod tests {
     /// Arbitrary bytes never panic the decoder (the fuzz-style sweep the receiver relies on).
     #[test]
     fn corrupted_bytes_never_panic() {
-        let good = torque_msg().encode().unwrap();
+        let good = full_msg().encode().unwrap();
         let mut x: u64 = 0x9e37_79b9_7f4a_7c15;
         for _ in 0..20_000 {
             x ^= x << 13;

@@ -486,6 +486,8 @@ impl<T: StateTransport> Agent<T> {
             active,
             xi_m: xi,
             torque: None,
+            position_m: Some(self.meas[self.vehicle].p_m),
+            echo: None,
         };
         self.transport.publish(&msg)?;
         Ok(())

@@ -350,6 +350,8 @@ mod tests {
             active: true,
             xi_m: Vector3::new(1.0, 2.0, 3.0),
             torque: None,
+            position_m: None,
+            echo: None,
         }
     }
 
