@@ -10,6 +10,7 @@
 //!   applies each at its switch-over law time.
 //! - [`station`]: the operator's station: every agent's state shown, plans published.
 
+pub mod clock;
 pub mod neighbours;
 pub mod plan;
 pub mod state;
