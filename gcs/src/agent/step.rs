@@ -243,6 +243,8 @@ impl<T: StateTransport> Agent<T> {
         if !m.is_finite() {
             return Err(AgentError::Measurement(self.vehicle));
         }
+        // Kept so that the state carries the position the station shows (out of the law too).
+        self.meas[self.vehicle] = m;
         self.publish(0, t_s, m.p_m, false)
     }
 

@@ -186,7 +186,16 @@ impl ApiArgs {
 
 /// Starts the API as the options and the configuration say; returns where it listens.
 pub async fn start_api(service: &Service, args: &ApiArgs) -> anyhow::Result<Option<SocketAddr>> {
-    let cfg = &service.config;
+    start_api_on(service.handle(), &service.config, args).await
+}
+
+/// The same for any [`crate::service::ServiceHandle`] (the central service's or the
+/// decentralised fleet's station's, `gcs run` in either mode).
+pub async fn start_api_on(
+    handle: crate::service::ServiceHandle,
+    cfg: &crate::service::Config,
+    args: &ApiArgs,
+) -> anyhow::Result<Option<SocketAddr>> {
     let addr = match (args.no_api, args.api, cfg.api) {
         (true, _, _) => return Ok(None),
         (_, Some(a), _) => a,
@@ -213,7 +222,7 @@ pub async fn start_api(service: &Service, args: &ApiArgs) -> anyhow::Result<Opti
             burst: args.api_rate_burst,
         }),
     };
-    let bound = crate::api::serve(service.handle(), opts).await?;
+    let bound = crate::api::serve(handle, opts).await?;
     Ok(Some(bound))
 }
 

@@ -98,6 +98,9 @@ pub fn main(args: RunArgs) -> anyhow::Result<Exit> {
         tracing::warn!("gain design: {e} (the configuration flies as written)");
     }
     print_gain_report(&config);
+    if config.decentralised.is_some() {
+        return station(config, &args);
+    }
     let rt = tokio::runtime::Runtime::new().context("starting the async runtime")?;
     rt.block_on(async move {
         let opts = ServiceOptions {
@@ -133,4 +136,85 @@ pub fn main(args: RunArgs) -> anyhow::Result<Exit> {
         )
         .await)
     })
+}
+
+/// `gcs run` as the station of a decentralised fleet (`[decentralised]`, docs/design.md §19):
+/// no MAVLink link; the API and the dashboard over the agents' states, changes published as
+/// plans. Ctrl-C, SIGTERM or `--duration-s` stop the station only: the fleet flies on.
+#[cfg(feature = "zenoh")]
+fn station(config: Config, args: &RunArgs) -> anyhow::Result<Exit> {
+    use crate::agent::transport::{ZenohEndpoints, ZenohTransport};
+    use crate::service::station::StationService;
+    let d = config
+        .decentralised
+        .clone()
+        .expect("called for a decentralised configuration");
+    for (given, option) in [
+        (args.record.is_some(), "--record"),
+        (args.stats_json.is_some(), "--stats-json"),
+        (args.law_threads.is_some(), "--law-threads"),
+        (args.no_autostart, "--no-autostart"),
+    ] {
+        if given {
+            anyhow::bail!(
+                "{option} does not apply to the station of a decentralised fleet \
+                 ([decentralised] in the configuration): the agents fly the vehicles"
+            );
+        }
+    }
+    let rt = tokio::runtime::Runtime::new().context("starting the async runtime")?;
+    rt.block_on(async move {
+        let endpoints = ZenohEndpoints {
+            listen: d.listen.clone(),
+            connect: d.connect.clone(),
+        };
+        let fleet = d.fleet.clone();
+        let transport = tokio::task::spawn_blocking(move || {
+            ZenohTransport::open_station(&fleet, &endpoints)
+        })
+        .await?
+        .map_err(|e| anyhow::anyhow!("Zenoh session: {e}"))?;
+        let station = StationService::start(config.clone(), &d.fleet, d.epoch_unix_s, transport)?;
+        let api = match super::start_api_on(station.handle(), &config, &args.api).await {
+            Ok(a) => a,
+            Err(e) => {
+                tokio::task::spawn_blocking(move || station.stop()).await?;
+                return Err(e);
+            }
+        };
+        tracing::info!(
+            "station of fleet {}: zenoh listen {:?}, connect {:?}, law time from epoch {} s; \
+             no MAVLink link (the agents hold them); nothing is published before the first change",
+            d.fleet,
+            d.listen,
+            d.connect,
+            d.epoch_unix_s
+        );
+        if let Some(a) = api {
+            tracing::info!("API and dashboard on http://{a}/");
+        }
+        let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
+            .context("SIGTERM handler")?;
+        let stop = async {
+            match args.duration_s {
+                Some(s) => tokio::time::sleep(std::time::Duration::from_secs_f64(s)).await,
+                None => std::future::pending::<()>().await,
+            }
+        };
+        tokio::select! {
+            _ = tokio::signal::ctrl_c() => {}
+            _ = term.recv() => {}
+            _ = stop => {}
+        }
+        tracing::info!("station stopping: the fleet flies on without it");
+        tokio::task::spawn_blocking(move || station.stop()).await?;
+        Ok(Exit::Ok)
+    })
+}
+
+#[cfg(not(feature = "zenoh"))]
+fn station(_config: Config, _args: &RunArgs) -> anyhow::Result<Exit> {
+    anyhow::bail!(
+        "[decentralised]: this build has no Zenoh transport (built without the `zenoh` feature)"
+    )
 }

@@ -51,6 +51,7 @@ pub mod runner;
 pub mod saturation;
 pub mod signing;
 pub mod snapshot;
+pub mod station;
 pub mod stats;
 pub mod supervisor;
 pub mod telemetry;

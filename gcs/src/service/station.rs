@@ -1,0 +1,622 @@
+//! `gcs run` as the operator's station of a decentralised fleet (docs/design.md §19): no
+//! MAVLink link and no law of its own; it serves the same [`ServiceHandle`] as the central
+//! service, so that the same API and dashboard work unchanged. The snapshot is built from the
+//! agents' newest law states (each vehicle shown or missing, with the age of its state); a
+//! change of the formation, the reference or the gains is checked by the central service's own
+//! checks ([`super::checks`], on a [`PlanView`] of the station's plan) and then published as a
+//! plan message ([`crate::agent::station::Station`]) switching [`STATION_LEAD_S`] of law time
+//! after the request, so that it reaches every agent before its switch; the fleet's hold,
+//! resume and land are the plan's mode. A vehicle command is refused: the agent holds the link.
+//!
+//! A fresh station publishes nothing until the operator's first change: nothing carries the
+//! fleet's current plan back to it, and republishing the configuration's plan would undo what
+//! an earlier station changed. Its first change carries the whole plan (the configuration's,
+//! with that change), from a sequence number taken from its clock (above any earlier station's).
+
+use std::collections::BTreeMap;
+use std::sync::Arc;
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+use nalgebra::Vector3;
+use tokio::sync::{mpsc, oneshot};
+use tokio_util::sync::CancellationToken;
+
+use super::checks::{plan_error, worth_replanning, PlanView, PlannedFormation, PlannedGains};
+use super::config::Config;
+use super::events::{EventKind, Events};
+use super::fleet::{HoldCause, Phase};
+use super::handle::{
+    CommandOutcome, Commit, ErrorKind, FormationAnswer, FormationState, GainsState,
+    ReferenceAnswer, ReferenceState, Request, ServiceError, ServiceHandle, ServiceInfo,
+    VehicleAction,
+};
+use super::history::History;
+use super::projection::{by_name, edge_views, gain_report_for, initial_snapshot};
+use super::snapshot::{LinkState, Publisher, Snapshot, Transition, LINK_LOST_S};
+use crate::agent::plan::FleetMode;
+use crate::agent::station::Station;
+use crate::agent::transport::StateTransport;
+use crate::law::{FormationGraph, Gains, Plan, RefSample};
+use crate::plan::{FlightPlan, ReferenceChange};
+
+type V3 = Vector3<f64>;
+
+/// How long after a request (in law time) a published plan switches, s: it must reach every
+/// agent before its switch (a late one is still applied as of its switch, with a jump of what
+/// the blend covered meanwhile, docs/design.md §16.5). 0.5 s covers a loopback or LAN hop (a
+/// few ms), the station's tick (one period) and a lost message or two (republished every
+/// [`REPUBLISH_S`]); the one place this bound is set.
+pub const STATION_LEAD_S: f64 = 0.5;
+
+/// How often the station republishes its newest plan, s of law time (for an agent that lost
+/// it or started after it).
+pub const REPUBLISH_S: f64 = 0.2;
+
+/// Seconds since the UNIX epoch by this machine's clock.
+fn unix_now_s() -> f64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0.0, |d| d.as_secs_f64())
+}
+
+/// The refusal of what a station cannot do, with why.
+fn refused(field: &str, reason: &str) -> ServiceError {
+    ServiceError::new(ErrorKind::Unprocessable, field, reason)
+}
+
+/// Why a per-vehicle command is refused in station mode.
+pub const VEHICLE_COMMAND_REFUSAL: &str = "decentralised mode: this station has no MAVLink link \
+     (each vehicle's gcs agent holds its own); the fleet's hold, resume and land go to every \
+     agent as the plan's mode (POST /api/fleet/{action})";
+
+/// The station's state: the plan as it publishes it, the tuning, and what it shows.
+pub struct StationCore<T: StateTransport> {
+    cfg: Arc<Config>,
+    names: Vec<String>,
+    station: Station<T>,
+    plan: FlightPlan,
+    gains: Gains,
+    graph: FormationGraph,
+    tuning_version: u64,
+    mode: FleetMode,
+    events: Arc<Events>,
+    ticks: u64,
+    /// Per vehicle: shown fresh at the last tick.
+    fresh: Vec<bool>,
+    refs: Vec<RefSample>,
+    offsets: Vec<V3>,
+}
+
+impl<T: StateTransport> StationCore<T> {
+    /// A station for `cfg`'s fleet on `transport`; its first plan gets sequence number
+    /// `first_seq` (a process gives its clock in ms since the UNIX epoch).
+    pub fn new(
+        cfg: Arc<Config>,
+        fleet: &str,
+        transport: T,
+        first_seq: u64,
+        events: Arc<Events>,
+    ) -> anyhow::Result<Self> {
+        let n = cfg.vehicles.len();
+        let station = Station::new(fleet, n, transport, first_seq, REPUBLISH_S)?;
+        Ok(Self {
+            names: cfg.vehicles.iter().map(|v| v.name.clone()).collect(),
+            station,
+            plan: cfg.flight_plan()?,
+            gains: cfg.gains,
+            graph: cfg.graph.clone(),
+            tuning_version: 0,
+            mode: FleetMode::Fly,
+            events,
+            ticks: 0,
+            fresh: vec![false; n],
+            refs: vec![RefSample::default(); n],
+            offsets: vec![V3::zeros(); n],
+            cfg,
+        })
+    }
+
+    /// Takes in the agents' states and republishes the plan, at law time `t_law_s`; reports
+    /// each vehicle heard or missing as it changes.
+    pub fn tick(&mut self, t_law_s: f64, t_s: f64) {
+        self.ticks += 1;
+        if let Err(e) = self.station.tick(t_law_s) {
+            tracing::warn!("station: {e}");
+        }
+        for j in 0..self.names.len() {
+            let fresh = self.age_s(j, t_law_s).is_some_and(|a| a <= self.cfg.stale_after_s);
+            if fresh != self.fresh[j] {
+                self.fresh[j] = fresh;
+                let text = if fresh {
+                    "heard by the station".to_string()
+                } else {
+                    format!(
+                        "missing: no state within {} s of law time",
+                        self.cfg.stale_after_s
+                    )
+                };
+                self.events
+                    .emit_at(t_s, Some(&self.names[j]), EventKind::Info { text });
+            }
+        }
+    }
+
+    /// Law time since vehicle `j`'s newest state, s (`None`: never heard).
+    fn age_s(&self, j: usize, t_law_s: f64) -> Option<f64> {
+        self.station.shown()[j]
+            .as_ref()
+            .map(|s| (t_law_s - s.state.law_time_s).max(0.0))
+    }
+
+    fn in_law(&self, j: usize, t_law_s: f64) -> bool {
+        self.station.shown()[j].as_ref().is_some_and(|s| s.state.active)
+            && self.age_s(j, t_law_s).is_some_and(|a| a <= self.cfg.stale_after_s)
+    }
+
+    /// The snapshot at law time `t_law_s` (`t_s` since the station started).
+    pub fn fill(&mut self, s: &mut Snapshot, t_law_s: f64, t_s: f64) {
+        let t = t_law_s;
+        self.offsets.copy_from_slice(self.graph.offsets());
+        self.plan.sample_into(t, &mut self.refs, &mut self.offsets);
+        s.seq = self.ticks;
+        s.t_s = t_s;
+        s.t_law_s = Some(t);
+        s.v_d_mps = self.plan.reference.sample(t).v.into();
+        s.reference = self.plan.reference.target().clone();
+        s.reference_transition = self
+            .plan
+            .reference
+            .blend_window(t)
+            .map(|w| Transition::at(t, w));
+        s.formation_transition = self
+            .plan
+            .offsets
+            .transition(t)
+            .map(|w| Transition::at(t, w));
+        s.edges = edge_views(&self.graph);
+        s.stats.ticks = self.ticks;
+        let mut positions: Vec<Option<V3>> = vec![None; self.names.len()];
+        for j in 0..self.names.len() {
+            let age = self.age_s(j, t);
+            let in_law = self.in_law(j, t);
+            let shown = self.station.shown()[j].as_ref();
+            let v = &mut s.vehicles[j];
+            let fresh = age.is_some_and(|a| a <= self.cfg.stale_after_s);
+            v.telemetry_age_s = age;
+            v.link = match age {
+                None => LinkState::Waiting,
+                Some(_) if fresh => LinkState::Ok,
+                Some(a) if a < LINK_LOST_S => LinkState::Stale,
+                Some(_) => LinkState::Lost,
+            };
+            // What a law state says: in the law, or out of it with fresh telemetry (waiting
+            // to engage, or held by the plan), or nothing heard lately.
+            (v.phase, v.hold) = match (age, in_law, fresh, self.mode) {
+                (None, ..) => (Phase::Connecting, None),
+                (_, true, ..) => (Phase::Flying, None),
+                (_, false, true, FleetMode::Hold) => (Phase::Holding, Some(HoldCause::Operator)),
+                (_, false, true, FleetMode::Land) => (Phase::Landing, None),
+                (_, false, true, FleetMode::Fly) => (Phase::Ready, None),
+                (_, false, false, _) => (Phase::Lost, None),
+            };
+            v.in_law = in_law;
+            let p = shown.and_then(|s| s.state.position_m).filter(|_| fresh);
+            positions[j] = p;
+            v.p_m = p.map(Into::into);
+            v.offset_m = self.offsets[j].into();
+            v.v_ref_mps = self.refs[j].v.into();
+            v.frames_received = u64::from(shown.is_some());
+        }
+        // As the central snapshot: the worst edge error among the vehicles shown, and the
+        // centroid of those in the law.
+        let mut fe: Option<f64> = None;
+        for e in self.graph.edges() {
+            if let (Some(pa), Some(pb)) = (positions[e.a], positions[e.b]) {
+                let err = (pa - pb - (self.offsets[e.a] - self.offsets[e.b])).norm();
+                fe = Some(fe.map_or(err, |x: f64| x.max(err)));
+            }
+        }
+        s.formation_error_m = fe;
+        let flying: Vec<V3> = (0..self.names.len())
+            .filter(|&j| s.vehicles[j].in_law)
+            .filter_map(|j| positions[j])
+            .collect();
+        s.centroid_m = (!flying.is_empty())
+            .then(|| (flying.iter().sum::<V3>() / flying.len() as f64).into());
+    }
+
+    /// The plan and the tuning for a check, as of [`STATION_LEAD_S`] after `t_law_s`: a change
+    /// planned on it starts after its message had time to reach every agent. Law time always
+    /// runs (from the fleet's epoch), so a change blends.
+    pub fn view(&self, t_law_s: f64) -> PlanView {
+        PlanView {
+            plan: self.plan.clone(),
+            t_law_s: t_law_s + STATION_LEAD_S,
+            engaged: true,
+            anyone_flying: (0..self.names.len()).any(|j| self.in_law(j, t_law_s)),
+            gains: self.gains,
+            graph: self.graph.clone(),
+            tuning_version: self.tuning_version,
+            cfg: self.cfg.clone(),
+        }
+    }
+
+    /// Publishes the whole plan as it stands, switching at `switch_at_s` (a blend of
+    /// `transition_s`; `gains`: new gains from the switch on).
+    fn publish(
+        &mut self,
+        t_law_s: f64,
+        switch_at_s: f64,
+        transition_s: f64,
+        gains: Option<Gains>,
+    ) -> Result<u64, ServiceError> {
+        let seq = self
+            .station
+            .publish_plan(
+                t_law_s,
+                switch_at_s,
+                transition_s,
+                self.mode,
+                self.plan.reference.target().clone(),
+                self.plan.offsets.target().to_vec(),
+                gains,
+            )
+            .map_err(|e| ServiceError::new(ErrorKind::Unavailable, "plan", e.to_string()))?;
+        tracing::info!(
+            "plan {seq} published: {:?}, switch at law time {switch_at_s:.3} s, transition {transition_s} s",
+            self.mode
+        );
+        Ok(seq)
+    }
+
+    /// Applies one request at law time `t_law_s`.
+    pub(crate) fn handle(&mut self, req: Request, t_law_s: f64, t_s: f64) {
+        match req {
+            Request::GetFormation { reply } => {
+                let _ = reply.send(self.formation_state(t_law_s));
+            }
+            Request::GetReference { reply } => {
+                let _ = reply.send(self.reference_state(t_law_s));
+            }
+            Request::GetGains { reply } => {
+                let _ = reply.send(GainsState {
+                    gains: self.gains,
+                    report: gain_report_for(&self.gains, &self.cfg),
+                });
+            }
+            Request::Vehicle { reply, .. } => {
+                let _ = reply.send(Err(refused("vehicle", VEHICLE_COMMAND_REFUSAL)));
+            }
+            Request::Fleet { action, reply } => {
+                let _ = reply.send(self.fleet_command(action, t_law_s, t_s));
+            }
+            Request::TaskFailed { .. } => {}
+            Request::View { reply } => {
+                let _ = reply.send(self.view(t_law_s));
+            }
+            Request::CommitFormation { planned, reply } => {
+                let _ = reply.send(self.commit_formation(planned, t_law_s, t_s));
+            }
+            Request::CommitReference { planned, reply } => {
+                let _ = reply.send(self.commit_reference(planned, t_law_s, t_s));
+            }
+            Request::CommitGains { planned, reply } => {
+                let _ = reply.send(self.commit_gains(planned, t_law_s, t_s));
+            }
+            Request::CommitCancel { reply, .. } => {
+                let _ = reply.send(Commit::Refused(refused(
+                    "what",
+                    "decentralised mode: a transition under way cannot be cancelled (every \
+                     agent refuses a plan that changes the offsets or the reference while the \
+                     offsets move); wait for its end and change the formation again",
+                )));
+            }
+        }
+    }
+
+    fn formation_state(&self, t: f64) -> FormationState {
+        FormationState {
+            offsets_m: by_name(&self.names, self.plan.offsets.target()),
+            current_offsets_m: by_name(&self.names, &self.plan.offsets.current(t)),
+            edges: edge_views(&self.graph),
+            transition: self
+                .plan
+                .offsets
+                .transition(t)
+                .map(|w| Transition::at(t, w)),
+            min_separation_m: self.cfg.min_separation_m,
+            max_transition_s: self.cfg.max_transition_s,
+            presets: crate::plan::presets::Preset::ALL.to_vec(),
+        }
+    }
+
+    fn reference_state(&self, t: f64) -> ReferenceState {
+        ReferenceState {
+            reference: self.plan.reference.target().clone(),
+            v_d_mps: self.plan.reference.sample(t).v.into(),
+            transition: self
+                .plan
+                .reference
+                .blend_window(t)
+                .map(|w| Transition::at(t, w)),
+            limit_mps2: self.plan.limit_mps2(),
+            max_transition_s: self.cfg.max_transition_s,
+            kinds: ["hold", "constant", "paper_sinusoid", "sinusoid"]
+                .map(String::from)
+                .to_vec(),
+        }
+    }
+
+    fn commit_formation(
+        &mut self,
+        planned: PlannedFormation,
+        t_law_s: f64,
+        t_s: f64,
+    ) -> Commit<FormationAnswer> {
+        if planned.graph.is_some() {
+            return Commit::Refused(refused(
+                "edges",
+                "decentralised mode: every agent builds the graph from the configuration; a \
+                 plan message carries the offsets, the reference and the gains, not edges",
+            ));
+        }
+        let Some(c) = planned.offsets else {
+            return Commit::Refused(refused("formation", "nothing to change"));
+        };
+        let t_start_s = c.t_start_s;
+        let change = match self.plan.commit_offsets(t_law_s, c) {
+            Ok(c) => c,
+            Err(e) if worth_replanning(&e) => return Commit::Replan,
+            Err(e) => return Commit::Refused(plan_error(e, "transition_s")),
+        };
+        if !change.unchanged {
+            if let Err(e) = self.publish(t_law_s, t_start_s, change.transition_s, None) {
+                return Commit::Refused(e);
+            }
+            let _ = self.graph.set_offsets(self.plan.offsets.target().to_vec());
+            self.events.emit_at(
+                t_s,
+                None,
+                EventKind::FormationChanged {
+                    duration_s: change.transition_s,
+                    offsets_m: by_name(&self.names, self.plan.offsets.target()),
+                },
+            );
+        }
+        Commit::Done(FormationAnswer {
+            offsets_m: by_name(&self.names, self.plan.offsets.target()),
+            assignment: planned.assignment.map(|a| {
+                self.names
+                    .iter()
+                    .cloned()
+                    .zip(a)
+                    .collect::<BTreeMap<String, usize>>()
+            }),
+            transition_s: change.transition_s,
+            min_transition_s: change.min_transition_s,
+            min_pair_distance_m: change.min_pair_distance_m,
+            closest_pair: change
+                .closest_pair
+                .map(|(a, b)| [self.names[a].clone(), self.names[b].clone()]),
+            edges: edge_views(&self.graph),
+            unchanged: change.unchanged,
+            start_law_s: t_start_s,
+        })
+    }
+
+    fn commit_reference(
+        &mut self,
+        planned: ReferenceChange,
+        t_law_s: f64,
+        t_s: f64,
+    ) -> Commit<ReferenceAnswer> {
+        match self.plan.commit_reference(t_law_s, planned) {
+            Ok(o) => {
+                if let Err(e) = self.publish(t_law_s, o.t_start_s, o.transition_s, None) {
+                    return Commit::Refused(e);
+                }
+                self.events.emit_at(
+                    t_s,
+                    None,
+                    EventKind::ReferenceChanged {
+                        reference: o.target.clone(),
+                        duration_s: o.transition_s,
+                    },
+                );
+                Commit::Done(ReferenceAnswer {
+                    reference: o.target,
+                    transition_s: o.transition_s,
+                    start_law_s: o.t_start_s,
+                })
+            }
+            Err(e) if worth_replanning(&e) => Commit::Replan,
+            Err(e) => Commit::Refused(plan_error(e, "reference")),
+        }
+    }
+
+    fn commit_gains(
+        &mut self,
+        planned: PlannedGains,
+        t_law_s: f64,
+        t_s: f64,
+    ) -> Commit<GainsState> {
+        if planned.tuning_version != self.tuning_version
+            || planned.plan_version != self.plan.version()
+        {
+            return Commit::Replan;
+        }
+        if let Err(e) = self.plan.set_limit(t_law_s, planned.limit_mps2) {
+            return Commit::Refused(plan_error(e, "gains"));
+        }
+        self.gains = planned.gains;
+        self.tuning_version += 1;
+        if let Err(e) = self.publish(t_law_s, t_law_s + STATION_LEAD_S, 0.0, Some(planned.gains)) {
+            return Commit::Refused(e);
+        }
+        self.events.emit_at(t_s, None, EventKind::GainsChanged);
+        Commit::Done(GainsState {
+            gains: planned.gains,
+            report: planned.report,
+        })
+    }
+
+    /// Hold, resume and land as the plan's mode, every vehicle answered at once (the agents
+    /// carry it out at the switch; the snapshot shows them do it).
+    fn fleet_command(
+        &mut self,
+        action: VehicleAction,
+        t_law_s: f64,
+        t_s: f64,
+    ) -> Vec<(usize, Result<super::handle::Pending, ServiceError>)> {
+        let mode = match action {
+            VehicleAction::Hold => Ok(FleetMode::Hold),
+            VehicleAction::Resume => Ok(FleetMode::Fly),
+            VehicleAction::Land => Ok(FleetMode::Land),
+            VehicleAction::Start => Err(refused(
+                "action",
+                "decentralised mode: every gcs agent starts its vehicle by itself",
+            )),
+        };
+        let published = mode.and_then(|mode| {
+            let was = self.mode;
+            self.mode = mode;
+            let switch_at_s = t_law_s + STATION_LEAD_S;
+            match self.publish(t_law_s, switch_at_s, 0.0, None) {
+                Ok(seq) => Ok((seq, switch_at_s)),
+                Err(e) => {
+                    self.mode = was;
+                    Err(e)
+                }
+            }
+        });
+        if let Ok((seq, switch_at_s)) = &published {
+            self.events.emit_at(
+                t_s,
+                None,
+                EventKind::Info {
+                    text: format!(
+                        "plan {seq}: the fleet's mode {:?} from law time {switch_at_s:.3} s",
+                        self.mode
+                    ),
+                },
+            );
+        }
+        (0..self.names.len())
+            .map(|j| {
+                let r = published.clone().map(|(seq, switch_at_s)| {
+                    let (tx, rx) = oneshot::channel();
+                    let _ = tx.send(CommandOutcome {
+                        vehicle: self.names[j].clone(),
+                        action,
+                        ok: true,
+                        phase: if self.in_law(j, t_law_s) {
+                            Phase::Flying
+                        } else {
+                            Phase::Ready
+                        },
+                        results: Vec::new(),
+                        reason: Some(format!(
+                            "published as plan {seq}: its agent switches at law time {switch_at_s:.3} s"
+                        )),
+                    });
+                    rx
+                });
+                (j, r)
+            })
+            .collect()
+    }
+
+    /// Whether the station has published a plan yet (a fresh one has not: see the module).
+    pub fn has_published(&self) -> bool {
+        self.station.newest_plan().is_some()
+    }
+
+    pub fn station(&self) -> &Station<T> {
+        &self.station
+    }
+}
+
+/// The running station: its handle, and the thread that ticks it.
+pub struct StationService {
+    handle: ServiceHandle,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl StationService {
+    /// Starts the station's thread on `transport` (ticking at `cfg.rate_hz`, law time from
+    /// `epoch_unix_s`) behind a [`ServiceHandle`]; call it within a tokio runtime.
+    pub fn start<T: StateTransport + Send + 'static>(
+        cfg: Config,
+        fleet: &str,
+        epoch_unix_s: f64,
+        transport: T,
+    ) -> anyhow::Result<Self> {
+        let t0 = Instant::now();
+        let events = Arc::new(Events::new(t0));
+        let names: Vec<String> = cfg.vehicles.iter().map(|v| v.name.clone()).collect();
+        let first_seq = SystemTime::now()
+            .duration_since(UNIX_EPOCH)
+            .map_or(0, |d| d.as_millis() as u64);
+        let cfg = Arc::new(cfg);
+        let mut core = StationCore::new(cfg.clone(), fleet, transport, first_seq, events.clone())?;
+        let (mut publisher, snapshot) = Publisher::new(initial_snapshot(&cfg));
+        let history = Arc::new(History::new(names.clone()));
+        let cancel = CancellationToken::new();
+        let (tx, mut rx) = mpsc::channel::<Request>(64);
+        let handle = ServiceHandle {
+            requests: tx,
+            snapshot,
+            events,
+            history: history.clone(),
+            cancel: cancel.clone(),
+            info: Arc::new(ServiceInfo {
+                names,
+                rate_hz: cfg.rate_hz,
+                ws_rate_hz: cfg.ws_rate_hz,
+                command_wait: Duration::from_secs(5),
+                auth_required: Default::default(),
+                replay: None,
+            }),
+        };
+        // The same sampling task as the central service's (needs the caller's runtime).
+        tokio::spawn(super::history::record(history, handle.subscribe_snapshots()));
+        let period = Duration::from_secs_f64(1.0 / cfg.rate_hz);
+        let thread = std::thread::Builder::new()
+            .name("station".into())
+            .spawn(move || {
+                let mut next = Instant::now();
+                while !cancel.is_cancelled() {
+                    let t_s = t0.elapsed().as_secs_f64();
+                    let t_law_s = unix_now_s() - epoch_unix_s;
+                    while let Ok(req) = rx.try_recv() {
+                        core.handle(req, t_law_s, t_s);
+                    }
+                    core.tick(t_law_s, t_s);
+                    publisher.publish(|s| core.fill(s, t_law_s, t_s));
+                    next += period;
+                    let now = Instant::now();
+                    if next > now {
+                        std::thread::sleep(next - now);
+                    } else {
+                        next = now;
+                    }
+                }
+            })?;
+        Ok(Self {
+            handle,
+            thread: Some(thread),
+        })
+    }
+
+    pub fn handle(&self) -> ServiceHandle {
+        self.handle.clone()
+    }
+
+    /// Stops the thread (the fleet flies on: the station is not in the control loop).
+    pub fn stop(mut self) {
+        self.handle.shutdown();
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
