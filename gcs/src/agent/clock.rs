@@ -352,7 +352,10 @@ mod tests {
             for (_, e) in s.estimates() {
                 let e = e.unwrap();
                 let bound_ns = spread * 1e6 + (e.delay_ns as f64 - 2e6) / 2.0 + 1e5;
-                assert!((e.offset_ns as f64).abs() <= bound_ns, "{e:?} vs {bound_ns}");
+                assert!(
+                    (e.offset_ns as f64).abs() <= bound_ns,
+                    "{e:?} vs {bound_ns}"
+                );
             }
         }
         // It keeps agreeing while the clocks drift apart at up to 40 ppm.

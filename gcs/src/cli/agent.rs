@@ -25,11 +25,11 @@ use nalgebra::Vector3;
 use serde::Serialize;
 
 use super::{check, Exit, DURATION, LAND_TIMEOUT};
+use crate::agent::plan::{AgentPlan, FleetMode, PlanDropped, Switch};
 use crate::agent::state::{check_id, LawState};
 use crate::agent::step::{Agent, AgentError};
 use crate::agent::transport::{StateTransport, TransportError, ZenohEndpoints, ZenohTransport};
 use crate::law::{FormationLaw, LawError, Measurement, Quat};
-use crate::agent::plan::{AgentPlan, FleetMode, PlanDropped, Switch};
 use crate::service::commands::{command_message, CommandQueue};
 use crate::service::config::Range;
 use crate::service::events::{EventKind, Events};
@@ -299,13 +299,14 @@ impl LawSide {
     }
 
     /// Takes in what arrived without stepping (while out of the law), so that the clock
-    /// figures, the neighbours' freshness and the plan stay current (plans switching by
-    /// `t_s` are applied), and announces the vehicle's position when its telemetry is fresh
-    /// (`m`), so that a neighbour engaging before it can place itself in the formation.
-    fn listen(&mut self, t_s: f64, m: Option<Measurement>) -> Result<(), AgentError> {
+    /// figures, the neighbours' freshness and the plan stay current (plans switching by the
+    /// next tick, `t_s + dt_s`, are committed now to take over at their switch, as in the
+    /// law's step), and announces the vehicle's position when its telemetry is fresh (`m`),
+    /// so that a neighbour engaging before it can place itself in the formation.
+    fn listen(&mut self, t_s: f64, dt_s: f64, m: Option<Measurement>) -> Result<(), AgentError> {
         self.agent.receive();
         if let Some(p) = self.agent.plan_mut() {
-            p.advance(t_s, t_s);
+            p.advance(t_s, t_s + dt_s);
         }
         match m {
             Some(m) => self.agent.announce(t_s, m),
@@ -708,7 +709,7 @@ impl Flight {
             self.step_law(t_law_s);
         } else if !self.in_law {
             let m = fresh.then_some(self.meas);
-            if let Err(e) = self.law.listen(t_law_s, m) {
+            if let Err(e) = self.law.listen(t_law_s, 1.0 / self.cfg.rate_hz, m) {
                 tracing::debug!("not announced: {e}");
             }
         }
@@ -744,7 +745,9 @@ impl Flight {
         if mode == self.mode {
             return;
         }
-        self.info(format!("fleet mode {mode:?} from the plan at law time {t_law_s:.3} s"));
+        self.info(format!(
+            "fleet mode {mode:?} from the plan at law time {t_law_s:.3} s"
+        ));
         let offboard = self.offboard();
         let r = match mode {
             FleetMode::Hold => self.machine.on_operator(
@@ -770,7 +773,10 @@ impl Flight {
             }
         };
         if let Err(why) = r {
-            self.info(format!("fleet mode {mode:?} not carried out: {} {why}", self.name));
+            self.info(format!(
+                "fleet mode {mode:?} not carried out: {} {why}",
+                self.name
+            ));
         }
         self.mode = mode;
         self.apply();
@@ -787,8 +793,7 @@ impl Flight {
             self.emit(EventKind::Stall { interval_s: dt_s });
             self.law.engage(t_law_s, self.meas)
         } else {
-            self.law
-                .step(self.t_law_prev_s, dt_s, self.meas)
+            self.law.step(self.t_law_prev_s, dt_s, self.meas)
         };
         self.law_us
             .saturating_record(started.elapsed().as_micros().max(1) as u64);

@@ -169,11 +169,10 @@ fn station(config: Config, args: &RunArgs) -> anyhow::Result<Exit> {
             connect: d.connect.clone(),
         };
         let fleet = d.fleet.clone();
-        let transport = tokio::task::spawn_blocking(move || {
-            ZenohTransport::open_station(&fleet, &endpoints)
-        })
-        .await?
-        .map_err(|e| anyhow::anyhow!("Zenoh session: {e}"))?;
+        let transport =
+            tokio::task::spawn_blocking(move || ZenohTransport::open_station(&fleet, &endpoints))
+                .await?
+                .map_err(|e| anyhow::anyhow!("Zenoh session: {e}"))?;
         let station = StationService::start(config.clone(), &d.fleet, d.epoch_unix_s, transport)?;
         let api = match super::start_api_on(station.handle(), &config, &args.api).await {
             Ok(a) => a,

@@ -12,6 +12,11 @@
 //! fleet's current plan back to it, and republishing the configuration's plan would undo what
 //! an earlier station changed. Its first change carries the whole plan (the configuration's,
 //! with that change), from a sequence number taken from its clock (above any earlier station's).
+//! So that this never moves the formation by surprise, until the station has published a
+//! formation change of its own (every offset, the operator's) it refuses what would carry the
+//! configuration's offsets into the law: a resume, a reference or a gains change; a hold and a
+//! landing go through (they take the vehicles out of the law at the switch, where the offsets
+//! are not flown).
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
@@ -79,6 +84,8 @@ pub struct StationCore<T: StateTransport> {
     graph: FormationGraph,
     tuning_version: u64,
     mode: FleetMode,
+    /// This station has published a formation change: its offsets are the fleet's.
+    knows_offsets: bool,
     events: Arc<Events>,
     ticks: u64,
     /// Per vehicle: shown fresh at the last tick.
@@ -107,6 +114,7 @@ impl<T: StateTransport> StationCore<T> {
             graph: cfg.graph.clone(),
             tuning_version: 0,
             mode: FleetMode::Fly,
+            knows_offsets: false,
             events,
             ticks: 0,
             fresh: vec![false; n],
@@ -124,7 +132,9 @@ impl<T: StateTransport> StationCore<T> {
             tracing::warn!("station: {e}");
         }
         for j in 0..self.names.len() {
-            let fresh = self.age_s(j, t_law_s).is_some_and(|a| a <= self.cfg.stale_after_s);
+            let fresh = self
+                .age_s(j, t_law_s)
+                .is_some_and(|a| a <= self.cfg.stale_after_s);
             if fresh != self.fresh[j] {
                 self.fresh[j] = fresh;
                 let text = if fresh {
@@ -149,8 +159,12 @@ impl<T: StateTransport> StationCore<T> {
     }
 
     fn in_law(&self, j: usize, t_law_s: f64) -> bool {
-        self.station.shown()[j].as_ref().is_some_and(|s| s.state.active)
-            && self.age_s(j, t_law_s).is_some_and(|a| a <= self.cfg.stale_after_s)
+        self.station.shown()[j]
+            .as_ref()
+            .is_some_and(|s| s.state.active)
+            && self
+                .age_s(j, t_law_s)
+                .is_some_and(|a| a <= self.cfg.stale_after_s)
     }
 
     /// The snapshot at law time `t_law_s` (`t_s` since the station started).
@@ -221,8 +235,8 @@ impl<T: StateTransport> StationCore<T> {
             .filter(|&j| s.vehicles[j].in_law)
             .filter_map(|j| positions[j])
             .collect();
-        s.centroid_m = (!flying.is_empty())
-            .then(|| (flying.iter().sum::<V3>() / flying.len() as f64).into());
+        s.centroid_m =
+            (!flying.is_empty()).then(|| (flying.iter().sum::<V3>() / flying.len() as f64).into());
     }
 
     /// The plan and the tuning for a check, as of [`STATION_LEAD_S`] after `t_law_s`: a change
@@ -239,6 +253,21 @@ impl<T: StateTransport> StationCore<T> {
             tuning_version: self.tuning_version,
             cfg: self.cfg.clone(),
         }
+    }
+
+    /// Refuses a change that would fly this station's offsets before it has set them.
+    fn check_knows_offsets(&self, field: &str) -> Result<(), ServiceError> {
+        if self.knows_offsets {
+            return Ok(());
+        }
+        Err(ServiceError::new(
+            ErrorKind::Conflict,
+            field,
+            "decentralised mode: this station has not published a formation yet, and nothing \
+             tells it the fleet's current offsets (a restarted station starts from the \
+             configuration's); a plan carries every offset, so change the formation first \
+             (PUT /api/formation with every vehicle's offset, transition_s given)",
+        ))
     }
 
     /// Publishes the whole plan as it stands, switching at `switch_at_s` (a blend of
@@ -373,6 +402,7 @@ impl<T: StateTransport> StationCore<T> {
             if let Err(e) = self.publish(t_law_s, t_start_s, change.transition_s, None) {
                 return Commit::Refused(e);
             }
+            self.knows_offsets = true;
             let _ = self.graph.set_offsets(self.plan.offsets.target().to_vec());
             self.events.emit_at(
                 t_s,
@@ -410,6 +440,9 @@ impl<T: StateTransport> StationCore<T> {
         t_law_s: f64,
         t_s: f64,
     ) -> Commit<ReferenceAnswer> {
+        if let Err(e) = self.check_knows_offsets("reference") {
+            return Commit::Refused(e);
+        }
         match self.plan.commit_reference(t_law_s, planned) {
             Ok(o) => {
                 if let Err(e) = self.publish(t_law_s, o.t_start_s, o.transition_s, None) {
@@ -440,6 +473,9 @@ impl<T: StateTransport> StationCore<T> {
         t_law_s: f64,
         t_s: f64,
     ) -> Commit<GainsState> {
+        if let Err(e) = self.check_knows_offsets("gains") {
+            return Commit::Refused(e);
+        }
         if planned.tuning_version != self.tuning_version
             || planned.plan_version != self.plan.version()
         {
@@ -477,6 +513,10 @@ impl<T: StateTransport> StationCore<T> {
                 "decentralised mode: every gcs agent starts its vehicle by itself",
             )),
         };
+        let mode = mode.and_then(|m| match m {
+            FleetMode::Fly => self.check_knows_offsets("action").map(|()| m),
+            _ => Ok(m),
+        });
         let published = mode.and_then(|mode| {
             let was = self.mode;
             self.mode = mode;
@@ -579,7 +619,10 @@ impl StationService {
             }),
         };
         // The same sampling task as the central service's (needs the caller's runtime).
-        tokio::spawn(super::history::record(history, handle.subscribe_snapshots()));
+        tokio::spawn(super::history::record(
+            history,
+            handle.subscribe_snapshots(),
+        ));
         let period = Duration::from_secs_f64(1.0 / cfg.rate_hz);
         let thread = std::thread::Builder::new()
             .name("station".into())
