@@ -663,3 +663,210 @@ impl StationService {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::agent::plan::{AgentPlan, PlanMsg, PLAN_MAGIC};
+    use crate::agent::state::LawState;
+    use crate::agent::transport::{Inbound, MemoryBus, MemoryTransport};
+    use crate::service::checks::plan_formation;
+    use crate::service::handle::FormationRequest;
+
+    const DEMO: &str = include_str!("../../../config/demo.toml");
+
+    fn core(bus: &MemoryBus) -> StationCore<MemoryTransport> {
+        let cfg = Arc::new(Config::parse(DEMO).unwrap());
+        let t0 = Instant::now();
+        StationCore::new(
+            cfg,
+            "f",
+            bus.endpoint(Inbound::PERFECT),
+            1000,
+            Arc::new(Events::new(t0)),
+        )
+        .unwrap()
+    }
+
+    /// The plan messages `agent` received since its last poll.
+    fn plans(agent: &mut MemoryTransport) -> Vec<PlanMsg> {
+        let mut out = Vec::new();
+        agent.poll(&mut |b| {
+            if b.get(..2) == Some(&PLAN_MAGIC[..]) {
+                out.push(PlanMsg::decode(b).unwrap());
+            }
+        });
+        out
+    }
+
+    /// Every vehicle in the law, heard at `t` (so that a change is a blend among flyers).
+    fn hear_all(
+        bus: &MemoryBus,
+        agent: &mut MemoryTransport,
+        c: &StationCore<MemoryTransport>,
+        t: f64,
+    ) {
+        for (j, d) in c.cfg.graph.offsets().iter().enumerate() {
+            agent
+                .publish(&LawState {
+                    fleet: "f".into(),
+                    vehicle: j as u16,
+                    seq: 1,
+                    exchange: 0,
+                    law_time_s: t,
+                    sent_unix_ns: 0,
+                    active: true,
+                    xi_m: *d,
+                    torque: None,
+                    position_m: Some(*d + V3::new(0.0, 0.0, -5.0)),
+                    echo: None,
+                })
+                .unwrap();
+        }
+        bus.set_time(t);
+    }
+
+    fn ask<T>(
+        c: &mut StationCore<MemoryTransport>,
+        t: f64,
+        make: impl FnOnce(oneshot::Sender<T>) -> Request,
+    ) -> T {
+        let (tx, mut rx) = oneshot::channel();
+        c.handle(make(tx), t, t);
+        rx.try_recv().expect("answered at once")
+    }
+
+    /// A fresh station publishes nothing, then a checked formation change goes out whole with
+    /// its switch after the lead, is republished, and an agent's plan flies it.
+    #[test]
+    fn a_fresh_station_is_silent_until_a_change_which_an_agent_flies() {
+        let bus = MemoryBus::new();
+        let mut c = core(&bus);
+        let mut agent = bus.endpoint(Inbound::PERFECT);
+        for k in 0..50 {
+            let t = 10.0 + 0.02 * f64::from(k);
+            hear_all(&bus, &mut agent, &c, t);
+            c.tick(t, t);
+        }
+        assert!(plans(&mut agent).is_empty(), "a fresh station published");
+        assert!(!c.has_published());
+        let t = 11.0;
+        let mut snap = initial_snapshot(&c.cfg);
+        c.fill(&mut snap, t, t);
+        assert!(snap
+            .vehicles
+            .iter()
+            .all(|v| v.phase == Phase::Flying && v.p_m.is_some()));
+        assert_eq!(snap.formation_error_m, Some(0.0));
+        let names: Vec<String> = c.names.clone();
+        let to: BTreeMap<String, [f64; 3]> = c
+            .cfg
+            .graph
+            .offsets()
+            .iter()
+            .zip(&names)
+            .map(|(d, n)| (n.clone(), [d.x * 1.5, d.y * 1.5, d.z]))
+            .collect();
+        let (spec, _) = FormationRequest {
+            offsets_m: Some(to.clone()),
+            ..Default::default()
+        }
+        .to_spec(&names)
+        .unwrap();
+        let view = ask(&mut c, t, |reply| Request::View { reply });
+        assert_eq!(view.t_law_s, t + STATION_LEAD_S);
+        let planned = plan_formation(&view, &spec, view.t_law_s).unwrap();
+        let answer = match ask(&mut c, t, |reply| Request::CommitFormation {
+            planned,
+            reply,
+        }) {
+            Commit::Done(a) => a,
+            other => panic!("{other:?}"),
+        };
+        assert_eq!(answer.start_law_s, t + STATION_LEAD_S);
+        let sent = plans(&mut agent);
+        assert_eq!(sent.len(), 1);
+        let m = &sent[0];
+        assert_eq!(
+            (m.seq, m.switch_at_s, m.mode),
+            (1000, t + STATION_LEAD_S, FleetMode::Fly)
+        );
+        assert_eq!(m.transition_s, answer.transition_s);
+        assert_eq!(
+            m.reference, c.cfg.reference,
+            "the whole plan: the reference too"
+        );
+        // Republished, same sequence number, at the first tick REPUBLISH_S after.
+        let t_next = t + REPUBLISH_S + 0.02;
+        c.tick(t_next, t_next);
+        bus.set_time(t_next);
+        let again = plans(&mut agent);
+        assert_eq!(again.len(), 1);
+        assert_eq!(again[0].seq, 1000);
+        // An agent that starts on the configuration's plan flies the station's.
+        let mut p = AgentPlan::new("f", c.cfg.flight_plan().unwrap()).unwrap();
+        assert!(p.receive(m.clone()));
+        assert!(!p.receive(again[0].clone()), "a republication is not newer");
+        p.advance(m.switch_at_s - 0.02, m.switch_at_s);
+        assert_eq!(p.switches().len(), 1);
+        assert!(!p.switches()[0].late);
+        let end = m.switch_at_s + m.transition_s;
+        let flown = p.flight().offsets.current(end);
+        for (j, n) in names.iter().enumerate() {
+            assert!((flown[j] - V3::from(to[n])).norm() < 1e-9, "{n}");
+        }
+        let f = ask(&mut c, end, |reply| Request::GetFormation { reply });
+        assert_eq!(f.offsets_m, to);
+    }
+
+    /// What a station cannot do is refused with why, and changes nothing; a resume waits for a
+    /// formation of its own, a hold does not.
+    #[test]
+    fn what_a_station_cannot_do_is_refused_with_the_reason() {
+        let bus = MemoryBus::new();
+        let mut c = core(&bus);
+        let mut agent = bus.endpoint(Inbound::PERFECT);
+        hear_all(&bus, &mut agent, &c, 5.0);
+        c.tick(5.0, 5.0);
+        let r = ask(&mut c, 5.0, |reply| Request::Vehicle {
+            vehicle: 0,
+            action: VehicleAction::Hold,
+            reply,
+        });
+        let e = r.unwrap_err();
+        assert_eq!(e.kind, ErrorKind::Unprocessable);
+        assert!(e.reason.contains("no MAVLink link"), "{e}");
+        let per = ask(&mut c, 5.0, |reply| Request::Fleet {
+            action: VehicleAction::Resume,
+            reply,
+        });
+        for (_, r) in per {
+            let e = r.unwrap_err();
+            assert_eq!(e.kind, ErrorKind::Conflict);
+            assert!(
+                e.reason.contains("has not published a formation yet"),
+                "{e}"
+            );
+        }
+        assert!(plans(&mut agent).is_empty());
+        let per = ask(&mut c, 5.0, |reply| Request::Fleet {
+            action: VehicleAction::Hold,
+            reply,
+        });
+        for (_, r) in per {
+            let mut rx = r.unwrap();
+            let o = rx.try_recv().unwrap();
+            assert!(o.ok && o.reason.unwrap().contains("plan 1000"));
+        }
+        let sent = plans(&mut agent);
+        assert_eq!(sent.len(), 1);
+        assert_eq!(sent[0].mode, FleetMode::Hold);
+        assert_eq!(sent[0].switch_at_s, 5.0 + STATION_LEAD_S);
+        let mut snap = initial_snapshot(&c.cfg);
+        c.fill(&mut snap, 5.0, 5.0);
+        assert!(
+            snap.vehicles.iter().all(|v| v.phase == Phase::Flying),
+            "still in the law"
+        );
+    }
+}
