@@ -148,7 +148,7 @@ fn an_agent_killed_mid_flight_is_left_out_and_restarted_rejoins() {
 }
 
 /// `gcs agent` refuses, before opening anything, a vehicle the configuration does not have
-/// (naming the ones it has) and an endpoint that is not `tcp/IP:PORT`.
+/// (naming the ones it has), an endpoint that is not `tcp/IP:PORT`, and no epoch at all.
 #[test]
 fn an_unknown_vehicle_or_endpoint_is_refused_with_what_is_accepted() {
     let dir = std::env::temp_dir().join(format!("gcs-agent-args-{}", std::process::id()));
@@ -187,6 +187,19 @@ fn an_unknown_vehicle_or_endpoint_is_refused_with_what_is_accepted() {
     assert_eq!(code, Some(1), "{err}");
     assert!(
         err.contains("--listen \"udp/127.0.0.1:7447\": expected tcp/IP:PORT"),
+        "{err}"
+    );
+    // No epoch on the command line and no [decentralised] section to take it from.
+    let out = Command::new(env!("CARGO_BIN_EXE_gcs"))
+        .args(["agent", "--config"])
+        .arg(&config)
+        .args(["--vehicle", "uav1", "--listen", "tcp/127.0.0.1:7447"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(
+        err.contains("no epoch: give --epoch-unix-s S or decentralised.epoch_unix_s"),
         "{err}"
     );
 }

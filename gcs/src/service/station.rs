@@ -189,12 +189,11 @@ impl<T: StateTransport> StationCore<T> {
             .map(|w| Transition::at(t, w));
         s.edges = edge_views(&self.graph);
         s.stats.ticks = self.ticks;
-        let mut positions: Vec<Option<V3>> = vec![None; self.names.len()];
-        for j in 0..self.names.len() {
+        let mut positions: Vec<Option<V3>> = Vec::with_capacity(self.names.len());
+        for (j, v) in s.vehicles.iter_mut().enumerate() {
             let age = self.age_s(j, t);
             let in_law = self.in_law(j, t);
             let shown = self.station.shown()[j].as_ref();
-            let v = &mut s.vehicles[j];
             let fresh = age.is_some_and(|a| a <= self.cfg.stale_after_s);
             v.telemetry_age_s = age;
             v.link = match age {
@@ -215,7 +214,7 @@ impl<T: StateTransport> StationCore<T> {
             };
             v.in_law = in_law;
             let p = shown.and_then(|s| s.state.position_m).filter(|_| fresh);
-            positions[j] = p;
+            positions.push(p);
             v.p_m = p.map(Into::into);
             v.offset_m = self.offsets[j].into();
             v.v_ref_mps = self.refs[j].v.into();
