@@ -243,6 +243,8 @@ impl<T: StateTransport> Agent<T> {
         if !m.is_finite() {
             return Err(AgentError::Measurement(self.vehicle));
         }
+        // Kept so that the state carries the position the station shows (out of the law too).
+        self.meas[self.vehicle] = m;
         self.publish(0, t_s, m.p_m, false)
     }
 
@@ -332,6 +334,12 @@ impl<T: StateTransport> Agent<T> {
 
     pub fn plan(&self) -> Option<&AgentPlan> {
         self.plan.as_ref()
+    }
+
+    /// The agent's own plan, to advance it while the vehicle is out of the law (the fleet's
+    /// mode changes at its switch time whether or not the law steps).
+    pub fn plan_mut(&mut self) -> Option<&mut AgentPlan> {
+        self.plan.as_mut()
     }
 
     /// Plan messages received while the agent had no plan of its own.

@@ -25,11 +25,11 @@ use nalgebra::Vector3;
 use serde::Serialize;
 
 use super::{check, Exit, DURATION, LAND_TIMEOUT};
+use crate::agent::plan::{AgentPlan, FleetMode, PlanDropped, Switch};
 use crate::agent::state::{check_id, LawState};
 use crate::agent::step::{Agent, AgentError};
 use crate::agent::transport::{StateTransport, TransportError, ZenohEndpoints, ZenohTransport};
 use crate::law::{FormationLaw, LawError, Measurement, Quat};
-use crate::plan::FlightPlan;
 use crate::service::commands::{command_message, CommandQueue};
 use crate::service::config::Range;
 use crate::service::events::{EventKind, Events};
@@ -37,7 +37,7 @@ use crate::service::guard::{Breach, Guard, GuardInput};
 use crate::service::handle::VehicleAction;
 use crate::service::link::Link;
 use crate::service::machine::{
-    self, Action, Command, Machine, Membership, Mode, Outcome, Phase, Timing,
+    self, Action, Command, HoldCause, Machine, Membership, Mode, Outcome, Phase, Timing,
 };
 use crate::service::outbox::{setpoint_message, Setpoint};
 use crate::service::telemetry::{Store, VehicleSnapshot};
@@ -61,8 +61,9 @@ pub struct AgentArgs {
     /// same value: law time is this machine's clock less the epoch, so agents on one machine
     /// agree on it, and across machines their clocks must agree (NTP or PTP), to well under a
     /// tick. Before the epoch the vehicle waits, armed in OFFBOARD on hover setpoints.
+    /// Default: the configuration's `decentralised.epoch_unix_s`.
     #[arg(long, value_name = "S")]
-    pub epoch_unix_s: f64,
+    pub epoch_unix_s: Option<f64>,
     /// A Zenoh endpoint this agent listens on, `tcp/IP:PORT` (repeatable). Peer mode without
     /// multicast scouting: every agent must listen or connect explicitly.
     #[arg(long, value_name = "ENDPOINT")]
@@ -71,9 +72,10 @@ pub struct AgentArgs {
     /// a router, `zenohd`, would be one too, untested).
     #[arg(long, value_name = "ENDPOINT")]
     pub connect: Vec<String>,
-    /// The fleet id of the keys, `formation/<fleet>/<vehicle>/state`: 1-32 of [A-Za-z0-9_-].
-    #[arg(long, default_value = "fleet", value_name = "ID")]
-    pub fleet: String,
+    /// The fleet id of the keys, `formation/<fleet>/<vehicle>/state`: 1-32 of [A-Za-z0-9_-]
+    /// (default: the configuration's `decentralised.fleet`, else "fleet").
+    #[arg(long, value_name = "ID")]
+    pub fleet: Option<String>,
     /// A neighbour whose newest state is older than this (law time) is left out of the law
     /// until it is heard again, s, in (0, 60] (default: five ticks of the configuration's rate).
     #[arg(long, value_name = "S")]
@@ -97,7 +99,9 @@ pub struct AgentArgs {
 }
 
 /// Accepted `--epoch-unix-s`: after 1970, before about the year 5000.
-const EPOCH: Range = Range::above(0.0, 1e11);
+const EPOCH: Range = crate::service::config::EPOCH_UNIX_S;
+/// The fleet id without `--fleet` or a `[decentralised]` section.
+const DEFAULT_FLEET: &str = "fleet";
 /// Accepted `--neighbour-max-age-s`.
 const MAX_AGE: Range = Range::above(0.0, 60.0);
 /// Neighbour ages allowed by default, in ticks.
@@ -106,7 +110,9 @@ const DEFAULT_MAX_AGE_TICKS: f64 = 5.0;
 impl AgentArgs {
     /// Range-checks every number and the endpoints before anything starts.
     pub fn validate(&self) -> anyhow::Result<()> {
-        check("--epoch-unix-s", self.epoch_unix_s, EPOCH)?;
+        if let Some(e) = self.epoch_unix_s {
+            check("--epoch-unix-s", e, EPOCH)?;
+        }
         if let Some(a) = self.neighbour_max_age_s {
             check("--neighbour-max-age-s", a, MAX_AGE)?;
         }
@@ -117,7 +123,9 @@ impl AgentArgs {
             check("--land-at-law-s", t, DURATION)?;
         }
         check("--land-timeout-s", self.land_timeout_s, LAND_TIMEOUT)?;
-        check_id(&self.fleet).map_err(|e| anyhow::anyhow!("--fleet: {e}"))?;
+        if let Some(f) = &self.fleet {
+            check_id(f).map_err(|e| anyhow::anyhow!("--fleet: {e}"))?;
+        }
         for (option, list) in [("--listen", &self.listen), ("--connect", &self.connect)] {
             for e in list {
                 let ok = e
@@ -135,6 +143,27 @@ impl AgentArgs {
             );
         }
         Ok(())
+    }
+
+    /// The fleet id and the epoch: the flags, else the configuration's `[decentralised]`
+    /// section (already checked when it was loaded).
+    pub fn fleet_and_epoch(&self, cfg: &Config) -> anyhow::Result<(String, f64)> {
+        let d = cfg.decentralised.as_ref();
+        let fleet = self
+            .fleet
+            .clone()
+            .or_else(|| d.map(|d| d.fleet.clone()))
+            .unwrap_or_else(|| DEFAULT_FLEET.to_string());
+        let epoch = self
+            .epoch_unix_s
+            .or_else(|| d.map(|d| d.epoch_unix_s))
+            .ok_or_else(|| {
+                anyhow::anyhow!(
+                    "no epoch: give --epoch-unix-s S or decentralised.epoch_unix_s in the \
+                     configuration (every agent of a fleet and its station need the same one)"
+                )
+            })?;
+        Ok((fleet, epoch))
     }
 }
 
@@ -236,7 +265,9 @@ impl<T: StateTransport> StateTransport for Measured<T> {
 /// The law side of the agent: the only code that calls [`Agent`], so that its stepping can be
 /// changed in one place. One exchange per tick (docs/design.md §16.4): the agent publishes its
 /// new `ξ` once per step, and each neighbour's newest `ξ` is carried to the tick along the
-/// plan's velocity, so nobody waits for anybody.
+/// plan's velocity, so nobody waits for anybody. The agent flies its own [`AgentPlan`]: the
+/// configuration's plan, changed by the station's plan messages (received with the neighbours'
+/// states), each at its switch law time (docs/design.md §19).
 struct LawSide {
     agent: Agent<Measured<ZenohTransport>>,
     vehicle: usize,
@@ -246,42 +277,59 @@ impl LawSide {
     /// Engages at law time `t_s` from `m` with the vehicle's error from its place in the
     /// formation in `θ` (its place from its engaged neighbours' `ξ`, else from the positions
     /// they announced, §16.4), and evaluates the first setpoints with the neighbours heard.
-    fn engage(&mut self, t_s: f64, m: Measurement, plan: &FlightPlan) -> Result<(), AgentError> {
+    fn engage(&mut self, t_s: f64, m: Measurement) -> Result<(), AgentError> {
         self.agent.receive();
-        self.agent.engage_in(t_s, plan, m)?;
+        self.agent.engage(t_s, m)?;
         self.agent.receive();
-        self.agent.evaluate_engaged(t_s, plan)
+        self.agent.evaluate_engaged_planned(t_s)
     }
 
     /// One step from law time `t_s` by `dt_s` with the new measurement `m`, then the one
-    /// publication of the tick (the new `ξ`).
-    fn step(
-        &mut self,
-        t_s: f64,
-        dt_s: f64,
-        plan: &FlightPlan,
-        m: Measurement,
-    ) -> Result<(), AgentError> {
+    /// publication of the tick (the new `ξ`); plan changes whose switch falls in the step are
+    /// applied first, at exactly their switch time.
+    fn step(&mut self, t_s: f64, dt_s: f64, m: Measurement) -> Result<(), AgentError> {
         // Drained before every publication: a Zenoh session delivers its own publications to
         // its own subscriber, whose FIFO (256 samples) is drained only here; a publication into
         // a FIFO filled by the fleet while this thread was held up would wait on this very
         // thread for ever (seen with 16 agents on 2 cores).
         self.agent.receive();
-        self.agent.begin_step(t_s, dt_s, plan, m)?;
+        self.agent.begin_planned_step(t_s, dt_s, m)?;
         self.agent.receive();
-        self.agent.end_step(plan)
+        self.agent.end_planned_step()
     }
 
     /// Takes in what arrived without stepping (while out of the law), so that the clock
-    /// figures and the neighbours' freshness stay current, and announces the vehicle's
-    /// position when its telemetry is fresh (`m`), so that a neighbour engaging before it
-    /// can place itself in the formation.
-    fn listen(&mut self, t_s: f64, m: Option<Measurement>) -> Result<(), AgentError> {
+    /// figures, the neighbours' freshness and the plan stay current (plans switching by the
+    /// next tick, `t_s + dt_s`, are committed now to take over at their switch, as in the
+    /// law's step), and announces the vehicle's position when its telemetry is fresh (`m`),
+    /// so that a neighbour engaging before it can place itself in the formation.
+    fn listen(&mut self, t_s: f64, dt_s: f64, m: Option<Measurement>) -> Result<(), AgentError> {
         self.agent.receive();
+        if let Some(p) = self.agent.plan_mut() {
+            p.advance(t_s, t_s + dt_s);
+        }
         match m {
             Some(m) => self.agent.announce(t_s, m),
             None => Ok(()),
         }
+    }
+
+    /// The fleet's mode at law time `t_s` by the plans applied so far.
+    fn mode_at(&self, t_s: f64) -> FleetMode {
+        self.agent.plan().map_or(FleetMode::Fly, |p| p.mode_at(t_s))
+    }
+
+    /// The plans applied, in order, and those dropped or refused.
+    fn plan_record(&self) -> (&[Switch], PlanDropped) {
+        match self.agent.plan() {
+            Some(p) => (p.switches(), p.dropped()),
+            None => (&[], PlanDropped::default()),
+        }
+    }
+
+    /// Plan messages received with no plan to apply them to (none: the agent always has one).
+    fn plans_ignored(&self) -> u64 {
+        self.agent.plans_ignored()
     }
 
     /// Thrust, N, and body rates, rad/s, of the last step or engagement.
@@ -353,6 +401,32 @@ pub struct AgentSummary {
     pub law_errors: u64,
     pub dropped_states: DroppedSummary,
     pub neighbours: Vec<NeighbourSummary>,
+    /// The station's plans applied, in order (each at its switch law time).
+    pub plans_applied: Vec<PlanSwitchSummary>,
+    /// Plan messages not applied, by reason (`agent::plan::PlanDropped`).
+    pub plans_dropped: PlansDroppedSummary,
+}
+
+/// One plan applied (`agent::plan::Switch`).
+#[derive(Debug, Clone, Serialize)]
+pub struct PlanSwitchSummary {
+    pub seq: u64,
+    pub switch_at_s: f64,
+    pub committed_at_s: f64,
+    pub late: bool,
+}
+
+/// Plan messages dropped: undecodable, another fleet's, not newer, for another number of
+/// vehicles, refused by the plan (a switch before the previous one, a change while the offsets
+/// move, a reference the generator refuses); and received with no plan to apply them to.
+#[derive(Debug, Clone, Serialize)]
+pub struct PlansDroppedSummary {
+    pub undecodable: u64,
+    pub other_fleet: u64,
+    pub old: u64,
+    pub wrong_len: u64,
+    pub refused: u64,
+    pub ignored: u64,
 }
 
 /// The agent's drop counts of received law states (`agent::neighbours::Dropped`).
@@ -392,7 +466,12 @@ struct Flight {
     commands: CommandQueue,
     guard: Guard,
     law: LawSide,
-    plan: FlightPlan,
+    /// The fleet mode last carried out (the plan's, at its switch time).
+    mode: FleetMode,
+    /// Plans applied so far (reported as each applies).
+    switches_seen: usize,
+    /// A plan said land: the run loop lands and exits as at `--land-at-law-s`.
+    plan_land: bool,
     clocks: Arc<Mutex<Vec<ClockSeen>>>,
     neighbour_idx: Vec<usize>,
     /// Per neighbour slot: missing now, spells, ticks missing in the law.
@@ -491,7 +570,7 @@ impl Flight {
         let flying = self.machine.in_law();
         if flying && !self.in_law {
             let started = Instant::now();
-            match self.law.engage(t_law_s, self.meas, &self.plan) {
+            match self.law.engage(t_law_s, self.meas) {
                 Ok(()) => {
                     self.in_law = true;
                     self.t_law_prev_s = t_law_s;
@@ -610,7 +689,13 @@ impl Flight {
         self.machine.on_tick(&seen, &mut self.actions);
         self.apply();
         let fresh = s.age_s <= self.cfg.stale_after_s;
-        if self.machine.phase() == Phase::Ready && fresh && t_law_s >= 0.0 {
+        // Engaged only while the fleet flies: a vehicle ready while the plan holds the fleet
+        // waits in OFFBOARD on hover setpoints until the plan says fly again.
+        if self.machine.phase() == Phase::Ready
+            && fresh
+            && t_law_s >= 0.0
+            && self.law.mode_at(t_law_s) == FleetMode::Fly
+        {
             let offboard = self.offboard();
             self.machine
                 .on_membership(self.now_s, Membership::Engage, offboard, &mut self.actions);
@@ -624,13 +709,78 @@ impl Flight {
             self.step_law(t_law_s);
         } else if !self.in_law {
             let m = fresh.then_some(self.meas);
-            if let Err(e) = self.law.listen(t_law_s, m) {
+            if let Err(e) = self.law.listen(t_law_s, 1.0 / self.cfg.rate_hz, m) {
                 tracing::debug!("not announced: {e}");
             }
         }
+        self.follow_plan(t_law_s);
         self.watch_neighbours(t_law_s);
         self.send_setpoint();
         self.poll_commands();
+    }
+
+    /// Reports each plan as it applies, and carries out the fleet mode of the plans applied
+    /// by law time `t_law_s` (docs/design.md §19), in the tick at or after its switch, the
+    /// same tick on every agent (they tick on law time's grid): `Hold` takes the vehicle out
+    /// of the law into PX4's Hold, as the service's hold does; `Fly` after it resumes the
+    /// vehicle (warm-up, OFFBOARD, engaged again with its error from its place in `θ`, as the
+    /// service's resume); `Land` lands it and ends the agent, as `--land-at-law-s` does.
+    fn follow_plan(&mut self, t_law_s: f64) {
+        let (switches, _) = self.law.plan_record();
+        let new: Vec<Switch> = switches[self.switches_seen.min(switches.len())..].to_vec();
+        self.switches_seen = switches.len();
+        for s in new {
+            self.info(format!(
+                "plan {} applied: switch at law time {:.3} s{}",
+                s.seq,
+                s.switch_at_s,
+                if s.late {
+                    format!(" (arrived late, committed at {:.3} s)", s.committed_at_s)
+                } else {
+                    String::new()
+                }
+            ));
+        }
+        let mode = self.law.mode_at(t_law_s);
+        if mode == self.mode {
+            return;
+        }
+        self.info(format!(
+            "fleet mode {mode:?} from the plan at law time {t_law_s:.3} s"
+        ));
+        let offboard = self.offboard();
+        let r = match mode {
+            FleetMode::Hold => self.machine.on_operator(
+                self.now_s,
+                VehicleAction::Hold,
+                offboard,
+                &mut self.actions,
+            ),
+            // Only a vehicle the plan held comes back by itself: one held for a reason of its
+            // own (the pilot, the safety guard) stays held.
+            FleetMode::Fly if self.machine.hold_cause() == Some(HoldCause::Operator) => {
+                self.machine.on_operator(
+                    self.now_s,
+                    VehicleAction::Resume,
+                    offboard,
+                    &mut self.actions,
+                )
+            }
+            FleetMode::Fly => Ok(()),
+            FleetMode::Land => {
+                self.plan_land = true;
+                Ok(())
+            }
+        };
+        if let Err(why) = r {
+            self.info(format!(
+                "fleet mode {mode:?} not carried out: {} {why}",
+                self.name
+            ));
+        }
+        self.mode = mode;
+        self.apply();
+        self.sync_law(t_law_s);
     }
 
     fn step_law(&mut self, t_law_s: f64) {
@@ -641,10 +791,9 @@ impl Flight {
         // service does after a stall).
         let r = if dt_s <= 0.0 || dt_s > self.cfg.stale_after_s {
             self.emit(EventKind::Stall { interval_s: dt_s });
-            self.law.engage(t_law_s, self.meas, &self.plan)
+            self.law.engage(t_law_s, self.meas)
         } else {
-            self.law
-                .step(self.t_law_prev_s, dt_s, &self.plan, self.meas)
+            self.law.step(self.t_law_prev_s, dt_s, self.meas)
         };
         self.law_us
             .saturating_record(started.elapsed().as_micros().max(1) as u64);
@@ -749,13 +898,16 @@ impl Flight {
             }
             let asked = stop.load(Ordering::Relaxed);
             let timed_out = duration_s.is_some_and(|d| self.now_s >= d)
-                || land_at_law_s.is_some_and(|t| self.law_time_s() >= t);
+                || land_at_law_s.is_some_and(|t| self.law_time_s() >= t)
+                || self.plan_land;
             if asked == EXIT_NOW {
                 break Exit::LandingIncomplete;
             }
             if landing_since.is_none() && (asked == LAND || timed_out) {
                 landing_since = Some(Instant::now());
-                self.info(if timed_out {
+                self.info(if self.plan_land {
+                    "the fleet's plan says land: landing".into()
+                } else if timed_out {
                     "duration or landing time reached: landing".into()
                 } else {
                     "signal: landing (again to exit now)".into()
@@ -822,6 +974,7 @@ impl Flight {
             })
             .collect();
         let d = self.law.dropped();
+        let (switches, pd) = self.law.plan_record();
         AgentSummary {
             vehicle: self.name.clone(),
             fleet: self.fleet.clone(),
@@ -844,6 +997,23 @@ impl Flight {
                 stale: d.stale,
             },
             neighbours,
+            plans_applied: switches
+                .iter()
+                .map(|s| PlanSwitchSummary {
+                    seq: s.seq,
+                    switch_at_s: s.switch_at_s,
+                    committed_at_s: s.committed_at_s,
+                    late: s.late,
+                })
+                .collect(),
+            plans_dropped: PlansDroppedSummary {
+                undecodable: pd.undecodable,
+                other_fleet: pd.other_fleet,
+                old: pd.old,
+                wrong_len: pd.wrong_len,
+                refused: pd.refused,
+                ignored: self.law.plans_ignored(),
+            },
         }
     }
 }
@@ -854,6 +1024,7 @@ pub fn main(args: AgentArgs) -> anyhow::Result<Exit> {
     let cfg = Config::load(&args.config)
         .map_err(|e| anyhow::anyhow!("{}: {e}", args.config.display()))?;
     let j = vehicle_index(&cfg, &args.vehicle)?;
+    let (fleet_id, epoch_unix_s) = args.fleet_and_epoch(&cfg)?;
     check_id(&args.vehicle).map_err(|e| anyhow::anyhow!("--vehicle (its state key): {e}"))?;
     let n = cfg.vehicles.len();
     let max_age_s = args
@@ -863,7 +1034,8 @@ pub fn main(args: AgentArgs) -> anyhow::Result<Exit> {
     // agent steps only its own vehicle with it.
     let mut law = FormationLaw::new(cfg.graph.clone(), cfg.gains, cfg.models())?;
     law.set_observer(cfg.observer)?;
-    let plan = cfg.flight_plan()?;
+    // Every agent starts from the configuration's plan; the station's plan messages change it.
+    let plan = AgentPlan::new(&fleet_id, cfg.flight_plan()?)?;
     let endpoints = ZenohEndpoints {
         listen: args.listen.clone(),
         connect: args.connect.clone(),
@@ -884,13 +1056,13 @@ pub fn main(args: AgentArgs) -> anyhow::Result<Exit> {
             v.name,
             v.address,
             v.system_id,
-            args.epoch_unix_s,
-            unix_now_s() - args.epoch_unix_s
+            epoch_unix_s,
+            unix_now_s() - epoch_unix_s
         );
         let store = Arc::new(Store::new(n));
         let receive = tokio::spawn(link.clone().receive_loop(store.clone(), events.clone()));
         let heartbeat = tokio::spawn(link.clone().heartbeat_loop());
-        let (fleet, name) = (args.fleet.clone(), args.vehicle.clone());
+        let (fleet, name) = (fleet_id.clone(), args.vehicle.clone());
         let transport = tokio::task::spawn_blocking(move || {
             ZenohTransport::open(&fleet, &name, &endpoints)
         })
@@ -900,12 +1072,12 @@ pub fn main(args: AgentArgs) -> anyhow::Result<Exit> {
             "zenoh peer: listen {:?}, connect {:?}, key formation/{}/{}/state, neighbours older than {max_age_s} s are left out",
             args.listen,
             args.connect,
-            args.fleet,
+            fleet_id,
             args.vehicle
         );
         let clocks = Arc::new(Mutex::new(vec![ClockSeen::new(); n]));
-        let agent = Agent::new(
-            &args.fleet,
+        let mut agent = Agent::new(
+            &fleet_id,
             j,
             law,
             Measured {
@@ -914,6 +1086,7 @@ pub fn main(args: AgentArgs) -> anyhow::Result<Exit> {
             },
             max_age_s,
         )?;
+        agent.set_plan(plan);
         let law = LawSide { agent, vehicle: j };
         let neighbour_idx = law.neighbours();
         let timing = Timing {
@@ -926,11 +1099,11 @@ pub fn main(args: AgentArgs) -> anyhow::Result<Exit> {
             takeoff: cfg.takeoff,
         };
         let flight = Flight {
-            fleet: args.fleet.clone(),
+            fleet: fleet_id.clone(),
             j,
             name: args.vehicle.clone(),
             t0,
-            epoch_unix_s: args.epoch_unix_s,
+            epoch_unix_s,
             link,
             store,
             events: events.clone(),
@@ -938,7 +1111,9 @@ pub fn main(args: AgentArgs) -> anyhow::Result<Exit> {
             commands: CommandQueue::new(cfg.command_timeout_s, cfg.command_retries),
             guard: Guard::new(cfg.safety, 1),
             law,
-            plan,
+            mode: FleetMode::Fly,
+            switches_seen: 0,
+            plan_land: false,
             clocks,
             missing: vec![(false, 0, 0); neighbour_idx.len()],
             neighbour_idx,
