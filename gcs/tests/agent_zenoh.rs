@@ -1,11 +1,13 @@
 //! The Zenoh neighbour-state transport between sessions of one process over loopback TCP: peer
-//! mode, explicit endpoints, multicast scouting off. Each vehicle's state reaches the others
-//! intact and in order, paced messages all arrive (their one-way latency is printed), a
-//! session's own publications come back to it and the receiver's table drops them as its own,
-//! and an agent's session closed and reopened is heard again.
+//! mode, explicit endpoints, scouting off. Each vehicle's state reaches its neighbours intact
+//! and in order, paced messages all arrive (their one-way latency is printed), a session hears
+//! neither its own publications nor a non-neighbour's (the station hears those), an agent's
+//! session closed and reopened is heard again; and the same through a router (`gcs router`'s
+//! `ZenohRouter`) with every session a client of it.
 //!
 //! Then the lockstep flights of `agent_lockstep.rs` (`support/agent_run.rs`) over Zenoh, one
-//! session per agent and one for the station, a full mesh of explicit loopback endpoints:
+//! session per agent (subscribed to its neighbours and the plan) and one for the station, a
+//! full mesh of explicit loopback endpoints:
 //! without degradation the flight is the in-memory bus's to the bit; agent 0's inbound 20 ms
 //! late and 10 % lost (degraded on arrival, in law time, as the in-memory bus does) still
 //! converges; plan changes, a late plan, an agent and the station killed and restarted.
@@ -22,7 +24,10 @@ use agent_run::{fly_run, late_and_lossy, settled_error_m, MemoryNet, Net, Run, S
 use gcs::agent::neighbours::Neighbours;
 use gcs::agent::plan::{FleetMode, PlanMsg, PLAN_MAGIC};
 use gcs::agent::state::LawState;
-use gcs::agent::transport::{Inbound, StateTransport, ZenohEndpoints, ZenohTransport};
+use gcs::agent::transport::{
+    Inbound, StateTransport, ZenohEndpoints, ZenohMode, ZenohRouter, ZenohTransport,
+    NEIGHBOUR_SAMPLES,
+};
 use gcs::law::ReferenceKind;
 use nalgebra::Vector3;
 
@@ -82,14 +87,15 @@ fn states_travel_between_peer_sessions_over_loopback() {
     let port = free_port();
     let listen = ZenohEndpoints {
         listen: vec![format!("tcp/127.0.0.1:{port}")],
-        connect: vec![],
+        ..ZenohEndpoints::default()
     };
     let connect = ZenohEndpoints {
-        listen: vec![],
         connect: vec![format!("tcp/127.0.0.1:{port}")],
+        ..ZenohEndpoints::default()
     };
-    let mut a = ZenohTransport::open("zt", "uav1", &listen).unwrap();
-    let mut b = ZenohTransport::open("zt", "uav2", &connect).unwrap();
+    let names = |v: &[&str]| v.iter().map(|s| s.to_string()).collect::<Vec<_>>();
+    let mut a = ZenohTransport::open("zt", "uav1", &names(&["uav2"]), &listen).unwrap();
+    let mut b = ZenohTransport::open("zt", "uav2", &names(&["uav1"]), &connect).unwrap();
     // Vehicle 0 (a) and 1 (b) are neighbours.
     let mut at_a = Neighbours::new("zt", 0, vec![1], 1.0).unwrap();
     let mut at_b = Neighbours::new("zt", 1, vec![0], 1.0).unwrap();
@@ -97,21 +103,22 @@ fn states_travel_between_peer_sessions_over_loopback() {
     exchange_until_heard(&mut b, 1, &mut a, &mut at_a, 0, &mut seq_b);
     exchange_until_heard(&mut a, 0, &mut b, &mut at_b, 0, &mut seq_a);
 
-    // Once connected, a burst arrives whole, in order, bit for bit (after what a has so far:
-    // its own echoes among them).
+    // Once connected, a burst of a subscriber's ring arrives whole, in order, bit for bit
+    // (after what a has so far); more than that between two polls, and the oldest go.
     std::thread::sleep(Duration::from_millis(100));
     a.poll(&mut |_| {});
-    let mut got = Vec::new();
-    for _ in 0..50 {
+    let burst = NEIGHBOUR_SAMPLES as u64;
+    for _ in 0..burst {
         seq_b += 1;
         b.publish(&state(1, seq_b)).unwrap();
     }
+    let mut got = Vec::new();
     let deadline = Instant::now() + Duration::from_secs(5);
-    while got.len() < 50 && Instant::now() < deadline {
+    while (got.len() as u64) < burst && Instant::now() < deadline {
         a.poll(&mut |bytes| got.push(LawState::decode(bytes).unwrap()));
         std::thread::sleep(Duration::from_millis(5));
     }
-    let want: Vec<_> = (seq_b - 49..=seq_b).map(|s| state(1, s)).collect();
+    let want: Vec<_> = (seq_b - burst + 1..=seq_b).map(|s| state(1, s)).collect();
     assert_eq!(got, want);
 
     // Paced at about 100 Hz for a second: every message arrives, and its one-way latency (the
@@ -151,18 +158,59 @@ fn states_travel_between_peer_sessions_over_loopback() {
         latency_us[49], latency_us[98]
     );
 
-    // The subscriber is on the fleet's keys, its own included: the table drops those.
-    seq_a += 1;
-    a.publish(&state(0, seq_a)).unwrap();
+    // The subscriptions are on the neighbours' keys: a hears neither itself nor uav3, which is
+    // connected to it and heard by a station connected to both.
+    let port_c = free_port();
+    let mut c = ZenohTransport::open(
+        "zt",
+        "uav3",
+        &names(&["uav2"]),
+        &ZenohEndpoints {
+            listen: vec![format!("tcp/127.0.0.1:{port_c}")],
+            connect: vec![format!("tcp/127.0.0.1:{port}")],
+            ..ZenohEndpoints::default()
+        },
+    )
+    .unwrap();
+    let mut station = ZenohTransport::open_station(
+        "zt",
+        &ZenohEndpoints {
+            connect: vec![
+                format!("tcp/127.0.0.1:{port}"),
+                format!("tcp/127.0.0.1:{port_c}"),
+            ],
+            ..ZenohEndpoints::default()
+        },
+    )
+    .unwrap();
+    let mut at_station = Neighbours::new("zt", 1000, vec![2], 1.0).unwrap();
+    let mut seq_c = 0;
+    exchange_until_heard(&mut c, 2, &mut station, &mut at_station, 0, &mut seq_c);
+    for _ in 0..10 {
+        seq_a += 1;
+        a.publish(&state(0, seq_a)).unwrap();
+        seq_c += 1;
+        c.publish(&state(2, seq_c)).unwrap();
+        std::thread::sleep(Duration::from_millis(10));
+    }
     std::thread::sleep(Duration::from_millis(100));
-    a.poll(&mut |bytes| {
-        at_a.receive_bytes(bytes);
+    let mut heard_at_a = Vec::new();
+    a.poll(&mut |bytes| heard_at_a.push(LawState::decode(bytes).unwrap().vehicle));
+    assert!(
+        heard_at_a.iter().all(|&v| v == 1),
+        "a heard vehicles {heard_at_a:?}, its neighbour 1 only expected"
+    );
+    let mut heard_at_station = 0;
+    station.poll(&mut |bytes| {
+        heard_at_station += usize::from(LawState::decode(bytes).unwrap().vehicle == 2)
     });
-    assert!(at_a.dropped().own >= 1, "{:?}", at_a.dropped());
+    assert_eq!(heard_at_station, 10, "the station hears every vehicle");
+    c.close().unwrap();
+    station.close().unwrap();
 
     // b goes away and comes back on a new session: a hears it again.
     b.close().unwrap();
-    let mut b = ZenohTransport::open("zt", "uav2", &connect).unwrap();
+    let mut b = ZenohTransport::open("zt", "uav2", &names(&["uav1"]), &connect).unwrap();
     let mut again = Neighbours::new("zt", 0, vec![1], 1.0).unwrap();
     exchange_until_heard(&mut b, 1, &mut a, &mut again, 0, &mut seq_b);
     b.close().unwrap();
@@ -294,6 +342,16 @@ impl StateTransport for Degraded {
     }
 }
 
+/// The graph neighbours of vehicle `j` of the flights (Table I's graph).
+fn graph_neighbours(j: usize) -> Vec<usize> {
+    agent_run::formation_law()
+        .graph()
+        .neighbours(j)
+        .iter()
+        .map(|&(k, _)| k)
+        .collect()
+}
+
 /// Zenoh sessions in this process: each listens on its own loopback port and connects to every
 /// live one opened before it (a full mesh, nothing left to scouting).
 #[derive(Default)]
@@ -313,10 +371,20 @@ impl Net for ZenohNet {
         let endpoints = ZenohEndpoints {
             listen: vec![listen.clone()],
             connect: self.live.iter().map(|(e, _)| e.clone()).collect(),
+            ..ZenohEndpoints::default()
         };
         let (zenoh, id) = match vehicle {
             Some(j) => (
-                ZenohTransport::open("paper", &format!("uav{}", j + 1), &endpoints).unwrap(),
+                ZenohTransport::open(
+                    "paper",
+                    &format!("uav{}", j + 1),
+                    &graph_neighbours(j)
+                        .iter()
+                        .map(|k| format!("uav{}", k + 1))
+                        .collect::<Vec<_>>(),
+                    &endpoints,
+                )
+                .unwrap(),
                 j as u16,
             ),
             None => (
@@ -382,7 +450,15 @@ impl Net for ZenohNet {
             for t in transports {
                 t.pump();
                 let g = t.inner.lock().unwrap();
-                all &= ids.iter().all(|id| *id == t.id || g.probes.contains(id));
+                // An agent hears its neighbours and the station; the station hears everyone.
+                let hears = |id: u16| {
+                    t.id == STATION_ID
+                        || id == STATION_ID
+                        || graph_neighbours(t.id as usize).contains(&(id as usize))
+                };
+                all &= ids
+                    .iter()
+                    .all(|&id| id == t.id || !hears(id) || g.probes.contains(&id));
             }
             if all {
                 // Probes leave nothing behind: only states and plans are queued.
@@ -480,4 +556,91 @@ fn over_zenoh_the_station_killed_mid_flight_changes_nothing_and_a_new_one_shows_
         &mut zn,
     );
     assert_eq!(zn.timeouts, 0);
+}
+
+/// The router deployment: a router (`gcs router`'s) and every session a client of it: each
+/// agent's state reaches its neighbours and the station, the station's plan every agent, and a
+/// non-neighbour's state nobody but the station.
+#[test]
+fn through_a_router_client_sessions_hear_their_neighbours_and_the_plan() {
+    let port = free_port();
+    let router = ZenohRouter::open(&[format!("tcp/127.0.0.1:{port}")], &[]).unwrap();
+    let client = ZenohEndpoints {
+        mode: ZenohMode::Client,
+        connect: vec![format!("tcp/127.0.0.1:{port}")],
+        ..ZenohEndpoints::default()
+    };
+    let name = |k: usize| format!("uav{}", k + 1);
+    // A path 0 - 1 - 2: 0 and 2 are not neighbours.
+    let hears = [vec![1], vec![0, 2], vec![1]];
+    let mut agents: Vec<ZenohTransport> = (0..3)
+        .map(|j| {
+            let ns: Vec<String> = hears[j].iter().map(|&k| name(k)).collect();
+            ZenohTransport::open("zr", &name(j), &ns, &client).unwrap()
+        })
+        .collect();
+    let mut station = ZenohTransport::open_station("zr", &client).unwrap();
+    let plan = PlanMsg {
+        fleet: "zr".into(),
+        seq: 1,
+        switch_at_s: 0.0,
+        transition_s: 0.0,
+        sent_unix_ns: 0,
+        mode: FleetMode::Fly,
+        reference: ReferenceKind::Hold,
+        offsets_m: vec![Vector3::zeros(); 3],
+        gains: None,
+    };
+    // Publish a round, poll, until every session has heard what it subscribes to (routes are
+    // declared through the router a moment after each session opens).
+    let start = Instant::now();
+    let mut heard: Vec<HashSet<u16>> = vec![HashSet::new(); 3];
+    let mut plans = [0u32; 3];
+    let mut at_station: HashSet<u16> = HashSet::new();
+    let mut seq = 0;
+    loop {
+        seq += 1;
+        for (j, a) in agents.iter_mut().enumerate() {
+            a.publish(&LawState {
+                fleet: "zr".into(),
+                ..state(j as u16, seq)
+            })
+            .unwrap();
+        }
+        station.publish_plan(&plan).unwrap();
+        std::thread::sleep(Duration::from_millis(20));
+        for (j, a) in agents.iter_mut().enumerate() {
+            a.poll(&mut |b| match LawState::decode(b) {
+                Ok(m) => {
+                    heard[j].insert(m.vehicle);
+                }
+                Err(_) => {
+                    assert_eq!(PlanMsg::decode(b).unwrap(), plan);
+                    plans[j] += 1;
+                }
+            });
+        }
+        station.poll(&mut |b| {
+            at_station.insert(LawState::decode(b).unwrap().vehicle);
+        });
+        let neighbours_heard =
+            (0..3).all(|j| hears[j].iter().all(|&k| heard[j].contains(&(k as u16))));
+        if neighbours_heard && plans.iter().all(|&p| p > 0) && at_station.len() == 3 {
+            break;
+        }
+        assert!(
+            start.elapsed() < BUDGET,
+            "through the router in {BUDGET:?}: agents heard {heard:?}, plans {plans:?}, \
+             the station {at_station:?}"
+        );
+    }
+    for j in 0..3 {
+        let want: HashSet<u16> = hears[j].iter().map(|&k| k as u16).collect();
+        assert_eq!(heard[j], want, "agent {j} hears its neighbours only");
+    }
+    for a in agents {
+        a.close().unwrap();
+    }
+    station.close().unwrap();
+    router.close().unwrap();
 }

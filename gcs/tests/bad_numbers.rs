@@ -223,6 +223,9 @@ fn validate(args: &[String]) -> Result<(), String> {
         Command::Gains(_) => Ok(()),
         #[cfg(feature = "zenoh")]
         Command::Agent(a) => a.validate().map_err(|e| e.to_string()),
+        // `gcs router` takes endpoints only: no number to check.
+        #[cfg(feature = "zenoh")]
+        Command::Router(_) => Ok(()),
     }
 }
 
@@ -262,6 +265,7 @@ fn every_numeric_cli_option_refuses_bad_numbers_by_name() {
             "vehicle",
             "listen",
             "connect",
+            "zenoh-mode",
             "fleet",
             "stats-json",
         ],

@@ -1,8 +1,8 @@
 //! The neighbour-state transport: how a vehicle's law state reaches its neighbours, and the
 //! operator's station's plans reach every vehicle (docs/design.md §16.5). One trait, two
 //! implementations: [`MemoryBus`] for lockstep tests (delivery after a delay in law time,
-//! seeded loss, per receiver), and `ZenohTransport` (peer mode, explicit endpoints, no
-//! multicast scouting; cargo feature `zenoh`) for processes.
+//! seeded loss, per receiver), and `ZenohTransport` (peer or client mode, explicit endpoints,
+//! no scouting, a subscription per neighbour; cargo feature `zenoh`) for processes.
 //!
 //! The transport moves bytes; decoding, the fleet, neighbour and freshness checks are the
 //! receiver's ([`super::neighbours::Neighbours`]), so that both implementations are judged by
@@ -195,38 +195,71 @@ impl StateTransport for MemoryTransport {
 }
 
 #[cfg(feature = "zenoh")]
-/// Where a Zenoh peer listens and whom it connects to. Peer mode with multicast scouting off:
-/// every endpoint is explicit (`tcp/127.0.0.1:7447`), so nothing depends on the network
-/// allowing multicast; a real deployment connects every agent to a router (`zenohd`) instead.
+/// How a session joins the Zenoh network (docs/design.md §16.7): `Peer`, the default, talks to
+/// the sessions it listens for or connects to directly (on one machine, explicit loopback
+/// endpoints); `Client` talks only to the router it connects to (`gcs router`, or `zenohd`),
+/// which forwards each publication to the sessions subscribed to its key.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, clap::ValueEnum)]
+pub enum ZenohMode {
+    #[default]
+    Peer,
+    Client,
+}
+
+#[cfg(feature = "zenoh")]
+impl ZenohMode {
+    /// The name Zenoh's configuration gives the mode.
+    pub fn name(self) -> &'static str {
+        match self {
+            ZenohMode::Peer => "peer",
+            ZenohMode::Client => "client",
+        }
+    }
+}
+
+#[cfg(feature = "zenoh")]
+/// Where a Zenoh session listens and whom it connects to, and in which mode. Multicast and
+/// gossip scouting are off: every connection is one given here (`tcp/127.0.0.1:7447`), so
+/// nothing depends on the network allowing multicast and no peer connects to peers it was told
+/// of by others (gossip made a full mesh of every pair whatever the endpoints said).
 #[derive(Debug, Clone, Default, PartialEq, Eq)]
 pub struct ZenohEndpoints {
+    pub mode: ZenohMode,
     pub listen: Vec<String>,
     pub connect: Vec<String>,
 }
 
 #[cfg(feature = "zenoh")]
-/// A vehicle's Zenoh session: one publisher on its own key, one subscriber on the fleet's
-/// states and one on its plan; or the station's: a publisher on the plan key and a subscriber
-/// on the fleet's states.
+/// A vehicle's Zenoh session: one publisher on its own key, one subscriber on each neighbour's
+/// state key and one on its plan; or the station's: a publisher on the plan key and a
+/// subscriber on the fleet's states.
 pub struct ZenohTransport {
     session: zenoh::Session,
     /// The vehicle's state key (none for the station).
     publisher: Option<zenoh::pubsub::Publisher<'static>>,
     /// The plan key (the station only).
     plan_publisher: Option<zenoh::pubsub::Publisher<'static>>,
-    /// Ring channels, not FIFOs: a session delivers its own publications to its own
-    /// subscriber, and a full FIFO would make a publication wait for the very thread that
-    /// drains it (four of sixteen `gcs agent`s hung so, docs/design.md §17.5); a ring drops its
-    /// oldest samples instead, and the neighbour table keeps only the newest anyway.
+    /// Ring channels, not FIFOs: a full FIFO makes the session's thread that delivers into it
+    /// wait for the thread that drains it (four of sixteen `gcs agent`s hung so when every
+    /// session still heard its own publications, docs/design.md §17.5); a ring drops its oldest
+    /// samples instead, and the neighbour table keeps only the newest anyway.
     subscribers:
         Vec<zenoh::pubsub::Subscriber<zenoh::handlers::RingChannelHandler<zenoh::sample::Sample>>>,
     buf: Vec<u8>,
 }
 
-/// Samples a subscriber holds between polls: 256, as Zenoh's default FIFO, sixteen ticks
-/// of a 16-vehicle fleet's states at one message per vehicle and tick.
+/// Samples a subscriber holds between polls. A vehicle's subscriber hears one neighbour (one
+/// state a tick), so 16 is sixteen ticks of it; the station's hears the whole fleet, 256 as
+/// Zenoh's default FIFO (a tick of a 256-vehicle fleet).
 #[cfg(feature = "zenoh")]
-const SUBSCRIBER_SAMPLES: usize = 256;
+pub const NEIGHBOUR_SAMPLES: usize = 16;
+#[cfg(feature = "zenoh")]
+const FLEET_SAMPLES: usize = 256;
+
+/// A link's batch, bytes (Zenoh's default is 65 535, allocated per link and direction): a law
+/// state is about 100 bytes and a plan a few hundred; larger messages are fragmented.
+#[cfg(feature = "zenoh")]
+const BATCH_BYTES: u16 = 8192;
 
 #[cfg(feature = "zenoh")]
 fn zerr(e: impl std::fmt::Display) -> TransportError {
@@ -234,71 +267,131 @@ fn zerr(e: impl std::fmt::Display) -> TransportError {
 }
 
 #[cfg(feature = "zenoh")]
+/// The configuration of every session `gcs` opens: `mode` as given ("router" for
+/// `gcs router`), multicast and gossip scouting off, the endpoints, smaller batches.
+fn zenoh_config(
+    mode: &str,
+    listen: &[String],
+    connect: &[String],
+) -> Result<zenoh::Config, TransportError> {
+    let mut config = zenoh::Config::default();
+    let json = |v: &[String]| serde_json::to_string(v).expect("strings serialise");
+    for (key, value) in [
+        ("mode", format!("\"{mode}\"")),
+        ("scouting/multicast/enabled", "false".to_string()),
+        ("scouting/gossip/enabled", "false".to_string()),
+        ("listen/endpoints", json(listen)),
+        ("connect/endpoints", json(connect)),
+        ("transport/link/tx/batch_size", BATCH_BYTES.to_string()),
+        ("transport/link/rx/buffer_size", BATCH_BYTES.to_string()),
+    ] {
+        config.insert_json5(key, &value).map_err(zerr)?;
+    }
+    Ok(config)
+}
+
+#[cfg(feature = "zenoh")]
 impl ZenohTransport {
-    /// Opens a peer session and declares the publisher on `formation/<fleet>/<vehicle>/state`
-    /// and the subscribers on `formation/<fleet>/*/state` and `formation/<fleet>/plan`.
-    /// Blocking (Zenoh's `wait`): call it from a plain thread or a multi-threaded tokio
-    /// runtime's blocking section.
+    /// Opens a vehicle's session and declares the publisher on
+    /// `formation/<fleet>/<vehicle>/state` and one subscriber on
+    /// `formation/<fleet>/<k>/state` for each `k` of `neighbours` (vehicle names), and one on
+    /// `formation/<fleet>/plan`: a vehicle hears its neighbours and the plan, not the fleet,
+    /// and not its own publications. Blocking (Zenoh's `wait`): call it from a plain thread or
+    /// a multi-threaded tokio runtime's blocking section.
     pub fn open(
         fleet: &str,
         vehicle: &str,
+        neighbours: &[String],
         endpoints: &ZenohEndpoints,
     ) -> Result<Self, TransportError> {
         use zenoh::Wait;
         let own_key = state::state_key(fleet, vehicle)?;
-        let plan_key = super::plan::plan_key(fleet)?;
-        let mut t = Self::session(fleet, endpoints)?;
+        let mut keys = vec![super::plan::plan_key(fleet)?];
+        for k in neighbours {
+            keys.push(state::state_key(fleet, k)?);
+        }
+        let mut t = Self::session(endpoints)?;
         t.publisher = Some(t.session.declare_publisher(own_key).wait().map_err(zerr)?);
-        let plans = t
-            .session
-            .declare_subscriber(plan_key)
-            .with(zenoh::handlers::RingChannel::new(SUBSCRIBER_SAMPLES))
-            .wait()
-            .map_err(zerr)?;
-        t.subscribers.push(plans);
+        for key in keys {
+            t.subscribe(key, NEIGHBOUR_SAMPLES)?;
+        }
         Ok(t)
     }
 
     /// Opens the operator's station's session: a publisher on `formation/<fleet>/plan` and a
-    /// subscriber on every vehicle's state. Blocking, as [`Self::open`].
+    /// subscriber on every vehicle's state, `formation/<fleet>/*/state`. Blocking, as
+    /// [`Self::open`].
     pub fn open_station(fleet: &str, endpoints: &ZenohEndpoints) -> Result<Self, TransportError> {
         use zenoh::Wait;
         let plan_key = super::plan::plan_key(fleet)?;
-        let mut t = Self::session(fleet, endpoints)?;
+        let fleet_key = state::fleet_states_key(fleet)?;
+        let mut t = Self::session(endpoints)?;
         t.plan_publisher = Some(t.session.declare_publisher(plan_key).wait().map_err(zerr)?);
+        t.subscribe(fleet_key, FLEET_SAMPLES)?;
         Ok(t)
     }
 
-    /// A peer session subscribed to the fleet's states.
-    fn session(fleet: &str, endpoints: &ZenohEndpoints) -> Result<Self, TransportError> {
+    /// A session without publishers or subscribers yet.
+    fn session(endpoints: &ZenohEndpoints) -> Result<Self, TransportError> {
         use zenoh::Wait;
-        let fleet_key = state::fleet_states_key(fleet)?;
-        let mut config = zenoh::Config::default();
-        let json = |v: &[String]| serde_json::to_string(v).expect("strings serialise");
-        for (key, value) in [
-            ("mode", "\"peer\"".to_string()),
-            ("scouting/multicast/enabled", "false".to_string()),
-            ("listen/endpoints", json(&endpoints.listen)),
-            ("connect/endpoints", json(&endpoints.connect)),
-        ] {
-            config.insert_json5(key, &value).map_err(zerr)?;
-        }
+        let config = zenoh_config(endpoints.mode.name(), &endpoints.listen, &endpoints.connect)?;
         let session = zenoh::open(config).wait().map_err(zerr)?;
-        let subscriber = session
-            .declare_subscriber(fleet_key)
-            .with(zenoh::handlers::RingChannel::new(SUBSCRIBER_SAMPLES))
-            .wait()
-            .map_err(zerr)?;
         Ok(Self {
             session,
             publisher: None,
             plan_publisher: None,
-            subscribers: vec![subscriber],
+            subscribers: Vec::new(),
             buf: Vec::new(),
         })
     }
 
+    /// Adds a subscriber on `key` holding `samples` between polls; only other sessions'
+    /// publications (the station hears no plan of its own).
+    fn subscribe(&mut self, key: String, samples: usize) -> Result<(), TransportError> {
+        use zenoh::Wait;
+        let s = self
+            .session
+            .declare_subscriber(key)
+            .allowed_origin(zenoh::sample::Locality::Remote)
+            .with(zenoh::handlers::RingChannel::new(samples))
+            .wait()
+            .map_err(zerr)?;
+        self.subscribers.push(s);
+        Ok(())
+    }
+
     /// Closes the session (its sockets and tasks).
+    pub fn close(self) -> Result<(), TransportError> {
+        use zenoh::Wait;
+        self.session.close().wait().map_err(zerr)
+    }
+}
+
+#[cfg(feature = "zenoh")]
+/// A Zenoh router in this process (`gcs router`, what `zenohd` does): it forwards each
+/// publication of its clients and peers to the sessions subscribed to its key.
+pub struct ZenohRouter {
+    session: zenoh::Session,
+}
+
+#[cfg(feature = "zenoh")]
+impl ZenohRouter {
+    /// Opens a router listening on `listen` and connected to the routers of `connect`
+    /// (`tcp/IP:PORT` each). Blocking, as [`ZenohTransport::open`].
+    pub fn open(listen: &[String], connect: &[String]) -> Result<Self, TransportError> {
+        use zenoh::Wait;
+        let session = zenoh::open(zenoh_config("router", listen, connect)?)
+            .wait()
+            .map_err(zerr)?;
+        Ok(Self { session })
+    }
+
+    /// The router's Zenoh id (in its log line).
+    pub fn id(&self) -> String {
+        self.session.zid().to_string()
+    }
+
+    /// Closes the router (its clients lose their connection).
     pub fn close(self) -> Result<(), TransportError> {
         use zenoh::Wait;
         self.session.close().wait().map_err(zerr)

@@ -27,7 +27,9 @@ use serde::Serialize;
 use super::{check, Exit, DURATION, LAND_TIMEOUT};
 use crate::agent::state::{check_id, LawState};
 use crate::agent::step::{Agent, AgentError};
-use crate::agent::transport::{StateTransport, TransportError, ZenohEndpoints, ZenohTransport};
+use crate::agent::transport::{
+    StateTransport, TransportError, ZenohEndpoints, ZenohMode, ZenohTransport,
+};
 use crate::law::{FormationLaw, LawError, Measurement, Quat};
 use crate::plan::FlightPlan;
 use crate::service::commands::{command_message, CommandQueue};
@@ -63,12 +65,20 @@ pub struct AgentArgs {
     /// tick. Before the epoch the vehicle waits, armed in OFFBOARD on hover setpoints.
     #[arg(long, value_name = "S")]
     pub epoch_unix_s: f64,
-    /// A Zenoh endpoint this agent listens on, `tcp/IP:PORT` (repeatable). Peer mode without
-    /// multicast scouting: every agent must listen or connect explicitly.
+    /// How the Zenoh session joins: `peer` talks directly to the agents it listens for or
+    /// connects to (no scouting: every connection is explicit); `client` talks only to the
+    /// router it connects to (`gcs router --listen tcp/IP:PORT`, or `zenohd`), which forwards
+    /// each state to the agents subscribed to it. A client listens on nothing.
+    #[arg(long, value_enum, default_value_t = ZenohMode::Peer, value_name = "MODE")]
+    pub zenoh_mode: ZenohMode,
+    /// A Zenoh endpoint this agent listens on, `tcp/IP:PORT` (repeatable; peer mode only).
+    /// Without scouting every agent must listen or connect explicitly.
     #[arg(long, value_name = "ENDPOINT")]
     pub listen: Vec<String>,
-    /// A Zenoh endpoint to connect to, `tcp/IP:PORT`: another agent's `--listen` (repeatable;
-    /// a router, `zenohd`, would be one too, untested).
+    /// A Zenoh endpoint to connect to, `tcp/IP:PORT`: a neighbour's `--listen` in peer mode,
+    /// the router's in client mode (repeatable). An agent hears only its neighbours' states
+    /// and the plan, so in peer mode it needs a connection to each neighbour (either way) and
+    /// to the station.
     #[arg(long, value_name = "ENDPOINT")]
     pub connect: Vec<String>,
     /// The fleet id of the keys, `formation/<fleet>/<vehicle>/state`: 1-32 of [A-Za-z0-9_-].
@@ -128,11 +138,20 @@ impl AgentArgs {
                 }
             }
         }
-        if self.listen.is_empty() && self.connect.is_empty() {
-            anyhow::bail!(
-                "no Zenoh endpoint: give --listen tcp/IP:PORT and/or --connect tcp/IP:PORT \
-                 (multicast scouting is off, so an agent without either hears nobody)"
-            );
+        match self.zenoh_mode {
+            ZenohMode::Peer if self.listen.is_empty() && self.connect.is_empty() => {
+                anyhow::bail!(
+                    "no Zenoh endpoint: give --listen tcp/IP:PORT and/or --connect tcp/IP:PORT \
+                     (scouting is off, so an agent without either hears nobody)"
+                )
+            }
+            ZenohMode::Client if self.connect.is_empty() || !self.listen.is_empty() => {
+                anyhow::bail!(
+                    "--zenoh-mode client: give the router as --connect tcp/IP:PORT and no \
+                     --listen (a client talks only to its router)"
+                )
+            }
+            _ => {}
         }
         Ok(())
     }
@@ -865,6 +884,7 @@ pub fn main(args: AgentArgs) -> anyhow::Result<Exit> {
     law.set_observer(cfg.observer)?;
     let plan = cfg.flight_plan()?;
     let endpoints = ZenohEndpoints {
+        mode: args.zenoh_mode,
         listen: args.listen.clone(),
         connect: args.connect.clone(),
     };
@@ -891,13 +911,20 @@ pub fn main(args: AgentArgs) -> anyhow::Result<Exit> {
         let receive = tokio::spawn(link.clone().receive_loop(store.clone(), events.clone()));
         let heartbeat = tokio::spawn(link.clone().heartbeat_loop());
         let (fleet, name) = (args.fleet.clone(), args.vehicle.clone());
+        let hears: Vec<String> = cfg
+            .graph
+            .neighbours(j)
+            .iter()
+            .map(|&(k, _)| cfg.vehicles[k].name.clone())
+            .collect();
         let transport = tokio::task::spawn_blocking(move || {
-            ZenohTransport::open(&fleet, &name, &endpoints)
+            ZenohTransport::open(&fleet, &name, &hears, &endpoints)
         })
         .await?
         .map_err(|e| anyhow::anyhow!("Zenoh session: {e}"))?;
         tracing::info!(
-            "zenoh peer: listen {:?}, connect {:?}, key formation/{}/{}/state, neighbours older than {max_age_s} s are left out",
+            "zenoh {}: listen {:?}, connect {:?}, key formation/{}/{}/state, neighbours older than {max_age_s} s are left out",
+            args.zenoh_mode.name(),
             args.listen,
             args.connect,
             args.fleet,

@@ -10,6 +10,8 @@ pub mod demo;
 pub mod gains;
 pub mod paper;
 pub mod replay;
+#[cfg(feature = "zenoh")]
+pub mod router;
 pub mod run;
 
 use std::net::SocketAddr;
@@ -38,7 +40,8 @@ use crate::service::Service;
         "1 it is refused (the key at fault and why are printed). `replay`: 0 stopped by Ctrl-C; 1 the ",
         "recording cannot be read or the API cannot listen. `agent`: 0 its ",
         "vehicle flew and is down; 1 an error; 2 a command-line error; 3 its vehicle was lost, ",
-        "failed or never flew; 4 the landing was not confirmed (timeout, or a second signal)."
+        "failed or never flew; 4 the landing was not confirmed (timeout, or a second signal). ",
+        "`router`: 0 stopped by SIGINT or SIGTERM; 1 it could not listen."
     )
 )]
 pub struct Cli {
@@ -68,6 +71,11 @@ pub enum Command {
     /// from a shared epoch. Absent from a build with `--no-default-features` (no Zenoh).
     #[cfg(feature = "zenoh")]
     Agent(agent::AgentArgs),
+    /// A Zenoh router for the decentralised mode's agents and station in client mode (what
+    /// `zenohd` does, in this process): `gcs router --listen tcp/IP:PORT`. Absent from a build
+    /// with `--no-default-features`.
+    #[cfg(feature = "zenoh")]
+    Router(router::RouterArgs),
 }
 
 /// How a flight ended, as the process's exit status.
@@ -96,6 +104,8 @@ pub fn main() -> std::process::ExitCode {
         Command::Replay(args) => replay::main(args),
         #[cfg(feature = "zenoh")]
         Command::Agent(args) => agent::main(args),
+        #[cfg(feature = "zenoh")]
+        Command::Router(args) => router::main(args),
     };
     match result {
         Ok(exit) => std::process::ExitCode::from(exit as u8),
