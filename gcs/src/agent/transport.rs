@@ -266,6 +266,29 @@ fn zerr(e: impl std::fmt::Display) -> TransportError {
     TransportError::Zenoh(e.to_string())
 }
 
+/// Zenoh's thread pools when `ZENOH_RUNTIME` is not set: its five runtimes (app, acceptor, tx,
+/// rx with two workers, net) handed over to one runtime of one worker. A session of `gcs` moves
+/// about a hundred small messages a second; with six threads each message crossed two or three
+/// of them, and the context switches were most of an agent's CPU (docs/design.md §17.5: 2.0 %
+/// of a core per agent at N = 16 with six threads, 1.2 % with one).
+#[cfg(feature = "zenoh")]
+pub const ZENOH_RUNTIME_DEFAULT: &str =
+    "(app: (worker_threads: 1), acc: (handover: app), tx: (handover: app), rx: (handover: app), net: (handover: app))";
+
+/// Sets `ZENOH_RUNTIME` to [`ZENOH_RUNTIME_DEFAULT`] unless the environment has it, once, before
+/// the first session: Zenoh reads it when it starts its first runtime. Setting the environment
+/// races only with C code reading it on another thread at that instant (Rust's own readers take
+/// std's lock); `gcs` opens its first session before any other thread of its own reads it.
+#[cfg(feature = "zenoh")]
+fn zenoh_runtime_default() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        if std::env::var_os("ZENOH_RUNTIME").is_none() {
+            std::env::set_var("ZENOH_RUNTIME", ZENOH_RUNTIME_DEFAULT);
+        }
+    });
+}
+
 #[cfg(feature = "zenoh")]
 /// The configuration of every session `gcs` opens: `mode` as given ("router" for
 /// `gcs router`), multicast and gossip scouting off, the endpoints, smaller batches.
@@ -274,6 +297,7 @@ fn zenoh_config(
     listen: &[String],
     connect: &[String],
 ) -> Result<zenoh::Config, TransportError> {
+    zenoh_runtime_default();
     let mut config = zenoh::Config::default();
     let json = |v: &[String]| serde_json::to_string(v).expect("strings serialise");
     for (key, value) in [
@@ -364,6 +388,20 @@ impl ZenohTransport {
     pub fn close(self) -> Result<(), TransportError> {
         use zenoh::Wait;
         self.session.close().wait().map_err(zerr)
+    }
+}
+
+/// The session is closed before the subscribers go: dropped first, a subscriber is forgotten by
+/// the session while its neighbours' states are still routed to it, and each such state was
+/// logged as an error ("Received Data for unknown expr_id") by every agent that exited before
+/// its neighbours.
+#[cfg(feature = "zenoh")]
+impl Drop for ZenohTransport {
+    fn drop(&mut self) {
+        use zenoh::Wait;
+        if !self.session.is_closed() {
+            let _ = self.session.close().wait();
+        }
     }
 }
 
