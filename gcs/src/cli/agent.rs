@@ -25,8 +25,9 @@ use nalgebra::Vector3;
 use serde::Serialize;
 
 use super::{check, Exit, DURATION, LAND_TIMEOUT};
+use crate::agent::clock::{ClockRefused, ClockSync};
 use crate::agent::plan::{AgentPlan, FleetMode, PlanDropped, Switch};
-use crate::agent::state::{check_id, LawState};
+use crate::agent::state::{check_id, ClockEcho, LawState};
 use crate::agent::step::{Agent, AgentError};
 use crate::agent::transport::{
     StateTransport, TransportError, ZenohEndpoints, ZenohMode, ZenohTransport,
@@ -102,6 +103,16 @@ pub struct AgentArgs {
     /// Longest the landing may take before the agent exits with status 4, s, in (0, 86400].
     #[arg(long, default_value_t = 60.0, value_name = "S")]
     pub land_timeout_s: f64,
+    /// Adds S to this machine's clock as the agent reads it, in [-10, 10]: a test of the clock
+    /// offset estimation (docs/design.md §17.2), which the agent's neighbours then measure and
+    /// the fleet corrects; 0 in a real flight.
+    #[arg(
+        long,
+        default_value_t = 0.0,
+        value_name = "S",
+        allow_hyphen_values = true
+    )]
+    pub clock_skew_s: f64,
     /// Write the run's figures (ticks, law step time, CPU, each neighbour's apparent clock
     /// offset plus latency and its missing spells) as JSON to FILE at the end.
     #[arg(long, value_name = "FILE")]
@@ -114,6 +125,8 @@ const EPOCH: Range = crate::service::config::EPOCH_UNIX_S;
 const DEFAULT_FLEET: &str = "fleet";
 /// Accepted `--neighbour-max-age-s`.
 const MAX_AGE: Range = Range::above(0.0, 60.0);
+/// Accepted `--clock-skew-s`: what a test needs, far less than any epoch.
+const CLOCK_SKEW: Range = Range::closed(-10.0, 10.0);
 /// Neighbour ages allowed by default, in ticks.
 const DEFAULT_MAX_AGE_TICKS: f64 = 5.0;
 
@@ -133,6 +146,7 @@ impl AgentArgs {
             check("--land-at-law-s", t, DURATION)?;
         }
         check("--land-timeout-s", self.land_timeout_s, LAND_TIMEOUT)?;
+        check("--clock-skew-s", self.clock_skew_s, CLOCK_SKEW)?;
         if let Some(f) = &self.fleet {
             check_id(f).map_err(|e| anyhow::anyhow!("--fleet: {e}"))?;
         }
@@ -252,29 +266,68 @@ impl ClockSeen {
     }
 }
 
-/// The transport as the agent uses it, with each received message's apparent clock offset
-/// plus latency noted per sender on the way (the agent's own table still does every check).
+/// The agent's clock: this machine's, shifted by `--clock-skew-s`, corrected by the clock
+/// offset estimation (`agent::clock`, docs/design.md §17.2). Law time and every timestamp the
+/// agent sends or takes are read from it.
+struct AgentClock {
+    skew_ns: i64,
+    sync: ClockSync,
+    /// Per vehicle of the formation: what its messages showed of offset plus latency.
+    seen: Vec<ClockSeen>,
+}
+
+impl AgentClock {
+    /// Now, corrected, ns since the UNIX epoch.
+    fn now_ns(&self) -> u64 {
+        let raw = (unix_now_ns() as i128 + self.skew_ns as i128).max(0) as u64;
+        self.sync.corrected_ns(raw)
+    }
+}
+
+fn lock(clock: &Mutex<AgentClock>) -> std::sync::MutexGuard<'_, AgentClock> {
+    clock.lock().unwrap_or_else(|p| p.into_inner())
+}
+
+/// The transport as the agent uses it: each outgoing state stamped by the agent's clock and
+/// carrying one neighbour's message echoed back; each received state's round trip taken by the
+/// clock offset estimation and its apparent offset plus latency noted per sender (the agent's
+/// own table still does every check).
 struct Measured<T> {
     inner: T,
-    seen: Arc<Mutex<Vec<ClockSeen>>>,
+    clock: Arc<Mutex<AgentClock>>,
 }
 
 impl<T: StateTransport> StateTransport for Measured<T> {
     fn publish(&mut self, msg: &LawState) -> Result<(), TransportError> {
-        self.inner.publish(msg)
+        let mut m = msg.clone();
+        {
+            let mut c = lock(&self.clock);
+            m.sent_unix_ns = c.now_ns();
+            m.echo = c
+                .sync
+                .next_echo()
+                .map(|(peer, peer_sent_ns, received_ns)| ClockEcho {
+                    peer,
+                    peer_sent_ns,
+                    received_ns,
+                });
+        }
+        self.inner.publish(&m)
     }
 
     fn poll(&mut self, sink: &mut dyn FnMut(&[u8])) {
-        let seen = &self.seen;
+        let clock = &self.clock;
         self.inner.poll(&mut |b| {
-            // Per message: one clock reading for the whole batch would come before the
-            // publication of a message that arrives while the batch is drained.
-            let recv_ns = unix_now_ns();
             if let Ok(m) = LawState::decode(b) {
-                let mut s = seen.lock().unwrap_or_else(|p| p.into_inner());
-                if let Some(c) = s.get_mut(m.vehicle as usize) {
-                    c.record(recv_ns, m.sent_unix_ns);
+                let mut c = lock(clock);
+                // Per message: one clock reading for the whole batch would come before the
+                // publication of a message that arrives while the batch is drained.
+                let recv_ns = c.now_ns();
+                if let Some(seen) = c.seen.get_mut(m.vehicle as usize) {
+                    seen.record(recv_ns, m.sent_unix_ns);
                 }
+                let echo = m.echo.map(|e| (e.peer, e.peer_sent_ns, e.received_ns));
+                c.sync.receive(m.vehicle, m.sent_unix_ns, echo, recv_ns);
             }
             sink(b);
         });
@@ -392,6 +445,11 @@ pub struct NeighbourSummary {
     pub apparent_offset_latency_min_ms: f64,
     /// Arrivals that came before their publication by this machine's clock.
     pub negative: u64,
+    /// Its corrected clock less ours, from the least-delayed of the last round trips, ms
+    /// (none: no round trip completed).
+    pub clock_offset_ms: Option<f64>,
+    /// That round trip's delay, ms.
+    pub clock_round_trip_ms: Option<f64>,
     /// Times it went missing (no fresh state) while this vehicle was in the law.
     pub missing_spells: u64,
     /// Missing at this vehicle's last tick in the law.
@@ -420,10 +478,34 @@ pub struct AgentSummary {
     pub law_errors: u64,
     pub dropped_states: DroppedSummary,
     pub neighbours: Vec<NeighbourSummary>,
+    /// What the clock offset estimation added to this machine's clock (after
+    /// `--clock-skew-s`), ms.
+    pub clock_correction_ms: f64,
+    /// Round trips measured, and refused by reason.
+    pub clock_samples: u64,
+    pub clock_refused: ClockRefusedSummary,
     /// The station's plans applied, in order (each at its switch law time).
     pub plans_applied: Vec<PlanSwitchSummary>,
     /// Plan messages not applied, by reason (`agent::plan::PlanDropped`).
     pub plans_dropped: PlansDroppedSummary,
+}
+
+/// Round trips the clock offset estimation refused (`agent::clock::ClockRefused`).
+#[derive(Debug, Clone, Serialize)]
+pub struct ClockRefusedSummary {
+    pub not_neighbour: u64,
+    pub delay: u64,
+    pub after_change: u64,
+}
+
+impl From<ClockRefused> for ClockRefusedSummary {
+    fn from(r: ClockRefused) -> Self {
+        Self {
+            not_neighbour: r.not_neighbour,
+            delay: r.delay,
+            after_change: r.after_change,
+        }
+    }
 }
 
 /// One plan applied (`agent::plan::Switch`).
@@ -491,7 +573,7 @@ struct Flight {
     switches_seen: usize,
     /// A plan said land: the run loop lands and exits as at `--land-at-law-s`.
     plan_land: bool,
-    clocks: Arc<Mutex<Vec<ClockSeen>>>,
+    clock: Arc<Mutex<AgentClock>>,
     neighbour_idx: Vec<usize>,
     /// Per neighbour slot: missing now, spells, ticks missing in the law.
     missing: Vec<(bool, u64, u64)>,
@@ -526,7 +608,7 @@ impl Flight {
     }
 
     fn law_time_s(&self) -> f64 {
-        unix_now_s() - self.epoch_unix_s
+        lock(&self.clock).now_ns() as f64 * 1e-9 - self.epoch_unix_s
     }
 
     /// As the service's tick: the heartbeat, believed, shows OFFBOARD.
@@ -676,6 +758,13 @@ impl Flight {
     /// One control tick.
     fn tick(&mut self) {
         self.ticks += 1;
+        {
+            // Stepped while out of the law, slewed in it: a law time that jumps mid-flight
+            // would jump the reference and the neighbours' carried ξ.
+            let mut c = lock(&self.clock);
+            let now_ns = c.now_ns();
+            c.sync.update(now_ns, self.in_law);
+        }
         let now = Instant::now();
         self.now_s = now.saturating_duration_since(self.t0).as_secs_f64();
         let t_law_s = self.law_time_s();
@@ -965,15 +1054,20 @@ impl Flight {
     }
 
     fn summary(&self) -> AgentSummary {
-        let clocks = self.clocks.lock().unwrap_or_else(|p| p.into_inner());
+        let clock = lock(&self.clock);
+        let estimates = clock.sync.estimates();
         let ms = |us: u64| us as f64 / 1e3;
         let neighbours = self
             .neighbour_idx
             .iter()
             .zip(&self.missing)
             .map(|(&k, m)| {
-                let c = &clocks[k];
+                let c = &clock.seen[k];
                 let h = &c.apparent_us;
+                let best = estimates
+                    .iter()
+                    .find(|(v, _)| *v as usize == k)
+                    .and_then(|(_, s)| *s);
                 NeighbourSummary {
                     name: self.cfg.vehicles[k].name.clone(),
                     messages: h.len() + c.negative,
@@ -986,6 +1080,8 @@ impl Flight {
                         c.min_us as f64 / 1e3
                     },
                     negative: c.negative,
+                    clock_offset_ms: best.map(|s| s.offset_ns as f64 * 1e-6),
+                    clock_round_trip_ms: best.map(|s| s.delay_ns as f64 * 1e-6),
                     missing_spells: m.1,
                     missing_when_last_in_law: m.0,
                     ticks_missing: m.2,
@@ -1025,6 +1121,9 @@ impl Flight {
                     late: s.late,
                 })
                 .collect(),
+            clock_correction_ms: clock.sync.correction_ns() * 1e-6,
+            clock_samples: clock.sync.samples(),
+            clock_refused: clock.sync.refused().into(),
             plans_dropped: PlansDroppedSummary {
                 undecodable: pd.undecodable,
                 other_fleet: pd.other_fleet,
@@ -1102,14 +1201,24 @@ pub fn main(args: AgentArgs) -> anyhow::Result<Exit> {
             fleet_id,
             args.vehicle
         );
-        let clocks = Arc::new(Mutex::new(vec![ClockSeen::new(); n]));
+        let neighbour_ids: Vec<u16> = cfg
+            .graph
+            .neighbours(j)
+            .iter()
+            .map(|&(k, _)| k as u16)
+            .collect();
+        let clock = Arc::new(Mutex::new(AgentClock {
+            skew_ns: (args.clock_skew_s * 1e9).round() as i64,
+            sync: ClockSync::new(j as u16, &neighbour_ids),
+            seen: vec![ClockSeen::new(); n],
+        }));
         let mut agent = Agent::new(
             &fleet_id,
             j,
             law,
             Measured {
                 inner: transport,
-                seen: clocks.clone(),
+                clock: clock.clone(),
             },
             max_age_s,
         )?;
@@ -1141,7 +1250,7 @@ pub fn main(args: AgentArgs) -> anyhow::Result<Exit> {
             mode: FleetMode::Fly,
             switches_seen: 0,
             plan_land: false,
-            clocks,
+            clock,
             missing: vec![(false, 0, 0); neighbour_idx.len()],
             neighbour_idx,
             meas: Measurement {
