@@ -143,7 +143,7 @@ pub fn main(args: RunArgs) -> anyhow::Result<Exit> {
 /// plans. Ctrl-C, SIGTERM or `--duration-s` stop the station only: the fleet flies on.
 #[cfg(feature = "zenoh")]
 fn station(config: Config, args: &RunArgs) -> anyhow::Result<Exit> {
-    use crate::agent::transport::{ZenohEndpoints, ZenohTransport};
+    use crate::agent::transport::{ZenohEndpoints, ZenohMode, ZenohTransport};
     use crate::service::station::StationService;
     let d = config
         .decentralised
@@ -164,7 +164,9 @@ fn station(config: Config, args: &RunArgs) -> anyhow::Result<Exit> {
     }
     let rt = tokio::runtime::Runtime::new().context("starting the async runtime")?;
     rt.block_on(async move {
+        // Peer mode: a peer also joins a router when its connect endpoint is the router's.
         let endpoints = ZenohEndpoints {
+            mode: ZenohMode::Peer,
             listen: d.listen.clone(),
             connect: d.connect.clone(),
         };
