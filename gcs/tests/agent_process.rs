@@ -24,9 +24,17 @@ use std::time::Duration;
 
 use processes::*;
 
+/// uav3's clock is 40 ms ahead (`--clock-skew-s`), as an unsynchronised companion computer's
+/// may be: the fleet's clock offset estimation brings every agent's corrected clock to within a
+/// millisecond of its neighbours' (docs/design.md §17.2), uav3's correction taking out most of it.
+const SKEWED: usize = 2;
+const SKEW_S: f64 = 0.04;
+
 #[test]
 fn four_agent_processes_fly_the_formation_and_land() {
-    let mut fleet = start_fleet("all", 35.0);
+    let mut extra = vec![Vec::new(); N];
+    extra[SKEWED] = vec!["--clock-skew-s".into(), SKEW_S.to_string()];
+    let mut fleet = start_fleet_args("all", 35.0, false, &extra);
     let (ends, steps) = fleet.finish(Duration::from_secs(100));
     let all = [0, 1, 2, 3];
     let (t_on, t_off) = flying_window(&steps, &all);
@@ -44,6 +52,7 @@ fn four_agent_processes_fly_the_formation_and_land() {
         "the formation had nothing to do: {start_error} m"
     );
     assert!(worst < 0.05, "{worst} m");
+    let mut corrections_ms = Vec::new();
     for (j, end) in ends.into_iter().enumerate() {
         let (status, summary) = end.unwrap();
         eprintln!("{}", figures(NAMES[j], &summary));
@@ -57,7 +66,34 @@ fn four_agent_processes_fly_the_formation_and_land() {
         for nb in summary["neighbours"].as_array().unwrap() {
             assert!(nb["messages"].as_u64().unwrap() > 1000, "{summary}");
             assert_eq!(nb["missing_when_last_in_law"], false, "{summary}");
+            // On one machine the round trip is well under a millisecond and so is the error
+            // it allows (half its asymmetry); what is left is the consensus still settling.
+            let offset_ms = nb["clock_offset_ms"].as_f64().unwrap();
+            assert!(offset_ms.abs() < 1.0, "{}: {summary}", NAMES[j]);
         }
+        assert!(
+            summary["clock_samples"].as_u64().unwrap() > 100,
+            "{summary}"
+        );
+        assert_eq!(summary["clock_refused"]["delay"], 0, "{summary}");
+        let correction_ms = summary["clock_correction_ms"].as_f64().unwrap();
+        corrections_ms.push(correction_ms);
+    }
+    // The fleet meets at a weighted mean of its clocks: uav3 moved back by most of its 40 ms,
+    // the others forward by the rest, and their corrected clocks agree.
+    eprintln!("clock corrections {corrections_ms:?} ms");
+    assert!(
+        corrections_ms[SKEWED] < -0.5 * SKEW_S * 1e3,
+        "{corrections_ms:?}"
+    );
+    for (j, c) in corrections_ms.iter().enumerate() {
+        let corrected_ms = c + if j == SKEWED { SKEW_S * 1e3 } else { 0.0 };
+        let reference_ms = corrections_ms[0];
+        assert!(
+            (corrected_ms - reference_ms).abs() < 1.5,
+            "{}: {corrections_ms:?}",
+            NAMES[j]
+        );
     }
     // Landed on the ground and disarmed, by the truth.
     let last = steps.last().unwrap();

@@ -38,6 +38,13 @@ pub trait StateTransport {
     /// Hands every message received since the last call to `sink`, oldest first, as bytes:
     /// law states and plans alike (the receiver tells them apart by their magic).
     fn poll(&mut self, sink: &mut dyn FnMut(&[u8]));
+    /// As [`Self::poll`], with each message's arrival time by this machine's clock (ns since
+    /// the UNIX epoch) where the transport knows it: a message taken in at a tick may have
+    /// arrived most of a tick earlier, and the clock offset estimation needs the arrival
+    /// (docs/design.md §17.2). `None`: the caller takes the time of the poll.
+    fn poll_timed(&mut self, sink: &mut dyn FnMut(&[u8], Option<u64>)) {
+        self.poll(&mut |b| sink(b, None));
+    }
     /// Publishes a plan on the fleet's plan key (the operator's station only).
     fn publish_plan(&mut self, msg: &PlanMsg) -> Result<(), TransportError> {
         let _ = msg;
@@ -239,13 +246,30 @@ pub struct ZenohTransport {
     publisher: Option<zenoh::pubsub::Publisher<'static>>,
     /// The plan key (the station only).
     plan_publisher: Option<zenoh::pubsub::Publisher<'static>>,
-    /// Ring channels, not FIFOs: a full FIFO makes the session's thread that delivers into it
-    /// wait for the thread that drains it (four of sixteen `gcs agent`s hung so when every
-    /// session still heard its own publications, docs/design.md §17.5); a ring drops its oldest
-    /// samples instead, and the neighbour table keeps only the newest anyway.
-    subscribers:
-        Vec<zenoh::pubsub::Subscriber<zenoh::handlers::RingChannelHandler<zenoh::sample::Sample>>>,
+    /// Each with its ring of received messages, filled on Zenoh's thread as they arrive.
+    subscribers: Vec<(zenoh::pubsub::Subscriber<()>, Arc<Mutex<Inbox>>)>,
     buf: Vec<u8>,
+}
+
+/// A subscriber's messages with their arrival times, oldest first. A ring, not a FIFO: a full
+/// FIFO makes the session's thread that delivers into it wait for the thread that drains it
+/// (four of sixteen `gcs agent`s hung so when every session still heard its own publications,
+/// docs/design.md §17.5); a ring drops its oldest messages instead, and the neighbour table
+/// keeps only the newest anyway.
+#[cfg(feature = "zenoh")]
+struct Inbox {
+    capacity: usize,
+    queue: VecDeque<(u64, Vec<u8>)>,
+}
+
+#[cfg(feature = "zenoh")]
+impl Inbox {
+    fn push(&mut self, arrived_ns: u64, bytes: Vec<u8>) {
+        if self.queue.len() == self.capacity {
+            self.queue.pop_front();
+        }
+        self.queue.push_back((arrived_ns, bytes));
+    }
 }
 
 /// Samples a subscriber holds between polls. A vehicle's subscriber hears one neighbour (one
@@ -370,17 +394,31 @@ impl ZenohTransport {
     }
 
     /// Adds a subscriber on `key` holding `samples` between polls; only other sessions'
-    /// publications (the station hears no plan of its own).
+    /// publications (the station hears no plan of its own). Each message is timed as Zenoh's
+    /// thread hands it over.
     fn subscribe(&mut self, key: String, samples: usize) -> Result<(), TransportError> {
         use zenoh::Wait;
+        let inbox = Arc::new(Mutex::new(Inbox {
+            capacity: samples.max(1),
+            queue: VecDeque::with_capacity(samples.max(1)),
+        }));
+        let into = inbox.clone();
         let s = self
             .session
             .declare_subscriber(key)
             .allowed_origin(zenoh::sample::Locality::Remote)
-            .with(zenoh::handlers::RingChannel::new(samples))
+            .callback(move |sample| {
+                let arrived_ns = std::time::SystemTime::now()
+                    .duration_since(std::time::UNIX_EPOCH)
+                    .map_or(0, |d| d.as_nanos() as u64);
+                let bytes = sample.payload().to_bytes().into_owned();
+                into.lock()
+                    .unwrap_or_else(|p| p.into_inner())
+                    .push(arrived_ns, bytes);
+            })
             .wait()
             .map_err(zerr)?;
-        self.subscribers.push(s);
+        self.subscribers.push((s, inbox));
         Ok(())
     }
 
@@ -449,9 +487,15 @@ impl StateTransport for ZenohTransport {
     }
 
     fn poll(&mut self, sink: &mut dyn FnMut(&[u8])) {
-        for s in &self.subscribers {
-            while let Ok(Some(sample)) = s.try_recv() {
-                sink(&sample.payload().to_bytes());
+        self.poll_timed(&mut |b, _| sink(b));
+    }
+
+    fn poll_timed(&mut self, sink: &mut dyn FnMut(&[u8], Option<u64>)) {
+        for (_, inbox) in &self.subscribers {
+            // Taken out whole so that Zenoh's thread never waits on the sink.
+            let taken = std::mem::take(&mut inbox.lock().unwrap_or_else(|p| p.into_inner()).queue);
+            for (arrived_ns, bytes) in &taken {
+                sink(bytes, Some(*arrived_ns));
             }
         }
     }

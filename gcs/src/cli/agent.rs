@@ -279,8 +279,13 @@ struct AgentClock {
 impl AgentClock {
     /// Now, corrected, ns since the UNIX epoch.
     fn now_ns(&self) -> u64 {
-        let raw = (unix_now_ns() as i128 + self.skew_ns as i128).max(0) as u64;
-        self.sync.corrected_ns(raw)
+        self.read(unix_now_ns())
+    }
+
+    /// This machine's clock reading `raw_ns` as the agent's clock reads it.
+    fn read(&self, raw_ns: u64) -> u64 {
+        let skewed = (raw_ns as i128 + self.skew_ns as i128).max(0) as u64;
+        self.sync.corrected_ns(skewed)
     }
 }
 
@@ -317,15 +322,19 @@ impl<T: StateTransport> StateTransport for Measured<T> {
 
     fn poll(&mut self, sink: &mut dyn FnMut(&[u8])) {
         let clock = &self.clock;
-        self.inner.poll(&mut |b| {
+        self.inner.poll_timed(&mut |b, arrived_ns| {
             if let Ok(m) = LawState::decode(b) {
                 let mut c = lock(clock);
-                // Per message: one clock reading for the whole batch would come before the
-                // publication of a message that arrives while the batch is drained.
-                let recv_ns = c.now_ns();
+                // The state's age when this tick takes it in, per message: one reading for
+                // the whole batch would come before the publication of a message that arrives
+                // while the batch is drained.
+                let picked_ns = c.now_ns();
                 if let Some(seen) = c.seen.get_mut(m.vehicle as usize) {
-                    seen.record(recv_ns, m.sent_unix_ns);
+                    seen.record(picked_ns, m.sent_unix_ns);
                 }
+                // The round trip from the arrival, not the pick-up up to a period later, which
+                // would add a delay as large as the period and as asymmetric.
+                let recv_ns = arrived_ns.map_or(picked_ns, |raw| c.read(raw));
                 let echo = m.echo.map(|e| (e.peer, e.peer_sent_ns, e.received_ns));
                 c.sync.receive(m.vehicle, m.sent_unix_ns, echo, recv_ns);
             }

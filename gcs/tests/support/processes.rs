@@ -326,6 +326,11 @@ pub fn start_fleet(tag: &str, duration_s: f64) -> Fleet {
 /// take their fleet id and epoch (no `--fleet`, no `--epoch-unix-s`), and `gcs run --config`
 /// on it is the fleet's station ([`Fleet::start_station`]).
 pub fn start_fleet_with(tag: &str, duration_s: f64, station: bool) -> Fleet {
+    start_fleet_args(tag, duration_s, station, &[])
+}
+
+/// The same, with `extra[j]` appended to agent `j`'s command line (missing: none).
+pub fn start_fleet_args(tag: &str, duration_s: f64, station: bool, extra: &[Vec<String>]) -> Fleet {
     let dir = std::env::temp_dir().join(format!("gcs-agent-process-{tag}-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let udp_base = free_udp_range(N as u16);
@@ -378,6 +383,7 @@ pub fn start_fleet_with(tag: &str, duration_s: f64, station: bool) -> Fleet {
             args.push("--connect".into());
             args.push(format!("tcp/127.0.0.1:{port}"));
         }
+        args.extend(extra.get(j).cloned().unwrap_or_default());
         agents.push(Some(start_agent(NAMES[j], &args)));
         agent_args.push(args);
     }
