@@ -1,4 +1,4 @@
-//! Shared code of the process tests of the decentralised mode (agent_process, station_process):
+//! Shared code of the process tests of the decentralised mode (tests/decentralised_processes):
 //! `vehicle-sim --vehicles 4 --scenario hover` and four `gcs agent` processes (the target
 //! directory's binaries) over loopback, a child process whose output is collected, the
 //! simulator's truth log, and the formation error by the truth.

@@ -15,17 +15,14 @@
 //! - `POST /api/fleet/land` from the new station: every agent lands and exits with status 0,
 //!   and all four applied the same plans at the same switch law times, none late.
 
-#[path = "support/processes.rs"]
-mod processes;
-
 use std::collections::BTreeMap;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+use crate::processes::*;
 use gcs::service::checks::{plan_formation, PlanView};
 use gcs::service::handle::FormationRequest;
 use gcs::service::Config;
-use processes::*;
 use serde_json::{json, Value};
 
 /// The formation the operator asks for: the square at 4.5 m.
@@ -139,7 +136,7 @@ fn the_station_changes_holds_survives_a_restart_and_lands_the_fleet() {
         sim_s()
     );
     assert!(s["vehicles"][0]["telemetry_age_s"].as_f64().unwrap() < 0.5);
-    // Converged from the spawn grid first (about 15 s from the engagement, as agent_process).
+    // Converged from the spawn grid first (about 15 s from the engagement, as in agents.rs).
     std::thread::sleep(Duration::from_secs(12));
 
     // A new formation through the API.

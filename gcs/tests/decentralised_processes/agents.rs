@@ -14,15 +14,12 @@
 //!
 //! Ports are picked by the test (free UDP and TCP ports of 127.0.0.1, never 8080 or
 //! 14540-14543); the processes and the truth log: support/processes.rs, shared with
-//! station_process.
-
-#[path = "support/processes.rs"]
-mod processes;
+//! the station test ([`super::station`]).
 
 use std::process::Command;
 use std::time::Duration;
 
-use processes::*;
+use crate::processes::*;
 
 /// uav3's clock is 40 ms ahead (`--clock-skew-s`), as an unsynchronised companion computer's
 /// may be: the fleet's clock offset estimation brings every agent's corrected clock to within a
