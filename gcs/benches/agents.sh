@@ -8,6 +8,7 @@
 # states each agent dropped as not its neighbours', how late the ticks started (p99); and,
 # sampled mid-flight, each agent's resident memory, the CPU of vehicle-sim and of the router,
 # and the load average. Its own check: exits non-zero unless every agent flew and exited 0.
+# The simulator and the router run at nice -10 when the script runs as root (see below).
 #
 #   gcs/benches/agents.sh [SECONDS] [N ...]      (default: 20 s, N = 4 16)
 #
@@ -94,9 +95,16 @@ for n in "${SIZES[@]}"; do
     python3 "$HERE/gen_config.py" "$n" "$udp_base" >"$dir/fleet.toml"
     mapfile -t before < <(neighbours_before "$dir/fleet.toml")
     router_ep="tcp/127.0.0.1:${tcp[$n]}"
+    # The simulator stands for N autopilots on their own hardware: at the same priority as N
+    # agents (about 8 threads each) on 2 cores it got 1-5 % of a core where it needs 18 % at
+    # N = 100, and every agent saw its telemetry stale. As root it runs at nice -10.
+    sim_nice=()
+    [ "$(id -u)" != 0 ] || sim_nice=(nice -n -10)
     router=
     if [ "$ZENOH" = router ]; then
-        "$BIN/gcs" router --listen "$router_ep" >"$dir/router.log" 2>&1 &
+        # The router stands for a machine of the network's, as the simulator for the
+        # autopilots: nice -10 as root (below).
+        "${sim_nice[@]}" "$BIN/gcs" router --listen "$router_ep" >"$dir/router.log" 2>&1 &
         router=$!
         for _ in $(seq 100); do
             grep -q "router listening" "$dir/router.log" && break
@@ -124,7 +132,7 @@ for n in "${SIZES[@]}"; do
         RUST_LOG=warn "$BIN/gcs" "${args[@]}" >"$dir/v$((i + 1)).log" 2>&1 &
         pids+=($!)
     done
-    "$BIN/vehicle-sim" --vehicles "$n" --scenario hover --local-origin common --no-gcs-link \
+    "${sim_nice[@]}" "$BIN/vehicle-sim" --vehicles "$n" --scenario hover --local-origin common --no-gcs-link \
         --ready-delay-s 0.5 --status-period-s 0 --onboard-local-base 0 \
         --onboard-remote-base "$udp_base" >"$dir/sim.log" 2>&1 &
     sim=$!

@@ -644,3 +644,56 @@ fn through_a_router_client_sessions_hear_their_neighbours_and_the_plan() {
     station.close().unwrap();
     router.close().unwrap();
 }
+
+/// `--zenoh-mode`: peer by default, client only with a router to connect to and nothing to
+/// listen on, anything else refused by clap with the accepted values.
+#[test]
+fn zenoh_mode_is_peer_by_default_and_client_needs_a_router_and_no_listener() {
+    use clap::Parser;
+    use gcs::cli::{Cli, Command};
+    let parse = |extra: &[&str]| {
+        let mut args = vec![
+            "gcs",
+            "agent",
+            "--config",
+            "x.toml",
+            "--vehicle",
+            "uav1",
+            "--epoch-unix-s",
+            "1.8e9",
+        ];
+        args.extend(extra);
+        match Cli::try_parse_from(args)
+            .map_err(|e| e.to_string())?
+            .command
+        {
+            Command::Agent(a) => a
+                .validate()
+                .map(|()| a.zenoh_mode)
+                .map_err(|e| e.to_string()),
+            _ => unreachable!("parsed as agent"),
+        }
+    };
+    let router = "tcp/127.0.0.1:7447";
+    assert_eq!(parse(&["--listen", router]), Ok(ZenohMode::Peer));
+    assert_eq!(
+        parse(&["--zenoh-mode", "client", "--connect", router]),
+        Ok(ZenohMode::Client)
+    );
+    for bad in [
+        &["--zenoh-mode", "client"][..],
+        &[
+            "--zenoh-mode",
+            "client",
+            "--connect",
+            router,
+            "--listen",
+            router,
+        ],
+    ] {
+        let e = parse(bad).unwrap_err();
+        assert!(e.contains("--zenoh-mode client"), "{bad:?}: {e}");
+    }
+    let e = parse(&["--zenoh-mode", "router", "--connect", router]).unwrap_err();
+    assert!(e.contains("peer") && e.contains("client"), "{e}");
+}

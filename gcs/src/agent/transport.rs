@@ -266,7 +266,8 @@ fn zerr(e: impl std::fmt::Display) -> TransportError {
     TransportError::Zenoh(e.to_string())
 }
 
-/// Zenoh's thread pools when `ZENOH_RUNTIME` is not set: its five runtimes (app, acceptor, tx,
+/// Zenoh's thread pools of an agent's or the station's process when `ZENOH_RUNTIME` is not
+/// set (a router keeps Zenoh's own: it is the hub of every message): its five runtimes (app, acceptor, tx,
 /// rx with two workers, net) handed over to one runtime of one worker. A session of `gcs` moves
 /// about a hundred small messages a second; with six threads each message crossed two or three
 /// of them, and the context switches were most of an agent's CPU (docs/design.md §17.5: 2.0 %
@@ -297,7 +298,6 @@ fn zenoh_config(
     listen: &[String],
     connect: &[String],
 ) -> Result<zenoh::Config, TransportError> {
-    zenoh_runtime_default();
     let mut config = zenoh::Config::default();
     let json = |v: &[String]| serde_json::to_string(v).expect("strings serialise");
     for (key, value) in [
@@ -358,6 +358,7 @@ impl ZenohTransport {
     /// A session without publishers or subscribers yet.
     fn session(endpoints: &ZenohEndpoints) -> Result<Self, TransportError> {
         use zenoh::Wait;
+        zenoh_runtime_default();
         let config = zenoh_config(endpoints.mode.name(), &endpoints.listen, &endpoints.connect)?;
         let session = zenoh::open(config).wait().map_err(zerr)?;
         Ok(Self {
