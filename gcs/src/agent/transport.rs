@@ -392,20 +392,6 @@ impl ZenohTransport {
     }
 }
 
-/// The session is closed before the subscribers go: dropped first, a subscriber is forgotten by
-/// the session while its neighbours' states are still routed to it, and each such state was
-/// logged as an error ("Received Data for unknown expr_id") by every agent that exited before
-/// its neighbours.
-#[cfg(feature = "zenoh")]
-impl Drop for ZenohTransport {
-    fn drop(&mut self) {
-        use zenoh::Wait;
-        if !self.session.is_closed() {
-            let _ = self.session.close().wait();
-        }
-    }
-}
-
 #[cfg(feature = "zenoh")]
 /// A Zenoh router in this process (`gcs router`, what `zenohd` does): it forwards each
 /// publication of its clients and peers to the sessions subscribed to its key.
