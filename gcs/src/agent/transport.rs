@@ -290,7 +290,8 @@ fn zerr(e: impl std::fmt::Display) -> TransportError {
     TransportError::Zenoh(e.to_string())
 }
 
-/// Zenoh's thread pools when `ZENOH_RUNTIME` is not set: its five runtimes (app, acceptor, tx,
+/// Zenoh's thread pools of an agent's or the station's process when `ZENOH_RUNTIME` is not
+/// set (a router keeps Zenoh's own: it is the hub of every message): its five runtimes (app, acceptor, tx,
 /// rx with two workers, net) handed over to one runtime of one worker. A session of `gcs` moves
 /// about a hundred small messages a second; with six threads each message crossed two or three
 /// of them, and the context switches were most of an agent's CPU (docs/design.md §17.5: 2.0 %
@@ -321,7 +322,6 @@ fn zenoh_config(
     listen: &[String],
     connect: &[String],
 ) -> Result<zenoh::Config, TransportError> {
-    zenoh_runtime_default();
     let mut config = zenoh::Config::default();
     let json = |v: &[String]| serde_json::to_string(v).expect("strings serialise");
     for (key, value) in [
@@ -382,6 +382,7 @@ impl ZenohTransport {
     /// A session without publishers or subscribers yet.
     fn session(endpoints: &ZenohEndpoints) -> Result<Self, TransportError> {
         use zenoh::Wait;
+        zenoh_runtime_default();
         let config = zenoh_config(endpoints.mode.name(), &endpoints.listen, &endpoints.connect)?;
         let session = zenoh::open(config).wait().map_err(zerr)?;
         Ok(Self {
@@ -426,20 +427,6 @@ impl ZenohTransport {
     pub fn close(self) -> Result<(), TransportError> {
         use zenoh::Wait;
         self.session.close().wait().map_err(zerr)
-    }
-}
-
-/// The session is closed before the subscribers go: dropped first, a subscriber is forgotten by
-/// the session while its neighbours' states are still routed to it, and each such state was
-/// logged as an error ("Received Data for unknown expr_id") by every agent that exited before
-/// its neighbours.
-#[cfg(feature = "zenoh")]
-impl Drop for ZenohTransport {
-    fn drop(&mut self) {
-        use zenoh::Wait;
-        if !self.session.is_closed() {
-            let _ = self.session.close().wait();
-        }
     }
 }
 
