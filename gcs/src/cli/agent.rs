@@ -272,8 +272,9 @@ impl ClockSeen {
 struct AgentClock {
     skew_ns: i64,
     sync: ClockSync,
-    /// Per vehicle of the formation: what its messages showed of offset plus latency.
-    seen: Vec<ClockSeen>,
+    /// Per vehicle of the formation, for its neighbours only (a histogram is about 170 kB):
+    /// what their messages showed of offset plus latency.
+    seen: Vec<Option<ClockSeen>>,
 }
 
 impl AgentClock {
@@ -329,7 +330,7 @@ impl<T: StateTransport> StateTransport for Measured<T> {
                 // the whole batch would come before the publication of a message that arrives
                 // while the batch is drained.
                 let picked_ns = c.now_ns();
-                if let Some(seen) = c.seen.get_mut(m.vehicle as usize) {
+                if let Some(Some(seen)) = c.seen.get_mut(m.vehicle as usize) {
                     seen.record(picked_ns, m.sent_unix_ns);
                 }
                 // The round trip from the arrival, not the pick-up up to a period later, which
@@ -1071,7 +1072,7 @@ impl Flight {
             .iter()
             .zip(&self.missing)
             .map(|(&k, m)| {
-                let c = &clock.seen[k];
+                let c = clock.seen[k].as_ref().expect("a neighbour's histogram");
                 let h = &c.apparent_us;
                 let best = estimates
                     .iter()
@@ -1219,7 +1220,9 @@ pub fn main(args: AgentArgs) -> anyhow::Result<Exit> {
         let clock = Arc::new(Mutex::new(AgentClock {
             skew_ns: (args.clock_skew_s * 1e9).round() as i64,
             sync: ClockSync::new(j as u16, &neighbour_ids),
-            seen: vec![ClockSeen::new(); n],
+            seen: (0..n)
+                .map(|k| neighbour_ids.contains(&(k as u16)).then(ClockSeen::new))
+                .collect(),
         }));
         let mut agent = Agent::new(
             &fleet_id,
