@@ -290,6 +290,17 @@ fn every_numeric_cli_option_refuses_bad_numbers_by_name() {
                 let r = catch_unwind(|| validate(&args))
                     .unwrap_or_else(|_| panic!("gcs {sub} --{opt}={bad} panicked"));
                 tried += 1;
+                // A signed quantity: -1 s and 0 s are skews it accepts, so the check passes it
+                // and the command stops at what this case leaves out; never at the skew.
+                if sub == "agent" && opt == "clock-skew-s" && (bad == "-1" || bad == "0") {
+                    assert!(
+                        r.as_ref()
+                            .err()
+                            .is_none_or(|e| !e.contains("--clock-skew-s")),
+                        "gcs agent --clock-skew-s={bad} refused: {r:?}"
+                    );
+                    continue;
+                }
                 match r {
                     // --port-offset 0 is its default: no shift.
                     Ok(()) => assert!(
