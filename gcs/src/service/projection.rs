@@ -11,6 +11,7 @@ use super::handle::{FormationState, GainsState, ReferenceState};
 use super::snapshot::{EdgeView, LinkState, Snapshot, StatsView, Transition, LINK_LOST_S};
 use super::tick::{airborne_phase, Controller};
 use crate::law::{FormationGraph, GainReport, Gains};
+use crate::plan::FlightPlan;
 
 type V3 = Vector3<f64>;
 
@@ -236,38 +237,11 @@ impl Controller {
     }
 
     pub fn formation_state(&self) -> FormationState {
-        let names = self.law.graph().names();
-        FormationState {
-            offsets_m: by_name(names, self.plan.offsets.target()),
-            current_offsets_m: by_name(names, &self.plan.offsets.current(self.t_law_s)),
-            edges: edge_views(self.law.graph()),
-            transition: self
-                .plan
-                .offsets
-                .transition(self.t_law_s)
-                .map(|w| Transition::at(self.t_law_s, w)),
-            min_separation_m: self.cfg.min_separation_m,
-            max_transition_s: self.cfg.max_transition_s,
-            presets: crate::plan::presets::Preset::ALL.to_vec(),
-        }
+        formation_state(&self.plan, self.law.graph(), &self.cfg, self.t_law_s)
     }
 
     pub fn reference_state(&self) -> ReferenceState {
-        let t = self.t_law_s;
-        ReferenceState {
-            reference: self.plan.reference.target().clone(),
-            v_d_mps: self.plan.reference.sample(t).v.into(),
-            transition: self
-                .plan
-                .reference
-                .blend_window(t)
-                .map(|w| Transition::at(t, w)),
-            limit_mps2: self.plan.limit_mps2(),
-            max_transition_s: self.cfg.max_transition_s,
-            kinds: ["hold", "constant", "paper_sinusoid", "sinusoid"]
-                .map(String::from)
-                .to_vec(),
-        }
+        reference_state(&self.plan, &self.cfg, self.t_law_s)
     }
 
     pub fn gains_state(&self) -> GainsState {
@@ -291,5 +265,42 @@ mod tests {
         assert_eq!(round_offset_m(-2.0000000000000004), -2.0);
         let j = serde_json::to_string(&round_offset_m(std::f64::consts::SQRT_2)).unwrap();
         assert_eq!(j, "1.414213562");
+    }
+}
+
+/// `GET /api/formation` of `plan` on `graph` at law time `t_s`: the central service's and the
+/// decentralised station's answer alike.
+pub fn formation_state(
+    plan: &FlightPlan,
+    graph: &FormationGraph,
+    cfg: &Config,
+    t_s: f64,
+) -> FormationState {
+    let names = graph.names();
+    FormationState {
+        offsets_m: by_name(names, plan.offsets.target()),
+        current_offsets_m: by_name(names, &plan.offsets.current(t_s)),
+        edges: edge_views(graph),
+        transition: plan.offsets.transition(t_s).map(|w| Transition::at(t_s, w)),
+        min_separation_m: cfg.min_separation_m,
+        max_transition_s: cfg.max_transition_s,
+        presets: crate::plan::presets::Preset::ALL.to_vec(),
+    }
+}
+
+/// `GET /api/reference` of `plan` at law time `t_s`, for both as [`formation_state`].
+pub fn reference_state(plan: &FlightPlan, cfg: &Config, t_s: f64) -> ReferenceState {
+    ReferenceState {
+        reference: plan.reference.target().clone(),
+        v_d_mps: plan.reference.sample(t_s).v.into(),
+        transition: plan
+            .reference
+            .blend_window(t_s)
+            .map(|w| Transition::at(t_s, w)),
+        limit_mps2: plan.limit_mps2(),
+        max_transition_s: cfg.max_transition_s,
+        kinds: ["hold", "constant", "paper_sinusoid", "sinusoid"]
+            .map(String::from)
+            .to_vec(),
     }
 }

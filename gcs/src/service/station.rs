@@ -343,36 +343,11 @@ impl<T: StateTransport> StationCore<T> {
     }
 
     fn formation_state(&self, t: f64) -> FormationState {
-        FormationState {
-            offsets_m: by_name(&self.names, self.plan.offsets.target()),
-            current_offsets_m: by_name(&self.names, &self.plan.offsets.current(t)),
-            edges: edge_views(&self.graph),
-            transition: self
-                .plan
-                .offsets
-                .transition(t)
-                .map(|w| Transition::at(t, w)),
-            min_separation_m: self.cfg.min_separation_m,
-            max_transition_s: self.cfg.max_transition_s,
-            presets: crate::plan::presets::Preset::ALL.to_vec(),
-        }
+        super::projection::formation_state(&self.plan, &self.graph, &self.cfg, t)
     }
 
     fn reference_state(&self, t: f64) -> ReferenceState {
-        ReferenceState {
-            reference: self.plan.reference.target().clone(),
-            v_d_mps: self.plan.reference.sample(t).v.into(),
-            transition: self
-                .plan
-                .reference
-                .blend_window(t)
-                .map(|w| Transition::at(t, w)),
-            limit_mps2: self.plan.limit_mps2(),
-            max_transition_s: self.cfg.max_transition_s,
-            kinds: ["hold", "constant", "paper_sinusoid", "sinusoid"]
-                .map(String::from)
-                .to_vec(),
-        }
+        super::projection::reference_state(&self.plan, &self.cfg, t)
     }
 
     fn commit_formation(
