@@ -52,7 +52,8 @@ pub struct Cli {
 #[derive(Debug, Subcommand)]
 pub enum Command {
     /// Fly the formation of a configuration file over MAVLink (PX4 SITL, vehicles, vehicle-sim),
-    /// with the HTTP/WebSocket API and the dashboard.
+    /// with the HTTP/WebSocket API and the dashboard; with a `[decentralised]` section, be the
+    /// station of a fleet of `gcs agent`s instead (the same API and dashboard, no MAVLink link).
     Run(run::RunArgs),
     /// Start the bundled simulator and the service together, with the dashboard, nothing to edit.
     Demo(demo::DemoArgs),
@@ -67,8 +68,8 @@ pub enum Command {
     /// that would change a flight is refused.
     Replay(replay::ReplayArgs),
     /// One vehicle's law as a process next to its autopilot (decentralised mode): one MAVLink
-    /// link to its vehicle, its neighbours' law states over a Zenoh peer session, law time
-    /// from a shared epoch. Absent from a build with `--no-default-features` (no Zenoh).
+    /// link to its vehicle, its neighbours' law states over Zenoh (peer, or client of a router),
+    /// law time from a shared epoch corrected by clock offset estimation. Absent from a build with `--no-default-features` (no Zenoh).
     #[cfg(feature = "zenoh")]
     Agent(agent::AgentArgs),
     /// A Zenoh router for the decentralised mode's agents and station in client mode (what

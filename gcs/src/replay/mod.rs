@@ -136,6 +136,7 @@ impl Replay {
                 command_wait: Duration::ZERO,
                 auth_required: Default::default(),
                 replay: Some(replay.clone()),
+                station: false,
             }),
         };
         tokio::spawn(play(replay.clone(), handle.clone(), ws_rate_hz));

@@ -353,7 +353,8 @@ pub struct Health {
     pub vehicles: usize,
     pub flying: usize,
     pub t_law_s: Option<f64>,
-    /// `live` (a flight) or `replay` (`gcs replay`: nothing can be changed).
+    /// `live` (a flight), `station` (a decentralised fleet's station: the agents fly it) or
+    /// `replay` (`gcs replay`: nothing can be changed).
     pub mode: String,
     /// The recording's directory in a replay.
     pub replay_of: Option<String>,
@@ -444,6 +445,8 @@ pub struct ServiceInfo {
     pub auth_required: std::sync::atomic::AtomicBool,
     /// `gcs replay`: the recording served instead of a flight.
     pub replay: Option<Arc<crate::replay::Replay>>,
+    /// `gcs run` as the station of a decentralised fleet (docs/design.md §19).
+    pub station: bool,
 }
 
 /// The handle.
@@ -811,6 +814,8 @@ impl ServiceHandle {
             t_law_s: s.t_law_s,
             mode: if self.info.replay.is_some() {
                 "replay"
+            } else if self.info.station {
+                "station"
             } else {
                 "live"
             }

@@ -209,6 +209,7 @@ impl Service {
                 ),
                 auth_required: Default::default(),
                 replay: None,
+                station: false,
             }),
         };
         sup.spawn(

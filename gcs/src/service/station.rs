@@ -590,6 +590,7 @@ impl StationService {
                 command_wait: Duration::from_secs(5),
                 auth_required: Default::default(),
                 replay: None,
+                station: true,
             }),
         };
         // The same sampling task as the central service's (needs the caller's runtime).

@@ -136,6 +136,9 @@ fn the_station_changes_holds_survives_a_restart_and_lands_the_fleet() {
         sim_s()
     );
     assert!(s["vehicles"][0]["telemetry_age_s"].as_f64().unwrap() < 0.5);
+    let health = api.ok("GET", "/api/health", None);
+    assert_eq!(health["mode"], "station", "{health}");
+    assert_eq!(health["flying"], 4, "{health}");
     // Converged from the spawn grid first (about 15 s from the engagement, as in agents.rs).
     std::thread::sleep(Duration::from_secs(12));
 
