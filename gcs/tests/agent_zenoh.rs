@@ -671,7 +671,7 @@ fn zenoh_mode_is_peer_by_default_and_client_needs_a_router_and_no_listener() {
         {
             Command::Agent(a) => a
                 .validate()
-                .map(|()| a.zenoh_mode)
+                .map(|()| a.zenoh_mode.unwrap_or_default())
                 .map_err(|e| e.to_string()),
             _ => unreachable!("parsed as agent"),
         }

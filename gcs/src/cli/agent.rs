@@ -34,7 +34,7 @@ use crate::agent::transport::{
 };
 use crate::law::{FormationLaw, LawError, Measurement, Quat};
 use crate::service::commands::{command_message, CommandQueue};
-use crate::service::config::Range;
+use crate::service::config::{check_session, Range};
 use crate::service::events::{EventKind, Events};
 use crate::service::guard::{Breach, Guard, GuardInput};
 use crate::service::handle::VehicleAction;
@@ -71,8 +71,10 @@ pub struct AgentArgs {
     /// connects to (no scouting: every connection is explicit); `client` talks only to the
     /// router it connects to (`gcs router --listen tcp/IP:PORT`, or `zenohd`), which forwards
     /// each state to the agents subscribed to it. A client listens on nothing.
-    #[arg(long, value_enum, default_value_t = ZenohMode::Peer, value_name = "MODE")]
-    pub zenoh_mode: ZenohMode,
+    /// Default: peer, or the configuration's `[decentralised.agents.<vehicle>]` when none of
+    /// `--zenoh-mode`, `--listen`, `--connect` is given (the three replace it as a whole).
+    #[arg(long, value_enum, value_name = "MODE")]
+    pub zenoh_mode: Option<ZenohMode>,
     /// A Zenoh endpoint this agent listens on, `tcp/IP:PORT` (repeatable; peer mode only).
     /// Without scouting every agent must listen or connect explicitly.
     #[arg(long, value_name = "ENDPOINT")]
@@ -160,22 +162,55 @@ impl AgentArgs {
                 }
             }
         }
-        match self.zenoh_mode {
-            ZenohMode::Peer if self.listen.is_empty() && self.connect.is_empty() => {
-                anyhow::bail!(
-                    "no Zenoh endpoint: give --listen tcp/IP:PORT and/or --connect tcp/IP:PORT \
-                     (scouting is off, so an agent without either hears nobody)"
-                )
-            }
-            ZenohMode::Client if self.connect.is_empty() || !self.listen.is_empty() => {
-                anyhow::bail!(
-                    "--zenoh-mode client: give the router as --connect tcp/IP:PORT and no \
-                     --listen (a client talks only to its router)"
-                )
-            }
-            _ => {}
+        if self.session_given() {
+            let client = self.zenoh_mode == Some(ZenohMode::Client);
+            check_session(client, &self.listen, &self.connect).map_err(|why| {
+                if client {
+                    anyhow::anyhow!("--zenoh-mode client: {why} (--connect, no --listen)")
+                } else {
+                    anyhow::anyhow!("--listen/--connect: {why}")
+                }
+            })?;
         }
         Ok(())
+    }
+
+    /// Whether the command line gives the Zenoh session (else the configuration does).
+    fn session_given(&self) -> bool {
+        self.zenoh_mode.is_some() || !self.listen.is_empty() || !self.connect.is_empty()
+    }
+
+    /// The Zenoh session: the command line's, else the configuration's
+    /// `[decentralised.agents.<vehicle>]` (checked when it was loaded).
+    pub fn session(&self, cfg: &Config) -> anyhow::Result<ZenohEndpoints> {
+        if self.session_given() {
+            return Ok(ZenohEndpoints {
+                mode: self.zenoh_mode.unwrap_or_default(),
+                listen: self.listen.clone(),
+                connect: self.connect.clone(),
+            });
+        }
+        let entry = cfg
+            .decentralised
+            .as_ref()
+            .and_then(|d| d.agents.get(&self.vehicle));
+        match entry {
+            Some(a) => Ok(ZenohEndpoints {
+                mode: if a.client {
+                    ZenohMode::Client
+                } else {
+                    ZenohMode::Peer
+                },
+                listen: a.listen.clone(),
+                connect: a.connect.clone(),
+            }),
+            None => anyhow::bail!(
+                "no Zenoh endpoint: give --listen tcp/IP:PORT and/or --connect tcp/IP:PORT, or \
+                 [decentralised.agents.{}] in the configuration (scouting is off, so an agent \
+                 without either hears nobody)",
+                self.vehicle
+            ),
+        }
     }
 
     /// The fleet id and the epoch: the flags, else the configuration's `[decentralised]`
@@ -1164,11 +1199,7 @@ pub fn main(args: AgentArgs) -> anyhow::Result<Exit> {
     law.set_observer(cfg.observer)?;
     // Every agent starts from the configuration's plan; the station's plan messages change it.
     let plan = AgentPlan::new(&fleet_id, cfg.flight_plan()?)?;
-    let endpoints = ZenohEndpoints {
-        mode: args.zenoh_mode,
-        listen: args.listen.clone(),
-        connect: args.connect.clone(),
-    };
+    let endpoints = args.session(&cfg)?;
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
@@ -1198,16 +1229,19 @@ pub fn main(args: AgentArgs) -> anyhow::Result<Exit> {
             .iter()
             .map(|&(k, _)| cfg.vehicles[k].name.clone())
             .collect();
+        let said = format!(
+            "zenoh {}: listen {:?}, connect {:?}",
+            endpoints.mode.name(),
+            endpoints.listen,
+            endpoints.connect
+        );
         let transport = tokio::task::spawn_blocking(move || {
             ZenohTransport::open(&fleet, &name, &hears, &endpoints)
         })
         .await?
         .map_err(|e| anyhow::anyhow!("Zenoh session: {e}"))?;
         tracing::info!(
-            "zenoh {}: listen {:?}, connect {:?}, key formation/{}/{}/state, neighbours older than {max_age_s} s are left out",
-            args.zenoh_mode.name(),
-            args.listen,
-            args.connect,
+            "{said}, key formation/{}/{}/state, neighbours older than {max_age_s} s are left out",
             fleet_id,
             args.vehicle
         );
@@ -1330,7 +1364,10 @@ pub fn main(args: AgentArgs) -> anyhow::Result<Exit> {
                 .map_err(|e| anyhow::anyhow!("--stats-json {}: {e}", path.display()))?;
         }
         if exit != Exit::Ok {
-            eprintln!("exit {}: {} is {}", exit as u8, summary.vehicle, summary.phase);
+            eprintln!(
+                "exit {}: {} is {}",
+                exit as u8, summary.vehicle, summary.phase
+            );
         }
         Ok(exit)
     })

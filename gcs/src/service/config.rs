@@ -2,6 +2,7 @@
 //! control rate and the initial reference. Everything is checked before anything is sent, and
 //! every error names the key and the reason.
 
+use std::collections::BTreeMap;
 use std::net::SocketAddr;
 use std::path::Path;
 
@@ -98,6 +99,51 @@ struct RawDecentralised {
     listen: Vec<String>,
     #[serde(default)]
     connect: Vec<String>,
+    /// `[decentralised.agents.<vehicle>]`: each agent's Zenoh session.
+    #[serde(default)]
+    agents: BTreeMap<String, RawAgentSession>,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawAgentSession {
+    #[serde(default)]
+    mode: Option<String>,
+    #[serde(default)]
+    listen: Vec<String>,
+    #[serde(default)]
+    connect: Vec<String>,
+}
+
+/// One agent's Zenoh session as the configuration gives it (`gcs agent`'s `--zenoh-mode`,
+/// `--listen`, `--connect` override it as a whole).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct AgentSession {
+    /// Client of a router (`mode = "client"`), else a peer.
+    pub client: bool,
+    pub listen: Vec<String>,
+    pub connect: Vec<String>,
+}
+
+/// The rule of a session's endpoints, for the command line and the configuration alike: a peer
+/// needs something to listen on or connect to (scouting is off), a client its router to
+/// connect to and nothing to listen on. The reason, without the option's name.
+pub fn check_session(client: bool, listen: &[String], connect: &[String]) -> Result<(), String> {
+    if client && (connect.is_empty() || !listen.is_empty()) {
+        return Err(
+            "a client talks only to its router: give the router to connect to and \
+                    nothing to listen on"
+                .into(),
+        );
+    }
+    if !client && listen.is_empty() && connect.is_empty() {
+        return Err(
+            "no Zenoh endpoint to listen on or connect to (scouting is off, so a \
+                    session without either hears nobody)"
+                .into(),
+        );
+    }
+    Ok(())
 }
 
 /// The decentralised mode (`[decentralised]`, docs/design.md §19): every vehicle's law runs in
@@ -113,6 +159,8 @@ pub struct Decentralised {
     /// to (the agents' or a router's listen endpoints).
     pub listen: Vec<String>,
     pub connect: Vec<String>,
+    /// Each agent's session, by vehicle name (`[decentralised.agents.<vehicle>]`).
+    pub agents: BTreeMap<String, AgentSession>,
 }
 
 /// Accepted `decentralised.epoch_unix_s` (and `gcs agent --epoch-unix-s`): after 1970, before
@@ -134,7 +182,10 @@ pub fn check_endpoint(key: &str, e: &str) -> Result<(), ConfigError> {
     }
 }
 
-fn parse_decentralised(r: &RawDecentralised) -> Result<Decentralised, ConfigError> {
+fn parse_decentralised(
+    r: &RawDecentralised,
+    vehicles: &[String],
+) -> Result<Decentralised, ConfigError> {
     crate::agent::state::check_id(&r.fleet)
         .map_err(|e| bad("decentralised.fleet", e.to_string()))?;
     let epoch_unix_s = EPOCH_UNIX_S.check("decentralised.epoch_unix_s", r.epoch_unix_s)?;
@@ -153,11 +204,46 @@ fn parse_decentralised(r: &RawDecentralised) -> Result<Decentralised, ConfigErro
              connect = [...] (multicast scouting is off, so a station without either hears nobody)",
         ));
     }
+    let mut agents = BTreeMap::new();
+    for (name, a) in &r.agents {
+        let key = format!("decentralised.agents.{name}");
+        if !vehicles.contains(name) {
+            return Err(bad(
+                &key,
+                format!("no such vehicle; the vehicles are: {}", vehicles.join(", ")),
+            ));
+        }
+        let client = match a.mode.as_deref() {
+            None | Some("peer") => false,
+            Some("client") => true,
+            Some(m) => {
+                return Err(bad(
+                    &format!("{key}.mode"),
+                    format!("{m:?}: expected \"peer\" or \"client\""),
+                ))
+            }
+        };
+        for (k, list) in [("listen", &a.listen), ("connect", &a.connect)] {
+            for e in list {
+                check_endpoint(&format!("{key}.{k}"), e)?;
+            }
+        }
+        check_session(client, &a.listen, &a.connect).map_err(|why| bad(&key, why))?;
+        agents.insert(
+            name.clone(),
+            AgentSession {
+                client,
+                listen: a.listen.clone(),
+                connect: a.connect.clone(),
+            },
+        );
+    }
     Ok(Decentralised {
         fleet: r.fleet.clone(),
         epoch_unix_s,
         listen: r.listen.clone(),
         connect: r.connect.clone(),
+        agents,
     })
 }
 
@@ -850,7 +936,10 @@ impl Config {
         let decentralised = raw
             .decentralised
             .as_ref()
-            .map(parse_decentralised)
+            .map(|d| {
+                let names: Vec<String> = vehicles.iter().map(|v| v.name.clone()).collect();
+                parse_decentralised(d, &names)
+            })
             .transpose()?;
         let cfg = Config {
             decentralised,
@@ -1120,8 +1209,58 @@ mod tests {
                 epoch_unix_s: 1.8e9,
                 listen: vec!["tcp/127.0.0.1:7447".into()],
                 connect: vec!["tcp/127.0.0.1:7448".into(), "tcp/10.0.0.2:7447".into()],
+                agents: BTreeMap::new(),
             })
         );
+        // Each agent's session, by vehicle name.
+        let head = "fleet = \"f\"\nepoch_unix_s = 1.8e9\nlisten = [\"tcp/127.0.0.1:1\"]\n";
+        let c = with(&format!(
+            "{head}[decentralised.agents.uav1]\nlisten = [\"tcp/127.0.0.1:2\"]\n\
+             [decentralised.agents.uav2]\nmode = \"client\"\nconnect = [\"tcp/10.0.0.9:7447\"]"
+        ))
+        .unwrap();
+        let agents = c.decentralised.unwrap().agents;
+        assert_eq!(
+            agents["uav1"],
+            AgentSession {
+                client: false,
+                listen: vec!["tcp/127.0.0.1:2".into()],
+                connect: vec![],
+            }
+        );
+        assert!(agents["uav2"].client);
+        assert_eq!(agents.len(), 2);
+        for (agent, key, says) in [
+            (
+                "[decentralised.agents.uav9]\nlisten = [\"tcp/127.0.0.1:2\"]",
+                "decentralised.agents.uav9",
+                "no such vehicle; the vehicles are: uav1",
+            ),
+            (
+                "[decentralised.agents.uav1]\nmode = \"router\"\nconnect = [\"tcp/127.0.0.1:2\"]",
+                "decentralised.agents.uav1.mode",
+                "expected \"peer\" or \"client\"",
+            ),
+            (
+                "[decentralised.agents.uav1]\nmode = \"client\"\nlisten = [\"tcp/127.0.0.1:2\"]",
+                "decentralised.agents.uav1",
+                "a client talks only to its router",
+            ),
+            (
+                "[decentralised.agents.uav1]\nconnect = []",
+                "decentralised.agents.uav1",
+                "no Zenoh endpoint",
+            ),
+            (
+                "[decentralised.agents.uav1]\nconnect = [\"tcp/x:1\"]",
+                "decentralised.agents.uav1.connect",
+                "expected tcp/IP:PORT",
+            ),
+        ] {
+            let e = with(&format!("{head}{agent}")).unwrap_err();
+            assert_eq!(e.key, key, "{agent}: {e}");
+            assert!(e.reason.contains(says), "{agent}: {e}");
+        }
         for (section, key, says) in [
             (
                 "fleet = \"a b\"\nepoch_unix_s = 1.8e9\nlisten = [\"tcp/127.0.0.1:1\"]",

@@ -1,6 +1,7 @@
 //! `gcs run` as the station of a decentralised fleet, as processes: `vehicle-sim --vehicles 4`,
 //! four `gcs agent`s and `gcs run` on a configuration with `[decentralised]` (the agents take
-//! their fleet id and epoch from it; the station connects to every agent's Zenoh endpoint),
+//! their fleet id, epoch and Zenoh endpoints from it, `[decentralised.agents.<vehicle>]`; the
+//! station connects to every agent's endpoint),
 //! all over loopback, the API on a port the test picks. One flight, in order:
 //!
 //! - every vehicle shown flying, with its position, by the station's API;

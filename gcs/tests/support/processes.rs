@@ -322,8 +322,9 @@ pub fn start_fleet(tag: &str, duration_s: f64) -> Fleet {
 }
 
 /// The same; with `station`, the configuration has a `[decentralised]` section (fleet
-/// `proc`, the epoch, a station connecting to every agent's endpoint) from which the agents
-/// take their fleet id and epoch (no `--fleet`, no `--epoch-unix-s`), and `gcs run --config`
+/// `proc`, the epoch, a station connecting to every agent's endpoint, each agent's session)
+/// from which the agents take their fleet id, epoch and Zenoh endpoints (no `--fleet`,
+/// `--epoch-unix-s`, `--listen`, `--connect`), and `gcs run --config`
 /// on it is the fleet's station ([`Fleet::start_station`]).
 pub fn start_fleet_with(tag: &str, duration_s: f64, station: bool) -> Fleet {
     start_fleet_args(tag, duration_s, station, &[])
@@ -345,8 +346,19 @@ pub fn start_fleet_args(tag: &str, duration_s: f64, station: bool, extra: &[Vec<
             .iter()
             .map(|p| format!("\"tcp/127.0.0.1:{p}\""))
             .collect();
+        // Each agent's session from the configuration too: it listens on its port and
+        // connects to every agent's before it (a full mesh).
+        let mut agents = String::new();
+        for j in 0..N {
+            agents += &format!(
+                "[decentralised.agents.{}]\nlisten = [\"tcp/127.0.0.1:{}\"]\nconnect = [{}]\n",
+                NAMES[j],
+                zenoh[j],
+                connect[..j].join(", ")
+            );
+        }
         format!(
-            "[decentralised]\nfleet = \"proc\"\nepoch_unix_s = {epoch_s:.6}\nconnect = [{}]\n",
+            "[decentralised]\nfleet = \"proc\"\nepoch_unix_s = {epoch_s:.6}\nconnect = [{}]\n{agents}",
             connect.join(", ")
         )
     } else {
@@ -372,16 +384,18 @@ pub fn start_fleet_args(tag: &str, duration_s: f64, station: bool, extra: &[Vec<
             &duration_s.to_string(),
             "--land-timeout-s",
             "40",
-            "--listen",
-            &format!("tcp/127.0.0.1:{}", zenoh[j]),
         ] {
             args.push(a.to_string());
         }
         // A full mesh: each agent connects to every one started before it, and listens for
-        // those after it (a restarted agent connects to the same ones again).
-        for port in &zenoh[..j] {
-            args.push("--connect".into());
-            args.push(format!("tcp/127.0.0.1:{port}"));
+        // those after it (a restarted agent connects to the same ones again); with the
+        // station, the configuration says so instead.
+        if !station {
+            args.extend(["--listen".into(), format!("tcp/127.0.0.1:{}", zenoh[j])]);
+            for port in &zenoh[..j] {
+                args.push("--connect".into());
+                args.push(format!("tcp/127.0.0.1:{port}"));
+            }
         }
         args.extend(extra.get(j).cloned().unwrap_or_default());
         agents.push(Some(start_agent(NAMES[j], &args)));
