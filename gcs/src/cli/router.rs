@@ -4,7 +4,8 @@
 //! mode (`gcs agent --zenoh-mode client --connect tcp/IP:PORT`); it forwards each publication to
 //! the sessions subscribed to its key, and nothing else: no storage, no plugins, no admin space,
 //! no scouting. The `zenohd` equivalent is
-//! `zenohd --no-multicast-scouting -l tcp/IP:PORT` (with gossip off in its configuration file).
+//! `zenohd -l tcp/IP:PORT --no-multicast-scouting --cfg 'scouting/gossip/enabled:false'
+//! --rest-http-port none` (docs/design.md §16.7).
 
 use clap::Args;
 
