@@ -521,6 +521,8 @@ pub struct AgentSummary {
     pub flew: bool,
     pub phase: &'static str,
     pub law_errors: u64,
+    /// Times it was held alone (no neighbour heard), coming back when one was.
+    pub lone_holds: u64,
     pub dropped_states: DroppedSummary,
     pub neighbours: Vec<NeighbourSummary>,
     /// What the clock offset estimation added to this machine's clock (after
@@ -616,6 +618,10 @@ struct Flight {
     mode: FleetMode,
     /// Plans applied so far (reported as each applies).
     switches_seen: usize,
+    /// In the law with no neighbour heard since then (`now_s`).
+    alone_since_s: Option<f64>,
+    /// Times it was held alone.
+    lone_holds: u64,
     /// A plan said land: the run loop lands and exits as at `--land-at-law-s`.
     plan_land: bool,
     clock: Arc<Mutex<AgentClock>>,
@@ -800,6 +806,45 @@ impl Flight {
         }
     }
 
+    /// The service's rule for a vehicle left without a neighbour (docs/design.md §17.4): in the
+    /// law with no neighbour heard (in the law or on its way) for `stale_after_s`, as the
+    /// service treats stale telemetry, the vehicle is held alone (PX4 Hold) rather than flown
+    /// on its reference with nobody to keep formation with; held alone, it comes back by
+    /// itself (warm-up, OFFBOARD, engaged again with its error in `θ`) once one is heard.
+    fn watch_company(&mut self, t_law_s: f64) {
+        if self.neighbour_idx.is_empty() {
+            return;
+        }
+        let heard = (0..self.neighbour_idx.len()).any(|slot| self.law.fresh(slot, t_law_s));
+        let lone_held = self.machine.hold_cause() == Some(HoldCause::Lone);
+        if heard || !self.in_law {
+            self.alone_since_s = None;
+        } else if self.alone_since_s.is_none() {
+            self.alone_since_s = Some(self.now_s);
+        }
+        let offboard = self.offboard();
+        if self
+            .alone_since_s
+            .is_some_and(|t| self.now_s - t >= self.cfg.stale_after_s)
+        {
+            self.alone_since_s = None;
+            self.lone_holds += 1;
+            self.info(format!(
+                "no neighbour heard for {} s: held alone until one is",
+                self.cfg.stale_after_s
+            ));
+            self.machine
+                .on_membership(self.now_s, Membership::Lone, offboard, &mut self.actions);
+            self.apply();
+            self.sync_law(t_law_s);
+        } else if lone_held && heard {
+            self.info("a neighbour heard again: coming back into the law".into());
+            self.machine
+                .on_membership(self.now_s, Membership::Rejoin, offboard, &mut self.actions);
+            self.apply();
+        }
+    }
+
     /// One control tick.
     fn tick(&mut self) {
         self.ticks += 1;
@@ -868,6 +913,7 @@ impl Flight {
         }
         self.follow_plan(t_law_s);
         self.watch_neighbours(t_law_s);
+        self.watch_company(t_law_s);
         self.send_setpoint();
         self.poll_commands();
     }
@@ -1149,6 +1195,7 @@ impl Flight {
             flew: self.machine.flown(),
             phase: self.machine.phase().name(),
             law_errors: self.law_errors,
+            lone_holds: self.lone_holds,
             dropped_states: DroppedSummary {
                 undecodable: d.undecodable,
                 other_fleet: d.other_fleet,
@@ -1295,6 +1342,8 @@ pub fn main(args: AgentArgs) -> anyhow::Result<Exit> {
             law,
             mode: FleetMode::Fly,
             switches_seen: 0,
+            alone_since_s: None,
+            lone_holds: 0,
             plan_land: false,
             clock,
             missing: vec![(false, 0, 0); neighbour_idx.len()],

@@ -180,6 +180,83 @@ fn an_agent_killed_mid_flight_is_left_out_and_restarted_rejoins() {
     }
 }
 
+/// uav2's and uav3's agents killed together: uav1 and uav4 (whose only neighbours they are)
+/// hear nobody, and are held alone (PX4 Hold, out of OFFBOARD) instead of flying on by
+/// themselves, as the central service holds a vehicle left without a neighbour; the two agents
+/// started again 4 s later, all four come back into the law by themselves and re-form.
+#[test]
+fn agents_left_without_neighbours_hold_and_rejoin() {
+    let mut fleet = start_fleet("lone", 55.0);
+    let (killed, alone) = ([1, 2], [0, 3]);
+    std::thread::sleep(Duration::from_secs(22));
+    for &k in &killed {
+        let victim = fleet.agents[k].take().unwrap();
+        victim.signal("-KILL");
+    }
+    std::thread::sleep(Duration::from_secs(4));
+    for &k in &killed {
+        fleet.agents[k] = Some(start_agent(NAMES[k], &fleet.agent_args[k]));
+    }
+    let (ends, steps) = fleet.finish(Duration::from_secs(100));
+    let all = [0, 1, 2, 3];
+    let (t_on, _) = flying_window(&steps, &all);
+    // Every vehicle leaves OFFBOARD: uav1 and uav4 held alone, uav2 and uav3 by PX4's
+    // offboard-loss failsafe when their agents die.
+    let mut t_last_out: f64 = 0.0;
+    for j in all {
+        let t_out = steps
+            .iter()
+            .find(|s| s.0 > t_on && !in_offboard(s, j))
+            .unwrap_or_else(|| panic!("{} never left OFFBOARD", NAMES[j]))
+            .0;
+        t_last_out = t_last_out.max(t_out);
+        if alone.contains(&j) {
+            eprintln!("{} out of OFFBOARD at {t_out:.1} s (sim time)", NAMES[j]);
+            let log = fleet.log(j);
+            let held = log
+                .find("held alone until one is")
+                .unwrap_or_else(|| panic!("{} was not held alone:\n{log}", NAMES[j]));
+            assert!(
+                log[held..].contains("coming back into the law"),
+                "{} did not come back:\n{log}",
+                NAMES[j]
+            );
+        }
+    }
+    let last_back = steps
+        .iter()
+        .find(|s| s.0 > t_last_out && all.iter().all(|&j| in_offboard(s, j)))
+        .expect("all four never back in OFFBOARD")
+        .0;
+    let (_, t_off) = flying_window(
+        &steps
+            .iter()
+            .filter(|s| s.0 >= last_back)
+            .cloned()
+            .collect::<Vec<_>>(),
+        &all,
+    );
+    let (worst, n) = worst_error_m(&steps, &all, last_back + 12.0, t_off);
+    eprintln!(
+        "all four back at {last_back:.1} s: {:.3} mm at worst from 12 s after until {t_off:.1} s ({n} samples)",
+        worst * 1e3
+    );
+    assert!(n >= 20, "{n} samples");
+    assert!(worst < 0.05, "{worst} m");
+    for (j, end) in ends.into_iter().enumerate() {
+        let (status, summary) = end.unwrap();
+        eprintln!("{}", figures(NAMES[j], &summary));
+        assert!(status.success(), "{}: {status}\n{}", NAMES[j], fleet.log(j));
+        assert_eq!(summary["phase"], "landed", "{summary}");
+        let lone = summary["lone_holds"].as_u64().unwrap();
+        if alone.contains(&j) {
+            assert!(lone >= 1, "{summary}");
+        } else {
+            assert_eq!(lone, 0, "{summary}");
+        }
+    }
+}
+
 /// `gcs agent` refuses, before opening anything, a vehicle the configuration does not have
 /// (naming the ones it has), an endpoint that is not `tcp/IP:PORT`, and no epoch at all.
 #[test]
