@@ -44,33 +44,48 @@ pub fn sim_bin() -> PathBuf {
     p
 }
 
-/// `count` consecutive UDP ports of 127.0.0.1 that nobody holds now, outside 14540-14543.
-pub fn free_udp_range(count: u16) -> u16 {
-    for _ in 0..200 {
-        let base = UdpSocket::bind("127.0.0.1:0")
-            .unwrap()
-            .local_addr()
-            .unwrap()
-            .port();
-        if base > 65535 - count || (base <= 14543 && base + count > 14540) {
-            continue;
+/// Where the flights' ports come from: below Linux's ephemeral range (32768-60999), which
+/// `bind(0)` and every outgoing connection draw from, so that no agent's connection to another
+/// takes a port picked for a listener that has not bound it yet; above 14543.
+const PORTS: std::ops::Range<u16> = 20_000..32_000;
+
+/// The next port to try, and the ports handed out so far by this test process: the flights of
+/// one test binary run side by side and each picks its ports before its processes bind them, so
+/// a port free when one flight looked could be another's by the time it binds (two flights on
+/// one port hear each other's vehicles and states).
+static NEXT_PORT: std::sync::Mutex<Option<u16>> = std::sync::Mutex::new(None);
+
+/// `count` consecutive ports of 127.0.0.1, free for UDP and TCP now and given to no other
+/// flight of this test process.
+fn take_ports(count: u16) -> u16 {
+    let mut next = NEXT_PORT.lock().unwrap_or_else(|p| p.into_inner());
+    // From a place of its own per process, so that two test processes seldom try the same.
+    let mut base = next.unwrap_or(PORTS.start + (std::process::id() % 4000) as u16 * 3);
+    for _ in 0..2000 {
+        if base + count > PORTS.end {
+            base = PORTS.start;
         }
-        let held: Vec<_> = (0..count)
-            .map_while(|i| UdpSocket::bind(("127.0.0.1", base + i)).ok())
-            .collect();
-        if held.len() == count as usize {
+        let free = (0..count).all(|i| {
+            UdpSocket::bind(("127.0.0.1", base + i)).is_ok()
+                && TcpListener::bind(("127.0.0.1", base + i)).is_ok()
+        });
+        if free {
+            *next = Some(base + count);
             return base;
         }
+        base += 1;
     }
-    panic!("no {count} consecutive free UDP ports");
+    panic!("no {count} consecutive free ports in {PORTS:?}");
 }
 
+/// `count` consecutive UDP ports of 127.0.0.1 nobody holds now (see [`PORTS`]).
+pub fn free_udp_range(count: u16) -> u16 {
+    take_ports(count)
+}
+
+/// A TCP port of 127.0.0.1 nobody holds now (see [`PORTS`]).
 pub fn free_tcp_port() -> u16 {
-    TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
+    take_ports(1)
 }
 
 pub fn config_text(udp_base: u16) -> String {
