@@ -214,10 +214,14 @@ impl ClockSync {
         self.changed_at_ns = Some((now_ns as i128 + change.round() as i128).max(0) as u64);
         // Every kept sample was measured against the old correction: shift it so that the
         // next update does not take the same offset again.
+        // Likewise each neighbour's message held for echoing was timed by the old correction:
+        // echoed after the change it would give its sender a round trip mixing two
+        // corrections of ours (too long, or negative). The next message replaces it.
         for p in &mut self.peers {
             for s in &mut p.samples {
                 s.offset_ns -= change.round() as i64;
             }
+            p.heard = None;
         }
         change
     }
