@@ -34,7 +34,7 @@ use crate::agent::transport::{
 };
 use crate::law::{FormationLaw, LawError, Measurement, Quat};
 use crate::service::commands::{command_message, CommandQueue};
-use crate::service::config::{check_session, Range};
+use crate::service::config::{check_session, is_tcp_endpoint, Range};
 use crate::service::events::{EventKind, Events};
 use crate::service::guard::{Breach, Guard, GuardInput};
 use crate::service::handle::VehicleAction;
@@ -154,10 +154,7 @@ impl AgentArgs {
         }
         for (option, list) in [("--listen", &self.listen), ("--connect", &self.connect)] {
             for e in list {
-                let ok = e
-                    .strip_prefix("tcp/")
-                    .is_some_and(|a| a.parse::<std::net::SocketAddr>().is_ok());
-                if !ok {
+                if !is_tcp_endpoint(e) {
                     anyhow::bail!("{option} {e:?}: expected tcp/IP:PORT (this build has TCP only)");
                 }
             }

@@ -25,17 +25,11 @@ pub struct RouterArgs {
     pub connect: Vec<String>,
 }
 
-/// Whether `e` is `tcp/IP:PORT` (this build has TCP only).
-pub fn valid_endpoint(e: &str) -> bool {
-    e.strip_prefix("tcp/")
-        .is_some_and(|a| a.parse::<std::net::SocketAddr>().is_ok())
-}
-
 impl RouterArgs {
     pub fn validate(&self) -> anyhow::Result<()> {
         for (option, list) in [("--listen", &self.listen), ("--connect", &self.connect)] {
             for e in list {
-                if !valid_endpoint(e) {
+                if !crate::service::config::is_tcp_endpoint(e) {
                     anyhow::bail!("{option} {e:?}: expected tcp/IP:PORT (this build has TCP only)");
                 }
             }

@@ -167,12 +167,16 @@ pub struct Decentralised {
 /// about the year 5000.
 pub const EPOCH_UNIX_S: Range = Range::above(0.0, 1e11);
 
-/// Checks a Zenoh endpoint: `tcp/IP:PORT` (this build has TCP only).
+/// Whether `e` is a Zenoh endpoint this build can use: `tcp/IP:PORT` (TCP only). The one
+/// test of an endpoint, for the configuration, `gcs agent` and `gcs router` alike.
+pub fn is_tcp_endpoint(e: &str) -> bool {
+    e.strip_prefix("tcp/")
+        .is_some_and(|a| a.parse::<SocketAddr>().is_ok())
+}
+
+/// Checks a Zenoh endpoint of the configuration (see [`is_tcp_endpoint`]).
 pub fn check_endpoint(key: &str, e: &str) -> Result<(), ConfigError> {
-    let ok = e
-        .strip_prefix("tcp/")
-        .is_some_and(|a| a.parse::<SocketAddr>().is_ok());
-    if ok {
+    if is_tcp_endpoint(e) {
         Ok(())
     } else {
         Err(bad(

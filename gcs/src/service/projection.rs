@@ -95,16 +95,9 @@ impl Controller {
     /// `max ‖p_a − p_b − (δ_a(t) − δ_b(t))‖` over the graph's edges between airborne vehicles,
     /// in the law or not (a vehicle held away from the formation shows in it), m.
     pub fn formation_error_m(&self) -> Option<f64> {
-        let offsets = self.law.offsets();
-        let mut fe: Option<f64> = None;
-        for e in self.law.graph().edges() {
-            if self.airborne_measured(e.a) && self.airborne_measured(e.b) {
-                let d = (self.meas[e.a].p_m - self.meas[e.b].p_m - (offsets[e.a] - offsets[e.b]))
-                    .norm();
-                fe = Some(fe.map_or(d, |x: f64| x.max(d)));
-            }
-        }
-        fe
+        worst_edge_error_m(self.law.graph(), self.law.offsets(), |j| {
+            self.airborne_measured(j).then_some(self.meas[j].p_m)
+        })
     }
 
     /// A `law.csv` row for vehicle `j` after this tick.
@@ -155,20 +148,7 @@ impl Controller {
         out.seq = self.ticks;
         out.t_s = t_s;
         out.t_law_s = self.t_law_s();
-        out.v_d_mps = self.plan.reference.sample(t).v.into();
-        if &out.reference != self.plan.reference.target() {
-            out.reference = self.plan.reference.target().clone();
-        }
-        out.reference_transition = self
-            .plan
-            .reference
-            .blend_window(t)
-            .map(|w| Transition::at(t, w));
-        out.formation_transition = self
-            .plan
-            .offsets
-            .transition(t)
-            .map(|w| Transition::at(t, w));
+        fill_plan(out, &self.plan, t);
         out.formation_error_m = self.formation_error_m();
         let (mut c, mut k) = (V3::zeros(), 0usize);
         for j in 0..in_law.len() {
@@ -303,4 +283,35 @@ pub fn reference_state(plan: &FlightPlan, cfg: &Config, t_s: f64) -> ReferenceSt
             .map(String::from)
             .to_vec(),
     }
+}
+
+/// The snapshot's fields that follow from the plan at law time `t_s`: `v_d`, the reference and
+/// the transitions under way (the central service's and the decentralised station's alike).
+pub fn fill_plan(out: &mut Snapshot, plan: &FlightPlan, t_s: f64) {
+    out.v_d_mps = plan.reference.sample(t_s).v.into();
+    if &out.reference != plan.reference.target() {
+        out.reference = plan.reference.target().clone();
+    }
+    out.reference_transition = plan
+        .reference
+        .blend_window(t_s)
+        .map(|w| Transition::at(t_s, w));
+    out.formation_transition = plan.offsets.transition(t_s).map(|w| Transition::at(t_s, w));
+}
+
+/// The formation error the snapshot shows: the worst over the edges whose two vehicles have a
+/// position (`position`), of `‖p_a − p_b − (δ_a − δ_b)‖`, m.
+pub fn worst_edge_error_m(
+    graph: &FormationGraph,
+    offsets: &[V3],
+    position: impl Fn(usize) -> Option<V3>,
+) -> Option<f64> {
+    let mut fe: Option<f64> = None;
+    for e in graph.edges() {
+        if let (Some(pa), Some(pb)) = (position(e.a), position(e.b)) {
+            let d = (pa - pb - (offsets[e.a] - offsets[e.b])).norm();
+            fe = Some(fe.map_or(d, |x: f64| x.max(d)));
+        }
+    }
+    fe
 }

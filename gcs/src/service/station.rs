@@ -37,7 +37,7 @@ use super::handle::{
 };
 use super::history::History;
 use super::projection::{by_name, edge_views, gain_report_for, initial_snapshot};
-use super::snapshot::{LinkState, Publisher, Snapshot, Transition, LINK_LOST_S};
+use super::snapshot::{LinkState, Publisher, Snapshot, LINK_LOST_S};
 use crate::agent::plan::FleetMode;
 use crate::agent::station::Station;
 use crate::agent::transport::StateTransport;
@@ -175,18 +175,7 @@ impl<T: StateTransport> StationCore<T> {
         s.seq = self.ticks;
         s.t_s = t_s;
         s.t_law_s = Some(t);
-        s.v_d_mps = self.plan.reference.sample(t).v.into();
-        s.reference = self.plan.reference.target().clone();
-        s.reference_transition = self
-            .plan
-            .reference
-            .blend_window(t)
-            .map(|w| Transition::at(t, w));
-        s.formation_transition = self
-            .plan
-            .offsets
-            .transition(t)
-            .map(|w| Transition::at(t, w));
+        super::projection::fill_plan(s, &self.plan, t);
         s.edges = edge_views(&self.graph);
         s.stats.ticks = self.ticks;
         let mut positions: Vec<Option<V3>> = Vec::with_capacity(self.names.len());
@@ -222,14 +211,8 @@ impl<T: StateTransport> StationCore<T> {
         }
         // As the central snapshot: the worst edge error among the vehicles shown, and the
         // centroid of those in the law.
-        let mut fe: Option<f64> = None;
-        for e in self.graph.edges() {
-            if let (Some(pa), Some(pb)) = (positions[e.a], positions[e.b]) {
-                let err = (pa - pb - (self.offsets[e.a] - self.offsets[e.b])).norm();
-                fe = Some(fe.map_or(err, |x: f64| x.max(err)));
-            }
-        }
-        s.formation_error_m = fe;
+        s.formation_error_m =
+            super::projection::worst_edge_error_m(&self.graph, &self.offsets, |j| positions[j]);
         let flying: Vec<V3> = (0..self.names.len())
             .filter(|&j| s.vehicles[j].in_law)
             .filter_map(|j| positions[j])
