@@ -15,6 +15,13 @@ import urllib.error
 import urllib.request
 from pathlib import Path
 
+import pytest
+
+# The tests on `shared_dashboard` take the fleet as the one before left them: scripts/test-all
+# spreads tests over pytest-xdist workers (--dist loadgroup), and this keeps the module's tests on
+# one worker, in file order.
+pytestmark = pytest.mark.xdist_group("test_dashboard")
+
 ARTIFACTS = Path(__file__).resolve().parents[2] / "out" / "test-artifacts"  # git-ignored (/out/)
 
 # The paper scenario starts ~7.5 m out of formation; the error is ~0.01 m after ~20 s of flight
