@@ -420,6 +420,13 @@ fn an_agent_killed_and_restarted_rejoins_and_the_formation_reforms() {
 }
 
 #[test]
+fn the_fleets_plan_comes_back_from_the_agents_to_a_restarted_agent_and_station() {
+    agent_run::the_fleets_plan_comes_back_from_the_agents_to_a_restarted_agent_and_station(
+        &mut MemoryNet::default(),
+    );
+}
+
+#[test]
 fn the_station_killed_mid_flight_changes_nothing_and_a_new_one_shows_every_vehicle() {
     agent_run::the_station_killed_mid_flight_changes_nothing_and_a_new_one_shows_every_vehicle(
         &mut MemoryNet::default(),

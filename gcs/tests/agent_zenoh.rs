@@ -53,6 +53,7 @@ fn state(vehicle: u16, seq: u64) -> LawState {
         torque: None,
         position_m: None,
         echo: None,
+        plan_seq: None,
     }
 }
 
@@ -342,6 +343,13 @@ impl StateTransport for Degraded {
     fn publish_plan(&mut self, msg: &PlanMsg) -> Result<(), gcs::agent::transport::TransportError> {
         self.inner.lock().unwrap().zenoh.publish_plan(msg)
     }
+
+    fn publish_ask(
+        &mut self,
+        ask: &gcs::agent::plan::PlanAsk,
+    ) -> Result<(), gcs::agent::transport::TransportError> {
+        self.inner.lock().unwrap().zenoh.publish_ask(ask)
+    }
 }
 
 /// The graph neighbours of vehicle `j` of the flights (Table I's graph).
@@ -548,6 +556,13 @@ fn over_zenoh_a_plan_arriving_after_its_switch_applies_as_of_its_switch_time() {
 fn over_zenoh_an_agent_killed_and_restarted_rejoins_and_the_formation_reforms() {
     let mut zn = ZenohNet::default();
     agent_run::an_agent_killed_and_restarted_rejoins_and_the_formation_reforms(&mut zn);
+    assert_eq!(zn.timeouts, 0);
+}
+
+#[test]
+fn over_zenoh_the_fleets_plan_comes_back_from_the_agents_to_a_restarted_agent_and_station() {
+    let mut zn = ZenohNet::default();
+    agent_run::the_fleets_plan_comes_back_from_the_agents_to_a_restarted_agent_and_station(&mut zn);
     assert_eq!(zn.timeouts, 0);
 }
 

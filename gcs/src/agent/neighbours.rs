@@ -138,6 +138,7 @@ mod tests {
             torque: None,
             position_m: None,
             echo: None,
+            plan_seq: None,
         }
     }
 

@@ -30,6 +30,14 @@
 //! | 24 N | `δ_j`, 3 × f64 each, in the graph's order |
 //!
 //! Decoding refuses anything else, each with its own error.
+//!
+//! A plan ask ([`PlanAsk`], magic `"FQ"`) travels on the same key: who lacks the fleet's newest
+//! plan (a restarted station, or an agent restarted while no station publishes) asks for it by
+//! its sequence number, which every law state carries, naming one vehicle whose state carries
+//! it; that vehicle publishes the plan again (docs/design.md §19.4). One answerer, not every
+//! vehicle that has it: N answers heard by N agents would be N² messages. Layout, version 1:
+//! magic `"FQ"`, version (1), fleet id length `L` then `L` bytes, the sequence number asked for
+//! (u64), the answerer's graph index (u16): 14 + L bytes.
 
 use gcs_law::{Gains, Plan, RefSample, ReferenceKind};
 use nalgebra::Vector3;
@@ -41,8 +49,15 @@ type V3 = Vector3<f64>;
 
 pub const PLAN_MAGIC: [u8; 2] = *b"FP";
 pub const PLAN_VERSION: u8 = 1;
+pub const ASK_MAGIC: [u8; 2] = *b"FQ";
+pub const ASK_VERSION: u8 = 1;
 /// The most vehicles one plan message carries.
 pub const PLAN_MAX_VEHICLES: usize = 4096;
+/// The least law time between two asks for a plan, and between two answers, from one vehicle
+/// or station, s: an answer is one round trip away (a few ms on a LAN), and a lost ask or
+/// answer is retried this much later; 0.5 s keeps a fleet of restarted agents from flooding
+/// the plan key while bringing a plan back within a second.
+pub const PLAN_ASK_GAP_S: f64 = 0.5;
 /// The longest blend a plan message may ask for, s (the centralised plan's maximum).
 pub const PLAN_MAX_TRANSITION_S: f64 = 3600.0;
 
@@ -127,6 +142,56 @@ pub enum PlanDecodeError {
     Vehicles(usize),
     #[error("{extra} bytes after the message")]
     Trailing { extra: usize },
+}
+
+/// "Vehicle `answerer`, publish plan `seq` of `fleet` (or your newer one)": see the module.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct PlanAsk {
+    pub fleet: String,
+    pub seq: u64,
+    /// The graph index of the vehicle asked to answer.
+    pub answerer: u16,
+}
+
+impl PlanAsk {
+    pub fn encode(&self) -> Result<Vec<u8>, PlanDecodeError> {
+        check_id(&self.fleet).map_err(PlanDecodeError::Fleet)?;
+        let mut out = Vec::with_capacity(14 + self.fleet.len());
+        out.extend_from_slice(&ASK_MAGIC);
+        out.push(ASK_VERSION);
+        // check_id bounds the length by FLEET_MAX_LEN, which fits a byte.
+        out.push(self.fleet.len() as u8);
+        out.extend_from_slice(self.fleet.as_bytes());
+        out.extend_from_slice(&self.seq.to_le_bytes());
+        out.extend_from_slice(&self.answerer.to_le_bytes());
+        Ok(out)
+    }
+
+    /// Decodes one ask that fills `buf` exactly.
+    pub fn decode(buf: &[u8]) -> Result<Self, PlanDecodeError> {
+        let mut r = Reader { buf, at: 0 };
+        let magic = [r.u8()?, r.u8()?];
+        if magic != ASK_MAGIC {
+            return Err(PlanDecodeError::Magic(magic));
+        }
+        let version = r.u8()?;
+        if version != ASK_VERSION {
+            return Err(PlanDecodeError::Version { got: version });
+        }
+        let fleet = r.fleet()?;
+        let seq = r.u64()?;
+        let answerer = u16::from_le_bytes(r.take(2)?.try_into().expect("2 bytes"));
+        if r.at != buf.len() {
+            return Err(PlanDecodeError::Trailing {
+                extra: buf.len() - r.at,
+            });
+        }
+        Ok(Self {
+            fleet,
+            seq,
+            answerer,
+        })
+    }
 }
 
 /// The key the station publishes plans on.
@@ -268,11 +333,7 @@ impl PlanMsg {
         if flags & !FLAG_GAINS != 0 {
             return Err(PlanDecodeError::Flags(flags));
         }
-        let len = r.u8()? as usize;
-        let fleet = std::str::from_utf8(r.take(len)?)
-            .map_err(|_| PlanDecodeError::Fleet(FleetError::Chars("(not UTF-8)".into())))?
-            .to_string();
-        check_id(&fleet).map_err(PlanDecodeError::Fleet)?;
+        let fleet = r.fleet()?;
         let seq = r.u64()?;
         let switch_at_s = r.f64()?;
         let transition_s = r.f64()?;
@@ -353,6 +414,15 @@ impl<'a> Reader<'a> {
     fn u8(&mut self) -> Result<u8, PlanDecodeError> {
         Ok(self.take(1)?[0])
     }
+    /// A fleet id: its length, then its bytes.
+    fn fleet(&mut self) -> Result<String, PlanDecodeError> {
+        let len = self.u8()? as usize;
+        let fleet = std::str::from_utf8(self.take(len)?)
+            .map_err(|_| PlanDecodeError::Fleet(FleetError::Chars("(not UTF-8)".into())))?
+            .to_string();
+        check_id(&fleet).map_err(PlanDecodeError::Fleet)?;
+        Ok(fleet)
+    }
     fn u64(&mut self) -> Result<u64, PlanDecodeError> {
         Ok(u64::from_le_bytes(
             self.take(8)?.try_into().expect("8 bytes"),
@@ -401,6 +471,9 @@ pub struct AgentPlan {
     flight: FlightPlan,
     /// The newest plan known (applied or waiting for its switch), by seq.
     newest_seq: Option<u64>,
+    /// That plan as received, with the gains it flies (its own, else the newest plan's that
+    /// carried gains): what this agent publishes when asked for it.
+    newest: Option<PlanMsg>,
     /// Received, not yet applied, in seq order.
     pending: Vec<PlanMsg>,
     last_switch_s: f64,
@@ -420,6 +493,7 @@ impl AgentPlan {
             fleet: fleet.to_string(),
             flight,
             newest_seq: None,
+            newest: None,
             pending: Vec::new(),
             last_switch_s: f64::NEG_INFINITY,
             modes: vec![(f64::NEG_INFINITY, FleetMode::Fly)],
@@ -456,8 +530,25 @@ impl AgentPlan {
             return false;
         }
         self.newest_seq = Some(m.seq);
+        let mut kept = m.clone();
+        if kept.gains.is_none() {
+            kept.gains = self.newest.as_ref().and_then(|n| n.gains);
+        }
+        self.newest = Some(kept);
         self.pending.push(m);
         true
+    }
+
+    /// The sequence number of the newest plan received (`None`: the configuration's plan).
+    pub fn newest_seq(&self) -> Option<u64> {
+        self.newest_seq
+    }
+
+    /// The newest plan received, whole: with the gains it flies when it carries none itself
+    /// and an earlier plan did (`None` gains: the configuration's), so that a station or agent
+    /// that adopts it flies what this agent flies. What an agent publishes when asked.
+    pub fn newest_plan(&self) -> Option<&PlanMsg> {
+        self.newest.as_ref()
     }
 
     /// Applies, before a step from `t_now_s` to `t_end_s`, every plan received whose switch
@@ -619,6 +710,97 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// An ask round-trips at its documented length (14 + L bytes); every truncation, a
+    /// trailing byte, a wrong magic or version and a bad fleet id are refused; a plan is not
+    /// an ask nor an ask a plan.
+    #[test]
+    fn a_plan_ask_round_trips_and_refuses_bad_input() {
+        let a = PlanAsk {
+            fleet: "paper".into(),
+            seq: 1_798_000_000_123,
+            answerer: 3,
+        };
+        let bytes = a.encode().unwrap();
+        assert_eq!(bytes.len(), 14 + 5);
+        assert_eq!(PlanAsk::decode(&bytes).unwrap(), a);
+        for cut in 0..bytes.len() {
+            assert!(
+                matches!(
+                    PlanAsk::decode(&bytes[..cut]),
+                    Err(PlanDecodeError::Truncated { .. })
+                ),
+                "cut at {cut}"
+            );
+        }
+        let mut long = bytes.clone();
+        long.push(0);
+        assert_eq!(
+            PlanAsk::decode(&long),
+            Err(PlanDecodeError::Trailing { extra: 1 })
+        );
+        let mut v = bytes.clone();
+        v[2] = 2;
+        assert_eq!(
+            PlanAsk::decode(&v),
+            Err(PlanDecodeError::Version { got: 2 })
+        );
+        let mut v = bytes.clone();
+        v[5] = b'/';
+        assert!(matches!(
+            PlanAsk::decode(&v),
+            Err(PlanDecodeError::Fleet(_))
+        ));
+        assert!(matches!(
+            PlanAsk::decode(&msg().encode().unwrap()),
+            Err(PlanDecodeError::Magic(m)) if m == PLAN_MAGIC
+        ));
+        assert!(matches!(
+            PlanMsg::decode(&bytes),
+            Err(PlanDecodeError::Magic(m)) if m == ASK_MAGIC
+        ));
+        assert!(PlanAsk {
+            fleet: "a b".into(),
+            ..a
+        }
+        .encode()
+        .is_err());
+    }
+
+    /// The plan an agent publishes when asked is its newest, with the gains it flies: its own,
+    /// else those of the newest earlier plan that carried gains.
+    #[test]
+    fn the_newest_plan_carries_the_gains_flown() {
+        let flight = crate::plan::FlightPlan::new(
+            ReferenceKind::Hold,
+            2.5,
+            vec!["a".into(), "b".into()],
+            vec![V3::zeros(), V3::new(3.0, 0.0, 0.0)],
+        )
+        .unwrap();
+        let mut p = AgentPlan::new("f", flight).unwrap();
+        assert_eq!((p.newest_seq(), p.newest_plan()), (None, None));
+        let fast = Gains {
+            k_d: 2.0 * Gains::paper().k_d,
+            ..Gains::paper()
+        };
+        assert!(p.receive(PlanMsg {
+            seq: 3,
+            gains: Some(fast),
+            ..msg()
+        }));
+        assert!(p.receive(PlanMsg {
+            seq: 4,
+            mode: FleetMode::Hold,
+            gains: None,
+            ..msg()
+        }));
+        let n = p.newest_plan().unwrap();
+        assert_eq!((n.seq, n.mode, n.gains), (4, FleetMode::Hold, Some(fast)));
+        assert_eq!(p.newest_seq(), Some(4));
+        assert!(!p.receive(PlanMsg { seq: 2, ..msg() }), "older");
+        assert_eq!(p.newest_plan().unwrap().seq, 4);
     }
 
     #[test]

@@ -7,13 +7,13 @@
 //! (21)) and `ẑ_j + L_v ξ̃_j` (the formation term of the torque (24)). Nothing else of `j`
 //! enters a neighbour's evaluation.
 //!
-//! Layout, little-endian, version 2:
+//! Layout, little-endian, version 3:
 //!
 //! | bytes | field |
 //! | --- | --- |
 //! | 2 | magic `"FS"` |
-//! | 1 | version (2) |
-//! | 1 | flags: bit 0 torque terms follow `ξ`, bit 1 the vehicle is in the law, bit 2 the position follows, bit 3 a clock echo follows; others 0 |
+//! | 1 | version (3) |
+//! | 1 | flags: bit 0 torque terms follow `ξ`, bit 1 the vehicle is in the law, bit 2 the position follows, bit 3 a clock echo follows, bit 4 the plan's sequence number follows; others 0 |
 //! | 1 | exchange within the step, 0..=4 (see below) |
 //! | 2 | vehicle index in the formation graph |
 //! | 1 | fleet id length `L` (1..=32), then `L` bytes `[A-Za-z0-9_-]` |
@@ -24,13 +24,19 @@
 //! | 48 | torque mode only: `χ_jᵀ Ω_j`, then `ẑ_j + L_v ξ̃_j`, 3 × f64 each |
 //! | 24 | flag bit 2: the vehicle's position `p_j`, NED, 3 × f64 (for the operator's station) |
 //! | 18 | flag bit 3: a clock echo: the echoed vehicle's index (u16), the `sent_unix_ns` of its message (u64), and when this sender received it by its own clock (u64, ns) |
+//! | 8 | flag bit 4: the sequence number of the newest plan the vehicle has (u64) |
 //!
-//! 56 + L bytes in rate mode, 104 + L in torque mode, plus 24 with the position and 18 with an
-//! echo. Decoding refuses anything else: a wrong magic or version, unknown flags, an exchange
+//! 56 + L bytes in rate mode, 104 + L in torque mode, plus 24 with the position, 18 with an
+//! echo and 8 with the plan's sequence number. Decoding refuses anything else: a wrong magic or version, unknown flags, an exchange
 //! above 4, a truncated or over-long buffer, a non-finite number.
 //!
-//! Version 2 added the position and the echo; a version-1 receiver refuses them by version,
-//! with its own error, not as garbage: every agent and the station of a fleet run one build.
+//! Version 2 added the position and the echo, version 3 the plan's sequence number; an older
+//! receiver refuses them by version, with its own error, not as garbage: every agent and the
+//! station of a fleet run one build.
+//!
+//! The plan's sequence number tells who lacks the fleet's newest plan: a restarted station or
+//! agent that hears a higher one than its own asks for that plan, and whoever has it answers
+//! (docs/design.md §19.4, [`super::plan::PlanAsk`]).
 //!
 //! The position is not the law's (a neighbour's law reads only `ξ`): it is what the station
 //! shows. The echo is the clock offset estimation's (docs/design.md §17.2): with the four
@@ -50,7 +56,7 @@ type V3 = Vector3<f64>;
 /// The first bytes of every message.
 pub const MAGIC: [u8; 2] = *b"FS";
 /// The layout this module writes and reads.
-pub const VERSION: u8 = 2;
+pub const VERSION: u8 = 3;
 /// The longest fleet id, bytes.
 pub const FLEET_MAX_LEN: usize = 32;
 
@@ -58,7 +64,8 @@ const FLAG_TORQUE: u8 = 1;
 const FLAG_ACTIVE: u8 = 2;
 const FLAG_POSITION: u8 = 4;
 const FLAG_ECHO: u8 = 8;
-const KNOWN_FLAGS: u8 = FLAG_TORQUE | FLAG_ACTIVE | FLAG_POSITION | FLAG_ECHO;
+const FLAG_PLAN: u8 = 16;
+const KNOWN_FLAGS: u8 = FLAG_TORQUE | FLAG_ACTIVE | FLAG_POSITION | FLAG_ECHO | FLAG_PLAN;
 /// Bytes before the fleet id.
 const HEAD_LEN: usize = 8;
 /// Exchanges per step: the largest `exchange` is one less.
@@ -68,6 +75,7 @@ const BODY_LEN: usize = 8 + 8 + 8 + 24;
 const TORQUE_LEN: usize = 48;
 const POSITION_LEN: usize = 24;
 const ECHO_LEN: usize = 2 + 8 + 8;
+const PLAN_LEN: usize = 8;
 
 /// One received message handed back to its sender with the time it arrived: the round trip
 /// that clock offset estimation needs (gcs/src/agent/clock.rs).
@@ -115,6 +123,9 @@ pub struct LawState {
     pub position_m: Option<V3>,
     /// A neighbour's message echoed back, for the clock offset estimation.
     pub echo: Option<ClockEcho>,
+    /// The sequence number of the newest plan the vehicle has (`None`: it flies the
+    /// configuration's plan, no plan received).
+    pub plan_seq: Option<u64>,
 }
 
 /// Why a buffer is not a law-state message.
@@ -188,6 +199,7 @@ impl LawState {
                 0
             }
             + if self.echo.is_some() { ECHO_LEN } else { 0 }
+            + if self.plan_seq.is_some() { PLAN_LEN } else { 0 }
     }
 
     /// Appends the message to `out`. Refuses what the receiver would refuse, so that a sender
@@ -214,6 +226,9 @@ impl LawState {
         if self.echo.is_some() {
             flags |= FLAG_ECHO;
         }
+        if self.plan_seq.is_some() {
+            flags |= FLAG_PLAN;
+        }
         out.push(flags);
         out.push(self.exchange);
         out.extend_from_slice(&self.vehicle.to_le_bytes());
@@ -235,6 +250,9 @@ impl LawState {
             out.extend_from_slice(&e.peer.to_le_bytes());
             out.extend_from_slice(&e.peer_sent_ns.to_le_bytes());
             out.extend_from_slice(&e.received_ns.to_le_bytes());
+        }
+        if let Some(seq) = self.plan_seq {
+            out.extend_from_slice(&seq.to_le_bytes());
         }
         Ok(())
     }
@@ -301,6 +319,9 @@ impl LawState {
         } else {
             None
         };
+        let plan_seq = (flags & FLAG_PLAN != 0)
+            .then(|| r.take::<8>().map(u64::from_le_bytes))
+            .transpose()?;
         if r.at != buf.len() {
             return Err(DecodeError::Trailing {
                 extra: buf.len() - r.at,
@@ -318,6 +339,7 @@ impl LawState {
             torque,
             position_m,
             echo,
+            plan_seq,
         };
         msg.check_finite().map_err(DecodeError::NonFinite)?;
         Ok(msg)
@@ -418,10 +440,11 @@ mod tests {
             torque: None,
             position_m: None,
             echo: None,
+            plan_seq: None,
         }
     }
 
-    /// Every optional part at once: torque terms, the position and an echo.
+    /// Every optional part at once: torque terms, the position, an echo and the plan.
     fn full_msg() -> LawState {
         LawState {
             position_m: Some(V3::new(3.0, -4.5, -9.75)),
@@ -430,6 +453,7 @@ mod tests {
                 peer_sent_ns: 1_798_000_000_100_000_000,
                 received_ns: 1_798_000_000_101_234_567,
             }),
+            plan_seq: Some(1_798_000_000_000),
             ..torque_msg()
         }
     }
@@ -455,7 +479,7 @@ mod tests {
             (rate_msg(), 56 + 5),
             (torque_msg(), 104 + 5),
             (with_position, 56 + 5 + 24),
-            (full_msg(), 104 + 5 + 24 + 18),
+            (full_msg(), 104 + 5 + 24 + 18 + 8),
         ] {
             let bytes = m.encode().unwrap();
             assert_eq!(bytes.len(), len);
@@ -497,7 +521,7 @@ mod tests {
         b[2] = 1;
         let e = LawState::decode(&b).unwrap_err();
         assert_eq!(e, DecodeError::Version { got: 1 });
-        assert_eq!(e.to_string(), "law-state version 1 (this build reads 2)");
+        assert_eq!(e.to_string(), "law-state version 1 (this build reads 3)");
         let mut b = good.clone();
         b[3] |= 0x80;
         assert!(matches!(LawState::decode(&b), Err(DecodeError::Flags(_))));

@@ -6,13 +6,18 @@
 //!
 //! The station republishes its newest plan every `republish_s` of law time, so that an agent
 //! that lost the message, or started after it (a restarted agent), still gets it; agents drop a
-//! republication as not newer. A restarted station does not know the fleet's newest sequence
-//! number: it is told where to start (its process starts from its clock, in ms since the UNIX
-//! epoch, above anything an earlier station can have sent at one plan per ms).
+//! republication as not newer. A restarted station is told where its sequence numbers start
+//! (its process starts from its clock, in ms since the UNIX epoch, above anything an earlier
+//! station can have sent at one plan per ms), and learns the fleet's plan back from the agents
+//! (docs/design.md §19.4): every law state carries the sequence number of the newest plan its
+//! vehicle has; a station with no plan of its own that hears one asks a vehicle carrying it
+//! ([`PlanAsk`]) every [`PLAN_ASK_GAP_S`], and adopts the plan that vehicle publishes. It also
+//! adopts any plan it hears that is newer than its own (another station's): the agents fly the
+//! newest.
 
 use nalgebra::Vector3;
 
-use super::plan::{FleetMode, PlanMsg};
+use super::plan::{FleetMode, PlanAsk, PlanMsg, ASK_MAGIC, PLAN_ASK_GAP_S, PLAN_MAGIC};
 use super::state::{check_id, FleetError, LawState, MAGIC};
 use super::transport::{StateTransport, TransportError};
 use gcs_law::{Gains, ReferenceKind};
@@ -37,6 +42,11 @@ pub struct StationDropped {
     pub unknown_vehicle: u64,
     /// Not newer than the state shown.
     pub stale: u64,
+    /// Plans not newer than the station's own (its own echoed, a republication, an agent's
+    /// answer to an ask already answered), or for another fleet or graph.
+    pub plans_not_newer: u64,
+    /// Plan asks heard (agents asking each other).
+    pub asks: u64,
 }
 
 /// The operator's station: every vehicle's newest state, and the plan it publishes.
@@ -50,6 +60,11 @@ pub struct Station<T: StateTransport> {
     last_published_s: f64,
     dropped: StationDropped,
     plans_heard: u64,
+    /// A plan heard from elsewhere and made the station's own, not yet taken by the caller.
+    adopted: Option<PlanMsg>,
+    last_ask_s: f64,
+    asks_sent: u64,
+    plans_adopted: u64,
 }
 
 impl<T: StateTransport> Station<T> {
@@ -72,6 +87,10 @@ impl<T: StateTransport> Station<T> {
             last_published_s: f64::NEG_INFINITY,
             dropped: StationDropped::default(),
             plans_heard: 0,
+            adopted: None,
+            last_ask_s: f64::NEG_INFINITY,
+            asks_sent: 0,
+            plans_adopted: 0,
         })
     }
 
@@ -84,14 +103,27 @@ impl<T: StateTransport> Station<T> {
             &self.fleet,
             &mut self.plans_heard,
         );
+        let mut heard: Option<PlanMsg> = None;
         self.transport.poll(&mut |b| {
-            if b.get(..2) != Some(&MAGIC[..]) {
-                // Plans (another station's, or our own echoed by Zenoh) are not shown.
-                if b.get(..2) == Some(&super::plan::PLAN_MAGIC[..]) {
-                    *plans += 1;
-                } else {
-                    dropped.undecodable += 1;
+            if b.get(..2) == Some(&PLAN_MAGIC[..]) {
+                *plans += 1;
+                match PlanMsg::decode(b) {
+                    Ok(m) if &m.fleet == fleet && m.offsets_m.len() == shown.len() => {
+                        if heard.as_ref().is_none_or(|h| m.seq > h.seq) {
+                            heard = Some(m);
+                        }
+                    }
+                    Ok(_) => dropped.plans_not_newer += 1,
+                    Err(_) => dropped.undecodable += 1,
                 }
+                return;
+            }
+            if b.get(..2) == Some(&ASK_MAGIC[..]) {
+                dropped.asks += 1;
+                return;
+            }
+            if b.get(..2) != Some(&MAGIC[..]) {
+                dropped.undecodable += 1;
                 return;
             }
             let Ok(m) = LawState::decode(b) else {
@@ -120,10 +152,73 @@ impl<T: StateTransport> Station<T> {
                 received_at_s: now_s,
             });
         });
+        if let Some(m) = heard {
+            if self.newest.as_ref().is_none_or(|n| m.seq > n.seq) {
+                self.next_seq = self.next_seq.max(m.seq + 1);
+                self.newest = Some(m.clone());
+                self.adopted = Some(m);
+                self.plans_adopted += 1;
+            } else {
+                self.dropped.plans_not_newer += 1;
+            }
+        }
         if self.newest.is_some() && now_s - self.last_published_s >= self.republish_s {
             self.send(now_s)?;
         }
+        if self.newest.is_none() {
+            self.ask(now_s)?;
+        }
         Ok(())
+    }
+
+    /// With no plan of its own: asks a vehicle whose state carries the fleet's newest plan for
+    /// it (the vehicles carrying it in turn, one per ask).
+    fn ask(&mut self, now_s: f64) -> Result<(), TransportError> {
+        if now_s - self.last_ask_s < PLAN_ASK_GAP_S {
+            return Ok(());
+        }
+        let Some(seq) = self.fleet_plan_seq() else {
+            return Ok(());
+        };
+        let carriers: Vec<u16> = self
+            .shown
+            .iter()
+            .flatten()
+            .filter(|s| s.state.plan_seq == Some(seq))
+            .map(|s| s.state.vehicle)
+            .collect();
+        let answerer = carriers[(self.asks_sent % carriers.len() as u64) as usize];
+        self.last_ask_s = now_s;
+        self.asks_sent += 1;
+        self.transport.publish_ask(&PlanAsk {
+            fleet: self.fleet.clone(),
+            seq,
+            answerer,
+        })
+    }
+
+    /// The newest plan any vehicle shown has (`None`: none has received a plan).
+    pub fn fleet_plan_seq(&self) -> Option<u64> {
+        self.shown
+            .iter()
+            .flatten()
+            .filter_map(|s| s.state.plan_seq)
+            .max()
+    }
+
+    /// A plan heard and made the station's own since the last call (see the module).
+    pub fn take_adopted(&mut self) -> Option<PlanMsg> {
+        self.adopted.take()
+    }
+
+    /// Plan asks this station sent.
+    pub fn asks_sent(&self) -> u64 {
+        self.asks_sent
+    }
+
+    /// Plans heard and made the station's own (the fleet's, asked for; another station's).
+    pub fn plans_adopted(&self) -> u64 {
+        self.plans_adopted
     }
 
     /// Publishes a plan that takes over at law time `switch_at_s`, blending over
@@ -183,6 +278,10 @@ impl<T: StateTransport> Station<T> {
             .flatten()
             .filter(|s| (now_s - s.state.law_time_s).abs() <= max_age_s)
             .count()
+    }
+
+    pub fn fleet(&self) -> &str {
+        &self.fleet
     }
 
     /// The newest plan published, if any.

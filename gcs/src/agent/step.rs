@@ -23,7 +23,7 @@ use gcs_law::{
 use nalgebra::Vector3;
 
 use super::neighbours::Neighbours;
-use super::plan::{AgentPlan, PLAN_MAGIC};
+use super::plan::{AgentPlan, PlanAsk, ASK_MAGIC, PLAN_ASK_GAP_S, PLAN_MAGIC};
 use super::state::{FleetError, LawState, EXCHANGES};
 use super::transport::{StateTransport, TransportError};
 
@@ -66,9 +66,43 @@ pub struct Agent<T: StateTransport> {
     plan: Option<AgentPlan>,
     /// Plan messages received with no plan of its own to apply them to.
     plans_ignored: u64,
+    /// The newest plan a [`PlanAsk`] addressed to this vehicle asked for, not answered yet.
+    asked_for: Option<u64>,
+    plan_asks: PlanAsks,
+    /// The newest plan's sequence number, as published in the law state: kept apart from
+    /// `plan`, which the planned steps take out while they publish.
+    plan_seq: Option<u64>,
     /// Plan samples for carrying neighbours' `ξ` along `v_dk` (whole-formation arrays).
     refs: Vec<RefSample>,
     offsets: Vec<V3>,
+}
+
+/// An agent's part in bringing the fleet's newest plan back ([`Agent::exchange_plans`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PlanAsks {
+    /// Asks sent for a plan a neighbour has and this agent does not.
+    pub sent: u64,
+    /// Asks addressed to this vehicle answered with its newest plan.
+    pub answered: u64,
+    /// Asks addressed to another vehicle or fleet (heard on the plan key, not for us).
+    pub others: u64,
+    /// Asks that do not decode.
+    pub undecodable: u64,
+    last_ask_s: f64,
+    last_answer_s: f64,
+}
+
+impl Default for PlanAsks {
+    fn default() -> Self {
+        Self {
+            sent: 0,
+            answered: 0,
+            others: 0,
+            undecodable: 0,
+            last_ask_s: f64::NEG_INFINITY,
+            last_answer_s: f64::NEG_INFINITY,
+        }
+    }
 }
 
 /// How, in the one-exchange step, a neighbour's newest `ξ_k` (law time `t_k`) is carried to the
@@ -154,6 +188,9 @@ impl<T: StateTransport> Agent<T> {
             extrapolation: Extrapolation::default(),
             plan: None,
             plans_ignored: 0,
+            asked_for: None,
+            plan_asks: PlanAsks::default(),
+            plan_seq: None,
             refs: vec![RefSample::default(); n],
             offsets: vec![V3::zeros(); n],
         })
@@ -311,8 +348,22 @@ impl<T: StateTransport> Agent<T> {
             &mut self.plan,
             &mut self.plans_ignored,
         );
+        let (asked_for, asks, fleet, own) = (
+            &mut self.asked_for,
+            &mut self.plan_asks,
+            &self.fleet,
+            self.vehicle,
+        );
         self.transport.poll(&mut |b| {
-            if b.get(..2) == Some(&PLAN_MAGIC[..]) {
+            if b.get(..2) == Some(&ASK_MAGIC[..]) {
+                match PlanAsk::decode(b) {
+                    Ok(a) if &a.fleet == fleet && a.answerer as usize == own => {
+                        *asked_for = (*asked_for).max(Some(a.seq));
+                    }
+                    Ok(_) => asks.others += 1,
+                    Err(_) => asks.undecodable += 1,
+                }
+            } else if b.get(..2) == Some(&PLAN_MAGIC[..]) {
                 match plan {
                     Some(p) => {
                         p.receive_bytes(b);
@@ -323,12 +374,16 @@ impl<T: StateTransport> Agent<T> {
                 table.receive_bytes(b);
             }
         });
+        if let Some(p) = &self.plan {
+            self.plan_seq = p.newest_seq();
+        }
     }
 
     /// Gives the agent a plan of its own, which the station's plan messages change
     /// ([`AgentPlan`]) and which [`Self::engage`], [`Self::begin_planned_step`],
     /// [`Self::end_planned_step`] and [`Self::evaluate_engaged_planned`] fly.
     pub fn set_plan(&mut self, plan: AgentPlan) {
+        self.plan_seq = plan.newest_seq();
         self.plan = Some(plan);
     }
 
@@ -345,6 +400,59 @@ impl<T: StateTransport> Agent<T> {
     /// Plan messages received while the agent had no plan of its own.
     pub fn plans_ignored(&self) -> u64 {
         self.plans_ignored
+    }
+
+    /// Where plans come back from when the station cannot send them (docs/design.md §19.4),
+    /// at law time `t_s`, after [`Self::receive`]: answers an ask addressed to this vehicle
+    /// with the newest plan it has, and asks a fresh neighbour whose state carries a newer plan
+    /// than this agent's for it (a neighbour with that plan, in turn). Each at most once per
+    /// [`PLAN_ASK_GAP_S`] of law time. Nothing without a plan of its own.
+    pub fn exchange_plans(&mut self, t_s: f64) -> Result<(), AgentError> {
+        let Some(plan) = &self.plan else {
+            return Ok(());
+        };
+        let a = &mut self.plan_asks;
+        if let Some(seq) = self.asked_for {
+            if let Some(m) = plan.newest_plan().filter(|m| m.seq >= seq) {
+                if t_s - a.last_answer_s >= PLAN_ASK_GAP_S {
+                    self.asked_for = None;
+                    a.last_answer_s = t_s;
+                    a.answered += 1;
+                    self.transport.publish_plan(m)?;
+                }
+            } else {
+                // Asked for a plan this agent does not have (yet): nothing to answer with.
+                self.asked_for = None;
+            }
+        }
+        let own = plan.newest_seq();
+        let mut newer: Vec<(u64, u16)> = (0..self.neighbours.indices().len())
+            .filter_map(|slot| self.neighbours.fresh(slot, t_s))
+            .filter_map(|m| m.plan_seq.map(|seq| (seq, m.vehicle)))
+            .filter(|(seq, _)| own.is_none_or(|o| *seq > o))
+            .collect();
+        let Some(&(seq, _)) = newer.iter().max() else {
+            return Ok(());
+        };
+        if t_s - a.last_ask_s < PLAN_ASK_GAP_S {
+            return Ok(());
+        }
+        newer.retain(|(s, _)| *s == seq);
+        newer.sort_unstable();
+        let answerer = newer[(a.sent % newer.len() as u64) as usize].1;
+        a.last_ask_s = t_s;
+        a.sent += 1;
+        self.transport.publish_ask(&PlanAsk {
+            fleet: self.fleet.clone(),
+            seq,
+            answerer,
+        })?;
+        Ok(())
+    }
+
+    /// The plan asks this agent sent, answered and ignored.
+    pub fn plan_asks(&self) -> PlanAsks {
+        self.plan_asks
     }
 
     /// [`Self::evaluate_engaged`] in the agent's own plan.
@@ -496,6 +604,7 @@ impl<T: StateTransport> Agent<T> {
             torque: None,
             position_m: Some(self.meas[self.vehicle].p_m),
             echo: None,
+            plan_seq: self.plan_seq,
         };
         self.transport.publish(&msg)?;
         Ok(())

@@ -11,7 +11,7 @@
 use std::collections::VecDeque;
 use std::sync::{Arc, Mutex};
 
-use super::plan::{PlanDecodeError, PlanMsg};
+use super::plan::{PlanAsk, PlanDecodeError, PlanMsg};
 use super::state::{self, FleetError, LawState};
 
 /// Why a transport could not be opened or could not publish.
@@ -45,9 +45,15 @@ pub trait StateTransport {
     fn poll_timed(&mut self, sink: &mut dyn FnMut(&[u8], Option<u64>)) {
         self.poll(&mut |b| sink(b, None));
     }
-    /// Publishes a plan on the fleet's plan key (the operator's station only).
+    /// Publishes a plan on the fleet's plan key: the station's plans, and an agent's answer to
+    /// a [`PlanAsk`].
     fn publish_plan(&mut self, msg: &PlanMsg) -> Result<(), TransportError> {
         let _ = msg;
+        Err(TransportError::NoPlanPublisher)
+    }
+    /// Publishes an ask for a plan on the fleet's plan key.
+    fn publish_ask(&mut self, ask: &PlanAsk) -> Result<(), TransportError> {
+        let _ = ask;
         Err(TransportError::NoPlanPublisher)
     }
 }
@@ -188,6 +194,12 @@ impl StateTransport for MemoryTransport {
         Ok(())
     }
 
+    fn publish_ask(&mut self, ask: &PlanAsk) -> Result<(), TransportError> {
+        self.buf = ask.encode()?;
+        self.broadcast();
+        Ok(())
+    }
+
     fn poll(&mut self, sink: &mut dyn FnMut(&[u8])) {
         let mut bus = self.bus.0.lock().expect("bus lock");
         let now_s = bus.now_s;
@@ -238,13 +250,14 @@ pub struct ZenohEndpoints {
 
 #[cfg(feature = "zenoh")]
 /// A vehicle's Zenoh session: one publisher on its own key, one subscriber on each neighbour's
-/// state key and one on its plan; or the station's: a publisher on the plan key and a
-/// subscriber on the fleet's states.
+/// state key, and a publisher and a subscriber on the plan key (for asks and answers); or the
+/// station's: a publisher on the plan key and subscribers on the fleet's states and the plan
+/// key (another station's plans, agents' answers).
 pub struct ZenohTransport {
     session: zenoh::Session,
     /// The vehicle's state key (none for the station).
     publisher: Option<zenoh::pubsub::Publisher<'static>>,
-    /// The plan key (the station only).
+    /// The plan key: the station's plans, asks and answers.
     plan_publisher: Option<zenoh::pubsub::Publisher<'static>>,
     /// Each with its ring of received messages, filled on Zenoh's thread as they arrive.
     subscribers: Vec<(zenoh::pubsub::Subscriber<()>, Arc<Mutex<Inbox>>)>,
@@ -360,22 +373,34 @@ impl ZenohTransport {
         }
         let mut t = Self::session(endpoints)?;
         t.publisher = Some(t.session.declare_publisher(own_key).wait().map_err(zerr)?);
+        t.plan_publisher = Some(
+            t.session
+                .declare_publisher(keys[0].clone())
+                .wait()
+                .map_err(zerr)?,
+        );
         for key in keys {
             t.subscribe(key, NEIGHBOUR_SAMPLES)?;
         }
         Ok(t)
     }
 
-    /// Opens the operator's station's session: a publisher on `formation/<fleet>/plan` and a
-    /// subscriber on every vehicle's state, `formation/<fleet>/*/state`. Blocking, as
-    /// [`Self::open`].
+    /// Opens the operator's station's session: a publisher on `formation/<fleet>/plan`, a
+    /// subscriber on every vehicle's state, `formation/<fleet>/*/state`, and one on the plan key
+    /// (other sessions' plans and asks). Blocking, as [`Self::open`].
     pub fn open_station(fleet: &str, endpoints: &ZenohEndpoints) -> Result<Self, TransportError> {
         use zenoh::Wait;
         let plan_key = super::plan::plan_key(fleet)?;
         let fleet_key = state::fleet_states_key(fleet)?;
         let mut t = Self::session(endpoints)?;
-        t.plan_publisher = Some(t.session.declare_publisher(plan_key).wait().map_err(zerr)?);
+        t.plan_publisher = Some(
+            t.session
+                .declare_publisher(plan_key.clone())
+                .wait()
+                .map_err(zerr)?,
+        );
         t.subscribe(fleet_key, FLEET_SAMPLES)?;
+        t.subscribe(plan_key, NEIGHBOUR_SAMPLES)?;
         Ok(t)
     }
 
@@ -494,6 +519,14 @@ impl StateTransport for ZenohTransport {
         };
         p.put(msg.encode()?).wait().map_err(zerr)
     }
+
+    fn publish_ask(&mut self, ask: &PlanAsk) -> Result<(), TransportError> {
+        use zenoh::Wait;
+        let Some(p) = &self.plan_publisher else {
+            return Err(TransportError::NoPlanPublisher);
+        };
+        p.put(ask.encode()?).wait().map_err(zerr)
+    }
 }
 
 #[cfg(test)]
@@ -514,6 +547,7 @@ mod tests {
             torque: None,
             position_m: None,
             echo: None,
+            plan_seq: None,
         }
     }
 

@@ -353,6 +353,14 @@ impl<T: StateTransport> StateTransport for Measured<T> {
         self.inner.publish(&m)
     }
 
+    fn publish_plan(&mut self, msg: &crate::agent::plan::PlanMsg) -> Result<(), TransportError> {
+        self.inner.publish_plan(msg)
+    }
+
+    fn publish_ask(&mut self, ask: &crate::agent::plan::PlanAsk) -> Result<(), TransportError> {
+        self.inner.publish_ask(ask)
+    }
+
     fn poll(&mut self, sink: &mut dyn FnMut(&[u8])) {
         let clock = &self.clock;
         self.inner.poll_timed(&mut |b, arrived_ns| {
@@ -446,6 +454,16 @@ impl LawSide {
         self.agent.plans_ignored()
     }
 
+    /// Answers an ask for the plan and asks a neighbour that has a newer plan for it
+    /// (docs/design.md §19.4), after this tick's receive.
+    fn exchange_plans(&mut self, t_s: f64) -> Result<(), AgentError> {
+        self.agent.exchange_plans(t_s)
+    }
+
+    fn plan_asks(&self) -> crate::agent::step::PlanAsks {
+        self.agent.plan_asks()
+    }
+
     /// Thrust, N, and body rates, rad/s, of the last step or engagement.
     fn output(&self) -> (f64, V3) {
         let e = &self.agent.law().evals()[self.vehicle];
@@ -532,6 +550,13 @@ pub struct AgentSummary {
     pub plans_applied: Vec<PlanSwitchSummary>,
     /// Plan messages not applied, by reason (`agent::plan::PlanDropped`).
     pub plans_dropped: PlansDroppedSummary,
+    /// Bringing plans back when no station sends them (docs/design.md §19.4): asks this agent
+    /// sent a neighbour for a newer plan, asks addressed to it that it answered, asks for
+    /// another vehicle heard, asks that did not decode.
+    pub plan_asks_sent: u64,
+    pub plan_asks_answered: u64,
+    pub plan_asks_for_others: u64,
+    pub plan_asks_undecodable: u64,
 }
 
 /// Round trips the clock offset estimation refused (`agent::clock::ClockRefused`).
@@ -908,6 +933,9 @@ impl Flight {
                 tracing::debug!("not announced: {e}");
             }
         }
+        if let Err(e) = self.law.exchange_plans(t_law_s) {
+            tracing::warn!("plan ask or answer not sent: {e}");
+        }
         self.follow_plan(t_law_s);
         self.watch_neighbours(t_law_s);
         self.watch_company(t_law_s);
@@ -1178,6 +1206,7 @@ impl Flight {
             .collect();
         let d = self.law.dropped();
         let (switches, pd) = self.law.plan_record();
+        let asks = self.law.plan_asks();
         AgentSummary {
             vehicle: self.name.clone(),
             fleet: self.fleet.clone(),
@@ -1221,6 +1250,10 @@ impl Flight {
                 refused: pd.refused,
                 ignored: self.law.plans_ignored(),
             },
+            plan_asks_sent: asks.sent,
+            plan_asks_answered: asks.answered,
+            plan_asks_for_others: asks.others,
+            plan_asks_undecodable: asks.undecodable,
         }
     }
 }

@@ -8,15 +8,18 @@
 //! after the request, so that it reaches every agent before its switch; the fleet's hold,
 //! resume and land are the plan's mode. A vehicle command is refused: the agent holds the link.
 //!
-//! A fresh station publishes nothing until the operator's first change: nothing carries the
-//! fleet's current plan back to it, and republishing the configuration's plan would undo what
-//! an earlier station changed. Its first change carries the whole plan (the configuration's,
-//! with that change), from a sequence number taken from its clock (above any earlier station's).
-//! So that this never moves the formation by surprise, until the station has published a
-//! formation change of its own (every offset, the operator's) it refuses what would carry the
-//! configuration's offsets into the law: a resume, a reference or a gains change; a hold and a
-//! landing go through (they take the vehicles out of the law at the switch, where the offsets
-//! are not flown).
+//! A fresh station publishes nothing of its own: republishing the configuration's plan would
+//! undo what an earlier station changed. It learns the fleet's plan back instead (docs/design.md
+//! §19.4): the agents' states carry the sequence number of their newest plan, the station asks
+//! one of them for it and adopts it (the formation, reference, gains and mode the API then
+//! shows), and when every vehicle is heard with no plan at all, the fleet flies the
+//! configuration's, which the station then knows it does. Its next change carries the whole
+//! plan, from a sequence number above the fleet's. So that nothing moves the formation by
+//! surprise, until the station knows the fleet's offsets (adopted, the configuration's as just
+//! said, or a formation change of its own) it refuses what would carry the configuration's
+//! offsets into the law: a resume, a reference or a gains change; a hold and a landing go
+//! through (they take the vehicles out of the law at the switch, where the offsets are not
+//! flown).
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
@@ -38,7 +41,7 @@ use super::handle::{
 use super::history::History;
 use super::projection::{by_name, edge_views, gain_report_for, initial_snapshot};
 use super::snapshot::{LinkState, Publisher, Snapshot, LINK_LOST_S};
-use crate::agent::plan::FleetMode;
+use crate::agent::plan::{AgentPlan, FleetMode, PlanMsg};
 use crate::agent::station::Station;
 use crate::agent::transport::StateTransport;
 use crate::law::{FormationGraph, Gains, Plan, RefSample};
@@ -84,7 +87,8 @@ pub struct StationCore<T: StateTransport> {
     graph: FormationGraph,
     tuning_version: u64,
     mode: FleetMode,
-    /// This station has published a formation change: its offsets are the fleet's.
+    /// The station's offsets are the fleet's: adopted from the fleet, the configuration's with
+    /// every vehicle heard on no plan, or its own formation change published.
     knows_offsets: bool,
     events: Arc<Events>,
     ticks: u64,
@@ -131,6 +135,29 @@ impl<T: StateTransport> StationCore<T> {
         if let Err(e) = self.station.tick(t_law_s) {
             tracing::warn!("station: {e}");
         }
+        if let Some(m) = self.station.take_adopted() {
+            self.adopt(m, t_law_s, t_s);
+        }
+        if !self.knows_offsets && self.station.newest_plan().is_none() {
+            let all_on_configuration = self.station.shown().iter().all(|s| {
+                s.as_ref().is_some_and(|s| {
+                    s.state.plan_seq.is_none()
+                        && (t_law_s - s.state.law_time_s).abs() <= self.cfg.stale_after_s
+                })
+            });
+            if all_on_configuration {
+                self.knows_offsets = true;
+                self.events.emit_at(
+                    t_s,
+                    None,
+                    EventKind::Info {
+                        text: "every vehicle heard flying the configuration's plan (none has \
+                               received a plan): the station's plan is the fleet's"
+                            .into(),
+                    },
+                );
+            }
+        }
         for j in 0..self.names.len() {
             let fresh = self
                 .age_s(j, t_law_s)
@@ -149,6 +176,53 @@ impl<T: StateTransport> StationCore<T> {
                     .emit_at(t_s, Some(&self.names[j]), EventKind::Info { text });
             }
         }
+    }
+
+    /// Makes `m`, the fleet's newest plan heard from elsewhere, the station's: its plan is the
+    /// configuration's with `m` applied as every agent applies it (so the API shows what the
+    /// fleet flies once any blend under way is over; during one, the blend's start may differ
+    /// from the agents', which blend from the plan before `m`), its gains `m`'s, else the
+    /// configuration's, and its mode `m`'s.
+    fn adopt(&mut self, m: PlanMsg, t_law_s: f64, t_s: f64) {
+        let fleet = self.station.fleet().to_string();
+        let built = self
+            .cfg
+            .flight_plan()
+            .map_err(|e| e.to_string())
+            .and_then(|flight| {
+                let mut p = AgentPlan::new(&fleet, flight).map_err(|e| e.to_string())?;
+                p.receive(m.clone());
+                p.advance(t_law_s, t_law_s.max(m.switch_at_s));
+                if p.switches().is_empty() {
+                    return Err(
+                        "the plan's reference change is refused by the reference generator".into(),
+                    );
+                }
+                Ok(p.flight().clone())
+            });
+        let plan = match built {
+            Ok(p) => p,
+            Err(e) => {
+                tracing::warn!("station: the fleet's plan {} not adopted: {e}", m.seq);
+                return;
+            }
+        };
+        self.plan = plan;
+        self.mode = m.mode;
+        self.gains = m.gains.unwrap_or(self.cfg.gains);
+        self.tuning_version += 1;
+        self.knows_offsets = true;
+        let _ = self.graph.set_offsets(m.offsets_m.clone());
+        self.events.emit_at(
+            t_s,
+            None,
+            EventKind::Info {
+                text: format!(
+                    "adopted the fleet's plan {} ({:?}, switched at law time {:.3} s) from the agents",
+                    m.seq, m.mode, m.switch_at_s
+                ),
+            },
+        );
     }
 
     /// Law time since vehicle `j`'s newest state, s (`None`: never heard).
@@ -245,10 +319,11 @@ impl<T: StateTransport> StationCore<T> {
         Err(ServiceError::new(
             ErrorKind::Conflict,
             field,
-            "decentralised mode: this station has not published a formation yet, and nothing \
-             tells it the fleet's current offsets (a restarted station starts from the \
-             configuration's); a plan carries every offset, so change the formation first \
-             (PUT /api/formation with every vehicle's offset, transition_s given)",
+            "decentralised mode: this station does not know the fleet's offsets yet (it learns \
+             the fleet's plan from the agents once it hears them: none heard carrying a plan \
+             has answered yet, or not every vehicle is heard); a plan carries every offset, so \
+             wait, or change the formation first (PUT /api/formation with every vehicle's \
+             offset, transition_s given)",
         ))
     }
 
@@ -657,12 +732,14 @@ mod tests {
         out
     }
 
-    /// Every vehicle in the law, heard at `t` (so that a change is a blend among flyers).
+    /// Every vehicle in the law, heard at `t` (so that a change is a blend among flyers), each
+    /// state carrying `plan_seq`.
     fn hear_all(
         bus: &MemoryBus,
         agent: &mut MemoryTransport,
         c: &StationCore<MemoryTransport>,
         t: f64,
+        plan_seq: Option<u64>,
     ) {
         for (j, d) in c.cfg.graph.offsets().iter().enumerate() {
             agent
@@ -678,6 +755,7 @@ mod tests {
                     torque: None,
                     position_m: Some(*d + V3::new(0.0, 0.0, -5.0)),
                     echo: None,
+                    plan_seq,
                 })
                 .unwrap();
         }
@@ -703,7 +781,7 @@ mod tests {
         let mut agent = bus.endpoint(Inbound::PERFECT);
         for k in 0..50 {
             let t = 10.0 + 0.02 * f64::from(k);
-            hear_all(&bus, &mut agent, &c, t);
+            hear_all(&bus, &mut agent, &c, t, None);
             c.tick(t, t);
         }
         assert!(plans(&mut agent).is_empty(), "a fresh station published");
@@ -777,14 +855,14 @@ mod tests {
         assert_eq!(f.offsets_m, to);
     }
 
-    /// What a station cannot do is refused with why, and changes nothing; a resume waits for a
-    /// formation of its own, a hold does not.
+    /// What a station cannot do is refused with why, and changes nothing; a resume waits for
+    /// the fleet's offsets (here the vehicles carry a plan nobody answers for), a hold does not.
     #[test]
     fn what_a_station_cannot_do_is_refused_with_the_reason() {
         let bus = MemoryBus::new();
         let mut c = core(&bus);
         let mut agent = bus.endpoint(Inbound::PERFECT);
-        hear_all(&bus, &mut agent, &c, 5.0);
+        hear_all(&bus, &mut agent, &c, 5.0, Some(7));
         c.tick(5.0, 5.0);
         let r = ask(&mut c, 5.0, |reply| Request::Vehicle {
             vehicle: 0,
@@ -802,7 +880,7 @@ mod tests {
             let e = r.unwrap_err();
             assert_eq!(e.kind, ErrorKind::Conflict);
             assert!(
-                e.reason.contains("has not published a formation yet"),
+                e.reason.contains("does not know the fleet's offsets yet"),
                 "{e}"
             );
         }
@@ -826,5 +904,134 @@ mod tests {
             snap.vehicles.iter().all(|v| v.phase == Phase::Flying),
             "still in the law"
         );
+    }
+
+    /// The asks (and plans) on the plan key since the endpoint's last poll.
+    fn asks(agent: &mut MemoryTransport) -> Vec<crate::agent::plan::PlanAsk> {
+        let mut out = Vec::new();
+        agent.poll(&mut |b| {
+            if let Ok(a) = crate::agent::plan::PlanAsk::decode(b) {
+                out.push(a);
+            }
+        });
+        out
+    }
+
+    /// A fresh station among vehicles that carry plan 5000 asks one of them for it (every
+    /// PLAN_ASK_GAP_S, the carriers in turn), adopts the plan an agent answers with (its
+    /// offsets, gains and mode shown by the API, its next plan numbered above it), and takes a
+    /// resume then; among vehicles all on no plan it knows the configuration's is flown.
+    #[test]
+    fn a_fresh_station_learns_the_fleets_plan_from_the_agents() {
+        use crate::agent::plan::PLAN_ASK_GAP_S;
+        let bus = MemoryBus::new();
+        let mut c = core(&bus);
+        let mut agent = bus.endpoint(Inbound::PERFECT);
+        let mut t = 20.0;
+        let mut sent = Vec::new();
+        for _ in 0..60 {
+            hear_all(&bus, &mut agent, &c, t, Some(5000));
+            c.tick(t, t);
+            bus.set_time(t);
+            sent.extend(asks(&mut agent));
+            t += 0.02;
+        }
+        let expected = (60.0 * 0.02 / PLAN_ASK_GAP_S).ceil() as usize;
+        assert_eq!(sent.len(), expected, "{sent:?}");
+        assert!(sent.iter().all(|a| a.seq == 5000 && a.fleet == "f"));
+        let answerers: Vec<u16> = sent.iter().map(|a| a.answerer).collect();
+        assert_eq!(
+            answerers,
+            (0..expected as u16).collect::<Vec<_>>(),
+            "in turn"
+        );
+        let per = ask(&mut c, t, |reply| Request::Fleet {
+            action: VehicleAction::Resume,
+            reply,
+        });
+        assert!(
+            per.iter().all(|(_, r)| r.is_err()),
+            "resume before the plan"
+        );
+        // An agent answers: plan 5000, the wide square, faster gains, the fleet held.
+        let wide: Vec<V3> = c.cfg.graph.offsets().iter().map(|d| d * 1.5).collect();
+        let gains = Gains {
+            k_d: c.cfg.gains.k_d * 1.5,
+            ..c.cfg.gains
+        };
+        agent
+            .publish_plan(&PlanMsg {
+                fleet: "f".into(),
+                seq: 5000,
+                switch_at_s: 3.0,
+                transition_s: 2.0,
+                sent_unix_ns: 0,
+                mode: FleetMode::Hold,
+                reference: c.cfg.reference.clone(),
+                offsets_m: wide.clone(),
+                gains: Some(gains),
+            })
+            .unwrap();
+        bus.set_time(t);
+        c.tick(t, t);
+        assert_eq!(c.station().plans_adopted(), 1);
+        let f = ask(&mut c, t, |reply| Request::GetFormation { reply });
+        for (j, n) in c.names.clone().iter().enumerate() {
+            assert_eq!(f.offsets_m[n], <[f64; 3]>::from(wide[j]), "{n}");
+        }
+        let g = ask(&mut c, t, |reply| Request::GetGains { reply });
+        assert_eq!(g.gains, gains);
+        let mut snap = initial_snapshot(&c.cfg);
+        hear_all(&bus, &mut agent, &c, t, Some(5000));
+        c.tick(t, t);
+        c.fill(&mut snap, t, t);
+        assert_eq!(
+            snap.formation_error_m.map(|e| e > 1.0),
+            Some(true),
+            "against the wide square"
+        );
+        // No more asks once it has the plan; it republishes the adopted plan instead.
+        let _ = plans(&mut agent);
+        for _ in 0..30 {
+            t += 0.02;
+            c.tick(t, t);
+            bus.set_time(t);
+        }
+        let mut heard = (0, 0);
+        agent.poll(&mut |b| match b.get(..2) {
+            Some(m) if m == &PLAN_MAGIC[..] => heard.0 += 1,
+            Some(m) if m == &crate::agent::plan::ASK_MAGIC[..] => heard.1 += 1,
+            _ => {}
+        });
+        assert!(heard.0 >= 2 && heard.1 == 0, "{heard:?}");
+        let per = ask(&mut c, t, |reply| Request::Fleet {
+            action: VehicleAction::Resume,
+            reply,
+        });
+        assert!(
+            per.iter().all(|(_, r)| r.is_ok()),
+            "resume with the fleet's plan"
+        );
+        let out = plans(&mut agent);
+        assert_eq!(out.len(), 1);
+        assert_eq!((out[0].seq, out[0].mode), (5001, FleetMode::Fly));
+        assert_eq!(
+            out[0].offsets_m, wide,
+            "the fleet's offsets, not the configuration's"
+        );
+
+        // Another fresh station among vehicles on no plan at all: the configuration's plan is
+        // the fleet's, so a resume goes through at once and nobody is asked.
+        let bus = MemoryBus::new();
+        let mut c = core(&bus);
+        let mut agent = bus.endpoint(Inbound::PERFECT);
+        hear_all(&bus, &mut agent, &c, 5.0, None);
+        c.tick(5.0, 5.0);
+        assert!(asks(&mut agent).is_empty());
+        let per = ask(&mut c, 5.0, |reply| Request::Fleet {
+            action: VehicleAction::Resume,
+            reply,
+        });
+        assert!(per.iter().all(|(_, r)| r.is_ok()));
     }
 }

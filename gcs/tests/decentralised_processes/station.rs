@@ -10,9 +10,10 @@
 //! - `POST /api/fleet/hold` then `resume`: every vehicle out of OFFBOARD, in the air, while
 //!   held; back in the law and within 5 cm of the new offsets after;
 //! - the station killed (SIGKILL) and started again: the formation unchanged meanwhile (every
-//!   vehicle in OFFBOARD, within 5 cm), the new station's API shows all four again; it refuses
-//!   a resume before it has set a formation of its own, and an absurd offset with the central
-//!   service's own error;
+//!   vehicle in OFFBOARD, within 5 cm), the new station's API shows all four again and, within
+//!   a few seconds, the fleet's formation (the plan learnt back from the agents,
+//!   docs/design.md §19.4), so that it takes a resume (numbered above the old station's plans);
+//!   it refuses an absurd offset with the central service's own error;
 //! - `POST /api/fleet/land` from the new station: every agent lands and exits with status 0,
 //!   and all four applied the same plans at the same switch law times, none late.
 
@@ -205,17 +206,30 @@ fn the_station_changes_holds_survives_a_restart_and_lands_the_fleet() {
         all_flying_with_positions,
     );
     let t_back = sim_s();
-    // Before a formation of its own it refuses what would fly the configuration's offsets.
+    // It learns the fleet's plan back from the agents: the formation set through the old
+    // station, not the configuration's.
+    let asked = Instant::now();
+    loop {
+        let f = api.ok("GET", "/api/formation", None);
+        if f["offsets_m"]["uav4"] == json!([4.5, 4.5, 0.0]) {
+            eprintln!(
+                "the new station shows the fleet's formation {:.2} s after showing all four",
+                asked.elapsed().as_secs_f64()
+            );
+            break;
+        }
+        assert!(
+            asked.elapsed() < Duration::from_secs(10),
+            "the new station never learnt the fleet's formation: {f}\n{}",
+            station.output()
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    // Knowing the fleet's offsets, it takes a resume (before the plan came back it refused
+    // one: it would have flown the configuration's offsets).
     let r = api.ok("POST", "/api/fleet/resume", None);
     for v in r["vehicles"].as_array().unwrap() {
-        assert_eq!(v["ok"], false, "{r}");
-        assert!(
-            v["reason"]
-                .as_str()
-                .unwrap()
-                .contains("has not published a formation yet"),
-            "{r}"
-        );
+        assert_eq!(v["ok"], true, "{r}");
     }
     // An absurd offset: the central service's own check and error.
     let mut bad = offsets.clone();
@@ -346,13 +360,13 @@ fn the_station_changes_holds_survives_a_restart_and_lands_the_fleet() {
     eprintln!("plans applied (seq, switch law time): {:?}", applied[0]);
     assert_eq!(
         applied[0].len(),
-        4,
-        "formation, hold, fly, land: {applied:?}"
+        5,
+        "formation, hold, fly, the new station's fly, land: {applied:?}"
     );
     assert_eq!(applied[0][0].1, start_s, "the formation's switch");
     assert!(
-        applied[0][3].0 > applied[0][2].0,
-        "the new station's plan is newer"
+        applied[0][3].0 > applied[0][2].0 && applied[0][4].0 > applied[0][3].0,
+        "the new station's plans are newer"
     );
     for a in &applied[1..] {
         assert_eq!(

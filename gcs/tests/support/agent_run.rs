@@ -391,6 +391,7 @@ pub fn fly_run<N: Net>(net: &mut N, run: &Run) -> Flown<N::T> {
         );
         for a in agents.iter_mut().flatten() {
             a.receive();
+            a.exchange_plans(t).unwrap();
         }
         for a in agents.iter_mut().flatten() {
             a.end_planned_step().unwrap();
@@ -400,6 +401,7 @@ pub fn fly_run<N: Net>(net: &mut N, run: &Run) -> Flown<N::T> {
             // evaluates its first setpoints; it steps from the next tick.
             let j = a.vehicle();
             a.receive();
+            a.exchange_plans(t).unwrap();
             a.engage(t, meas[j]).unwrap();
             a.evaluate_engaged_planned(t).unwrap();
             agents[j] = Some(a);
@@ -622,6 +624,75 @@ pub fn an_agent_killed_and_restarted_rejoins_and_the_formation_reforms<N: Net>(n
         "seq {} counts from the restart",
         heard.seq
     );
+}
+
+/// The fleet's plan comes back without the station that sent it (docs/design.md §19.4): plan 1
+/// (the wide square) is flown; the station dies at 15 s; agent 2 is killed at 20 s and
+/// restarted at 23 s as a fresh agent (the configuration's plan, Table I's square) while no
+/// station publishes. Its neighbours' states carry plan 1, its own none: it asks one of them,
+/// gets plan 1 within a second (applied late, as of its switch) and the formation re-forms to
+/// the wide square (truth < 5 cm) before any station is back. Without the asks it would fly
+/// Table I's square among neighbours flying the wide one. A fresh station at 40 s (numbering
+/// from 100) adopts plan 1 from the agents, and its change at 45 s is applied by every agent.
+pub fn the_fleets_plan_comes_back_from_the_agents_to_a_restarted_agent_and_station<N: Net>(
+    net: &mut N,
+) {
+    let run = Run {
+        inbound: [Inbound::PERFECT; 4],
+        seconds: 60.0,
+        changes: vec![
+            Change {
+                publish_at_s: 5.0,
+                switch_at_s: 6.0,
+                transition_s: 3.0,
+                offsets_m: wide_square(),
+                gains: None,
+            },
+            Change {
+                publish_at_s: 45.0,
+                switch_at_s: 45.5,
+                transition_s: 3.0,
+                offsets_m: diamond(),
+                gains: None,
+            },
+        ],
+        kill_agent: Some((2, 20.0, 23.0)),
+        kill_station: Some((15.0, 40.0)),
+    };
+    let f = fly_run(net, &run);
+    let s = f.agents[2].plan().unwrap().switches();
+    eprintln!(
+        "the restarted agent's plans: {s:?}; asks {:?}",
+        f.agents[2].plan_asks()
+    );
+    assert_eq!(s.len(), 2, "{s:?}");
+    assert_eq!((s[0].seq, s[0].switch_at_s, s[0].late), (1, 6.0, true));
+    assert!(
+        (23.0..24.0).contains(&s[0].committed_at_s),
+        "plan 1 back at {} s",
+        s[0].committed_at_s
+    );
+    assert!(f.agents[2].plan_asks().sent >= 1);
+    let answered: u64 = f.agents.iter().map(|a| a.plan_asks().answered).sum();
+    assert!(answered >= 1, "nobody answered");
+    let reformed = worst_over(&f, &wide_square(), 35.0, 40.0);
+    eprintln!("truth to the wide square over 35-40 s (no station since 15 s): {reformed:.4} m");
+    assert!(reformed < 0.05, "{reformed} m");
+    // The station restarted at 40 s adopted plan 1 (it published none before 45 s), and its own
+    // change is numbered from 100, above the fleet's.
+    assert!(f.station.asks_sent() >= 1);
+    assert_eq!(f.station.plans_adopted(), 1);
+    for (j, a) in f.agents.iter().enumerate() {
+        let s = a.plan().unwrap().switches();
+        let last = s.last().unwrap();
+        assert_eq!(
+            (last.seq, last.switch_at_s, last.late),
+            (100, 45.5, false),
+            "agent {j}"
+        );
+    }
+    let after = worst_over(&f, &diamond(), 52.0, 60.0);
+    assert!(after < 0.05, "{after} m");
 }
 
 /// The station killed mid-flight: the agents keep the formation (truth < 5 cm throughout); a
