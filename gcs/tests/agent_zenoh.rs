@@ -245,6 +245,8 @@ struct Inner {
     heard_ns: HashMap<u16, u64>,
     /// Probes heard, by id.
     probes: HashSet<u16>,
+    /// The newest plan's sequence number that came in from the network.
+    plan_seq: Option<u64>,
     passed: u64,
     lost: u64,
 }
@@ -269,6 +271,7 @@ impl Degraded {
             queue,
             heard_ns,
             probes,
+            plan_seq,
             passed,
             lost,
         } = &mut *g;
@@ -286,6 +289,7 @@ impl Degraded {
                         probes.insert(STATION_ID);
                         return;
                     }
+                    *plan_seq = (*plan_seq).max(Some(p.seq));
                 }
             }
             if inbound.loss > 0.0 && next_unit(rng) < inbound.loss {
@@ -409,6 +413,7 @@ impl Net for ZenohNet {
             queue: VecDeque::new(),
             heard_ns: HashMap::new(),
             probes: HashSet::new(),
+            plan_seq: None,
             passed: 0,
             lost: 0,
         }));
@@ -437,6 +442,23 @@ impl Net for ZenohNet {
                 });
                 drop(g);
                 if all {
+                    break;
+                }
+                if start.elapsed() > BUDGET {
+                    self.timeouts += 1;
+                    break;
+                }
+                std::thread::sleep(Duration::from_micros(20));
+            }
+        }
+    }
+
+    fn settle_plan(&mut self, waiting: &[&Degraded], seq: u64) {
+        let start = Instant::now();
+        for t in waiting {
+            loop {
+                t.pump();
+                if t.inner.lock().unwrap().plan_seq >= Some(seq) {
                     break;
                 }
                 if start.elapsed() > BUDGET {

@@ -168,6 +168,11 @@ pub trait Net {
     /// in before anyone steps on), or a budget has passed; what it then delivers is the
     /// transport's to degrade.
     fn settle(&mut self, waiting: &[(&Self::T, Vec<usize>)], since_unix_ns: u64);
+    /// Returns once each of `waiting` has had from the network a plan numbered `seq` or
+    /// above, or a budget has passed (lockstep: a plan published at a tick is in before anyone
+    /// receives, as on the in-memory bus; it travels on the station's links, the states on the
+    /// agents', so settling on the states alone does not order it).
+    fn settle_plan(&mut self, waiting: &[&Self::T], seq: u64);
     /// Returns once every one of `transports` can hear every other (new sessions connected).
     fn ready(&mut self, transports: &[&Self::T]);
     /// (passed, lost) of `t`'s inbound messages.
@@ -187,6 +192,7 @@ impl Net for MemoryNet {
         self.0.set_time(t_s);
     }
     fn settle(&mut self, _waiting: &[(&MemoryTransport, Vec<usize>)], _since_unix_ns: u64) {}
+    fn settle_plan(&mut self, _waiting: &[&MemoryTransport], _seq: u64) {}
     fn ready(&mut self, _transports: &[&MemoryTransport]) {}
     fn counts(&self, t: &MemoryTransport) -> (u64, u64) {
         self.0.counts(t.index())
@@ -344,6 +350,7 @@ pub fn fly_run<N: Net>(net: &mut N, run: &Run) -> Flown<N::T> {
                 station_restarted_at = Some(t);
             }
         }
+        let mut published = None;
         if let Some(s) = station.as_mut() {
             s.tick(t).unwrap();
             if let (Some(t0), None) = (station_restarted_at, station_shows_all_after_s) {
@@ -352,16 +359,18 @@ pub fn fly_run<N: Net>(net: &mut N, run: &Run) -> Flown<N::T> {
                 }
             }
             for c in run.changes.iter().filter(|c| at(c.publish_at_s)) {
-                s.publish_plan(
-                    t,
-                    c.switch_at_s,
-                    c.transition_s,
-                    FleetMode::Fly,
-                    sc.reference.clone(),
-                    c.offsets_m.clone(),
-                    c.gains,
-                )
-                .unwrap();
+                published = Some(
+                    s.publish_plan(
+                        t,
+                        c.switch_at_s,
+                        c.transition_s,
+                        FleetMode::Fly,
+                        sc.reference.clone(),
+                        c.offsets_m.clone(),
+                        c.gains,
+                    )
+                    .unwrap(),
+                );
             }
         }
         // A fresh agent's endpoint opens before the others publish this tick's states.
@@ -389,6 +398,10 @@ pub fn fly_run<N: Net>(net: &mut N, run: &Run) -> Flown<N::T> {
             &lists,
             mark,
         );
+        if let Some(seq) = published {
+            let waiting: Vec<&N::T> = agents.iter().flatten().map(|a| a.transport()).collect();
+            net.settle_plan(&waiting, seq);
+        }
         for a in agents.iter_mut().flatten() {
             a.receive();
             a.exchange_plans(t).unwrap();
