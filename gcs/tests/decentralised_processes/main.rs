@@ -1,5 +1,6 @@
 //! The decentralised mode as processes: `vehicle-sim`, four `gcs agent`s over Zenoh on
-//! loopback and, in [`station`], `gcs run` as their station. One test binary, so that its
+//! loopback and, in [`station`], `gcs run` as their station; in [`router`] the same through
+//! `gcs router`. One test binary, so that its
 //! flights (each its own simulator, agents and ports) run side by side: they fly in real time
 //! and mostly wait, and one after another they took three minutes of the test run.
 
@@ -7,4 +8,6 @@
 mod processes;
 
 mod agents;
+mod api;
+mod router;
 mod station;

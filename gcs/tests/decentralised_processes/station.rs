@@ -21,100 +21,15 @@ use std::collections::BTreeMap;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+use crate::api::*;
 use crate::processes::*;
 use gcs::service::checks::{plan_formation, PlanView};
 use gcs::service::handle::FormationRequest;
 use gcs::service::Config;
-use serde_json::{json, Value};
+use serde_json::json;
 
 /// The formation the operator asks for: the square at 4.5 m.
 const NEW_M: [[f64; 2]; N] = [[0.0, 0.0], [0.0, 4.5], [4.5, 0.0], [4.5, 4.5]];
-
-struct Api {
-    rt: tokio::runtime::Runtime,
-    client: reqwest::Client,
-    base: String,
-}
-
-impl Api {
-    fn new(port: u16) -> Self {
-        Self {
-            rt: tokio::runtime::Builder::new_current_thread()
-                .enable_all()
-                .build()
-                .unwrap(),
-            client: reqwest::Client::new(),
-            base: format!("http://127.0.0.1:{port}"),
-        }
-    }
-
-    fn at(&mut self, port: u16) {
-        self.base = format!("http://127.0.0.1:{port}");
-    }
-
-    /// `method path` with `body`: the status and the JSON answer (`None`: no answer, the
-    /// station is not up).
-    fn call(&self, method: &str, path: &str, body: Option<Value>) -> Option<(u16, Value)> {
-        let url = format!("{}{path}", self.base);
-        self.rt.block_on(async {
-            let req = match method {
-                "GET" => self.client.get(&url),
-                "PUT" => self.client.put(&url),
-                _ => self.client.post(&url),
-            };
-            let req = match body {
-                Some(b) => req.json(&b),
-                None => req,
-            };
-            let r = req.timeout(Duration::from_secs(10)).send().await.ok()?;
-            let status = r.status().as_u16();
-            Some((status, r.json().await.unwrap_or(Value::Null)))
-        })
-    }
-
-    fn ok(&self, method: &str, path: &str, body: Option<Value>) -> Value {
-        let (status, v) = self
-            .call(method, path, body)
-            .unwrap_or_else(|| panic!("{method} {path}: no answer"));
-        assert_eq!(status, 200, "{method} {path}: {v}");
-        v
-    }
-
-    /// Polls `GET /api/state` until `pred` holds, up to `timeout`; the state that passed.
-    fn wait_state(&self, what: &str, timeout: Duration, pred: impl Fn(&Value) -> bool) -> Value {
-        let until = Instant::now() + timeout;
-        let mut last = Value::Null;
-        while Instant::now() < until {
-            if let Some((200, s)) = self.call("GET", "/api/state", None) {
-                if pred(&s) {
-                    return s;
-                }
-                last = s;
-            }
-            std::thread::sleep(Duration::from_millis(200));
-        }
-        panic!("{what}: not within {timeout:?}; last state: {last}");
-    }
-}
-
-fn all_phase(s: &Value, phase: &str) -> bool {
-    s["vehicles"]
-        .as_array()
-        .is_some_and(|v| v.len() == N && v.iter().all(|v| v["phase"] == phase))
-}
-
-fn all_flying_with_positions(s: &Value) -> bool {
-    all_phase(s, "flying")
-        && s["vehicles"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .all(|v| v["in_law"] == true && v["p_m"].is_array() && v["link"] == "ok")
-}
-
-fn t_law(s: &Value) -> f64 {
-    s["t_law_s"].as_f64().expect("law time")
-}
 
 #[test]
 fn the_station_changes_holds_survives_a_restart_and_lands_the_fleet() {

@@ -345,8 +345,36 @@ pub fn start_fleet_with(tag: &str, duration_s: f64, station: bool) -> Fleet {
     start_fleet_args(tag, duration_s, station, &[])
 }
 
+/// How the fleet's Zenoh sessions meet.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Sessions {
+    /// A full mesh of peers from the agents' command lines; no `[decentralised]` section.
+    Flags,
+    /// A full mesh of peers from `[decentralised]`; the station connects to every agent.
+    Config,
+    /// From `[decentralised]`: every agent a client of the router listening on this port, the
+    /// station a peer connecting to it.
+    Router(u16),
+}
+
 /// The same, with `extra[j]` appended to agent `j`'s command line (missing: none).
 pub fn start_fleet_args(tag: &str, duration_s: f64, station: bool, extra: &[Vec<String>]) -> Fleet {
+    let sessions = if station {
+        Sessions::Config
+    } else {
+        Sessions::Flags
+    };
+    start_fleet_sessions(tag, duration_s, sessions, extra)
+}
+
+/// The fleet with its sessions as `sessions` says.
+pub fn start_fleet_sessions(
+    tag: &str,
+    duration_s: f64,
+    sessions: Sessions,
+    extra: &[Vec<String>],
+) -> Fleet {
+    let station = sessions != Sessions::Flags;
     let dir = std::env::temp_dir().join(format!("gcs-agent-process-{tag}-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let udp_base = free_udp_range(N as u16);
@@ -356,7 +384,17 @@ pub fn start_fleet_args(tag: &str, duration_s: f64, station: bool, extra: &[Vec<
         .duration_since(UNIX_EPOCH)
         .unwrap()
         .as_secs_f64();
-    let section = if station {
+    let section = if let Sessions::Router(router) = sessions {
+        let at = format!("\"tcp/127.0.0.1:{router}\"");
+        let mut agents = String::new();
+        for name in NAMES {
+            agents +=
+                &format!("[decentralised.agents.{name}]\nmode = \"client\"\nconnect = [{at}]\n");
+        }
+        format!(
+            "[decentralised]\nfleet = \"proc\"\nepoch_unix_s = {epoch_s:.6}\nconnect = [{at}]\n{agents}"
+        )
+    } else if station {
         let connect: Vec<String> = zenoh
             .iter()
             .map(|p| format!("\"tcp/127.0.0.1:{p}\""))
