@@ -134,13 +134,15 @@ function header(s) {
 
 let openedBefore = false;
 const STATE_TEXT = { connecting: 'connecting…', open: 'live', retrying: 'reconnecting' };
+// How an open connection is named when the service is not the one flying the fleet.
+const MODE_TEXT = { replay: 'replay', station: 'live · station' };
 
 client.addEventListener('state', ({ detail }) => {
   dash.connection = detail.state;
   const el = $('connection');
   el.dataset.state = detail.state;
   el.textContent = detail.state === 'retrying' && detail.retryInS !== null
-    ? `disconnected — retry in ${detail.retryInS.toFixed(1)} s${client.polling ? ' (polling state)' : ''}` : (detail.state === 'open' && dash.mode === 'replay' ? 'replay' : STATE_TEXT[detail.state] || detail.state);
+    ? `disconnected — retry in ${detail.retryInS.toFixed(1)} s${client.polling ? ' (polling state)' : ''}` : (detail.state === 'open' && MODE_TEXT[dash.mode] || STATE_TEXT[detail.state] || detail.state);
   if (detail.state === 'open') {
     if (openedBefore) loadForms(); // a reconnect: the service may have changed, or restarted, meanwhile
     openedBefore = true;
@@ -251,8 +253,15 @@ client.get('api/state').then((snap) => { onSnapshot(snap); return loadHistory(sn
 loadForms();
 client.connect();
 client.get('api/health').then((health) => {
-  dash.mode = health && health.mode === 'replay' ? 'replay' : 'live';
+  dash.mode = health && (health.mode === 'replay' || health.mode === 'station') ? health.mode : 'live';
+  document.body.dataset.service = dash.mode;
+  if (client.state === 'open' && MODE_TEXT[dash.mode]) $('connection').textContent = MODE_TEXT[dash.mode];
+  if (dash.mode === 'station') {
+    // The agents fly the fleet; this service is their station (docs/api.md §12).
+    $('connection').title = 'the station of a decentralised fleet: every vehicle flies its own law in its gcs agent';
+    fleet.setStation();
+    return null;
+  }
   if (dash.mode !== 'replay') return null;
-  if (client.state === 'open') $('connection').textContent = 'replay';
   return replayBar.start();
 }).catch(() => { /* the socket's state says why */ });

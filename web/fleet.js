@@ -16,12 +16,19 @@ const HOLD_TEXT = {
   safety: ['safety', 'taken out by the safety guard: back only when resumed'],
 };
 
+// What a station of a decentralised fleet cannot do (GET /api/health `mode: station`, docs/api.md
+// §12): the service refuses these with the same words; the buttons say so before a click.
+export const STATION_VEHICLE_TEXT = "decentralised fleet: each vehicle's gcs agent holds its own link; use the fleet's hold, resume and land";
+export const STATION_START_TEXT = 'decentralised fleet: every gcs agent starts its vehicle by itself';
+
 export class FleetPanel {
   constructor(client, { body, result, fleetButtons }) {
     this.client = client;
     this.body = body;
     this.result = result;
     this.rows = new Map();
+    this.station = false;
+    this.fleetButtons = [...fleetButtons];
     for (const b of fleetButtons) {
       b.addEventListener('click', () => this.command(`api/fleet/${b.dataset.fleetAction}`, b.dataset.fleetAction, b));
     }
@@ -46,16 +53,33 @@ export class FleetPanel {
       type: 'button', class: `small ${cls || ''}`, dataset: { testid: `vehicle-${action}-${name}` },
       onclick: (ev) => this.command(`api/vehicles/${encodeURIComponent(name)}/${action}`, `${name} ${action}`, ev.currentTarget),
     }, action);
+    r.buttons = [btn('hold'), btn('resume'), btn('land', 'danger')];
+    for (const b of r.buttons) this._stationButton(b, STATION_VEHICLE_TEXT);
     r.tr = h('tr', { dataset: { testid: `vehicle-row-${name}`, vehicle: name } },
       h('td', { class: 'name-cell' }, h('span', { class: 'swatch', style: `background:${colourOf(name)}` }), name, r.flag),
       h('td', {}, r.badge), h('td', { class: 'phase-cell' }, r.phase, r.hold, r.mode), r.alt, r.verr, r.thrust,
       h('td', { class: 'dhat-cell' }, r.dfrac, r.dvec),
-      h('td', { class: 'actions' }, btn('hold'), btn('resume'), btn('land', 'danger')));
+      h('td', { class: 'actions' }, ...r.buttons));
     r.warnRow = h('tr', { class: 'warning-row', hidden: true, dataset: { testid: `warning-row-${name}` } },
       h('td', { colspan: 8 }, r.warning));
     this.body.append(r.tr, r.warnRow);
     this.rows.set(name, r);
     return r;
+  }
+
+  // The service is a decentralised fleet's station: per-vehicle commands and the fleet's start
+  // are not its to give (the rows made later are made so too).
+  setStation() {
+    this.station = true;
+    for (const r of this.rows.values()) for (const b of r.buttons) this._stationButton(b, STATION_VEHICLE_TEXT);
+    for (const b of this.fleetButtons) if (b.dataset.fleetAction === 'start') this._stationButton(b, STATION_START_TEXT);
+  }
+
+  _stationButton(b, why) {
+    if (!this.station) return;
+    b.disabled = true;
+    b.title = why;
+    b.dataset.station = 'refused';
   }
 
   update(snap) {
