@@ -54,6 +54,7 @@ fn state(vehicle: u16, seq: u64) -> LawState {
         position_m: None,
         echo: None,
         plan_seq: None,
+        internals: None,
     }
 }
 

@@ -103,6 +103,13 @@ def test_the_dashboard_flies_a_decentralised_fleet_from_its_station(processes, f
     # Every vehicle's position, from the agents' law states.
     positions = dash(page, "d.snapshot.vehicles.map(v => v.p_m)")
     assert all(isinstance(p, list) and len(p) == 3 for p in positions), positions
+    # And what each vehicle's law computes, as its agent sends it: the thrust column filled.
+    wait_for(page, "every vehicle's thrust shown",
+             "d.snapshot.vehicles.every(v => typeof v.thrust_norm === 'number' && Array.isArray(v.v_est_mps))", 5)
+    for n in NAMES:
+        cell = page.locator(f"[data-testid=vehicle-row-{n}] td").nth(5).inner_text().strip()
+        assert 0.3 < float(cell) < 0.7, f"{n}: thrust cell {cell!r}"
+
     wait_converged(page, "the spawn grid to converge to the square")
 
     # A formation change from the page: the line preset, published as a plan, flown.

@@ -13,7 +13,7 @@
 //! | --- | --- |
 //! | 2 | magic `"FS"` |
 //! | 1 | version (3) |
-//! | 1 | flags: bit 0 torque terms follow `ξ`, bit 1 the vehicle is in the law, bit 2 the position follows, bit 3 a clock echo follows, bit 4 the plan's sequence number follows; others 0 |
+//! | 1 | flags: bit 0 torque terms follow `ξ`, bit 1 the vehicle is in the law, bit 2 the position follows, bit 3 a clock echo follows, bit 4 the plan's sequence number follows, bit 5 the law's internals follow; others 0 |
 //! | 1 | exchange within the step, 0..=4 (see below) |
 //! | 2 | vehicle index in the formation graph |
 //! | 1 | fleet id length `L` (1..=32), then `L` bytes `[A-Za-z0-9_-]` |
@@ -25,9 +25,10 @@
 //! | 24 | flag bit 2: the vehicle's position `p_j`, NED, 3 × f64 (for the operator's station) |
 //! | 18 | flag bit 3: a clock echo: the echoed vehicle's index (u16), the `sent_unix_ns` of its message (u64), and when this sender received it by its own clock (u64, ns) |
 //! | 8 | flag bit 4: the sequence number of the newest plan the vehicle has (u64) |
+//! | 80 | flag bit 5: the law's internals for the station: thrust (f64, N), body-rate setpoint, velocity estimate, disturbance estimate (3 × f64 each) |
 //!
 //! 56 + L bytes in rate mode, 104 + L in torque mode, plus 24 with the position, 18 with an
-//! echo and 8 with the plan's sequence number. Decoding refuses anything else: a wrong magic or version, unknown flags, an exchange
+//! echo, 8 with the plan's sequence number and 80 with the internals. Decoding refuses anything else: a wrong magic or version, unknown flags, an exchange
 //! above 4, a truncated or over-long buffer, a non-finite number.
 //!
 //! Version 2 added the position and the echo, version 3 the plan's sequence number; an older
@@ -39,7 +40,8 @@
 //! (docs/design.md §19.4, [`super::plan::PlanAsk`]).
 //!
 //! The position is not the law's (a neighbour's law reads only `ξ`): it is what the station
-//! shows. The echo is the clock offset estimation's (docs/design.md §17.2): with the four
+//! shows, as are the internals (an agent sends them in one state of every
+//! [`INTERNALS_EVERY`], so that they cost the neighbours little). The echo is the clock offset estimation's (docs/design.md §17.2): with the four
 //! times of a round trip, the echoed vehicle learns its offset to this one.
 //!
 //! A rate-mode step of the formation is one RK4 over every vehicle, and each of its stages reads
@@ -65,7 +67,12 @@ const FLAG_ACTIVE: u8 = 2;
 const FLAG_POSITION: u8 = 4;
 const FLAG_ECHO: u8 = 8;
 const FLAG_PLAN: u8 = 16;
-const KNOWN_FLAGS: u8 = FLAG_TORQUE | FLAG_ACTIVE | FLAG_POSITION | FLAG_ECHO | FLAG_PLAN;
+const FLAG_INTERNALS: u8 = 32;
+const KNOWN_FLAGS: u8 =
+    FLAG_TORQUE | FLAG_ACTIVE | FLAG_POSITION | FLAG_ECHO | FLAG_PLAN | FLAG_INTERNALS;
+/// An agent in the law sends its internals in the state of every this many steps: 5 Hz at the
+/// law's 50 Hz, the station's history rate (docs/api.md §4).
+pub const INTERNALS_EVERY: u64 = 10;
 /// Bytes before the fleet id.
 const HEAD_LEN: usize = 8;
 /// Exchanges per step: the largest `exchange` is one less.
@@ -76,6 +83,21 @@ const TORQUE_LEN: usize = 48;
 const POSITION_LEN: usize = 24;
 const ECHO_LEN: usize = 2 + 8 + 8;
 const PLAN_LEN: usize = 8;
+const INTERNALS_LEN: usize = 80;
+
+/// What the law computed for the vehicle at its last step, for the station to show (no
+/// neighbour's law reads it).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Internals {
+    /// The law's thrust, N (before the autopilot's limits).
+    pub thrust_n: f64,
+    /// The law's body-rate setpoint, rad/s (before the limits).
+    pub rate_sp_radps: V3,
+    /// The law's own velocity estimate, m/s (from its states, never a velocity field).
+    pub v_est_mps: V3,
+    /// The disturbance estimate the law compensates, m/s² (zero without one).
+    pub d_comp_mps2: V3,
+}
 
 /// One received message handed back to its sender with the time it arrived: the round trip
 /// that clock offset estimation needs (gcs/src/agent/clock.rs).
@@ -126,6 +148,8 @@ pub struct LawState {
     /// The sequence number of the newest plan the vehicle has (`None`: it flies the
     /// configuration's plan, no plan received).
     pub plan_seq: Option<u64>,
+    /// The law's internals, for the station (see [`INTERNALS_EVERY`]).
+    pub internals: Option<Internals>,
 }
 
 /// Why a buffer is not a law-state message.
@@ -200,6 +224,11 @@ impl LawState {
             }
             + if self.echo.is_some() { ECHO_LEN } else { 0 }
             + if self.plan_seq.is_some() { PLAN_LEN } else { 0 }
+            + if self.internals.is_some() {
+                INTERNALS_LEN
+            } else {
+                0
+            }
     }
 
     /// Appends the message to `out`. Refuses what the receiver would refuse, so that a sender
@@ -229,6 +258,9 @@ impl LawState {
         if self.plan_seq.is_some() {
             flags |= FLAG_PLAN;
         }
+        if self.internals.is_some() {
+            flags |= FLAG_INTERNALS;
+        }
         out.push(flags);
         out.push(self.exchange);
         out.extend_from_slice(&self.vehicle.to_le_bytes());
@@ -253,6 +285,12 @@ impl LawState {
         }
         if let Some(seq) = self.plan_seq {
             out.extend_from_slice(&seq.to_le_bytes());
+        }
+        if let Some(i) = &self.internals {
+            out.extend_from_slice(&i.thrust_n.to_le_bytes());
+            put_v3(out, &i.rate_sp_radps);
+            put_v3(out, &i.v_est_mps);
+            put_v3(out, &i.d_comp_mps2);
         }
         Ok(())
     }
@@ -322,6 +360,16 @@ impl LawState {
         let plan_seq = (flags & FLAG_PLAN != 0)
             .then(|| r.take::<8>().map(u64::from_le_bytes))
             .transpose()?;
+        let internals = if flags & FLAG_INTERNALS != 0 {
+            Some(Internals {
+                thrust_n: f64::from_le_bytes(r.take::<8>()?),
+                rate_sp_radps: r.v3()?,
+                v_est_mps: r.v3()?,
+                d_comp_mps2: r.v3()?,
+            })
+        } else {
+            None
+        };
         if r.at != buf.len() {
             return Err(DecodeError::Trailing {
                 extra: buf.len() - r.at,
@@ -340,6 +388,7 @@ impl LawState {
             position_m,
             echo,
             plan_seq,
+            internals,
         };
         msg.check_finite().map_err(DecodeError::NonFinite)?;
         Ok(msg)
@@ -362,6 +411,15 @@ impl LawState {
             }
             if !finite(&t.z_lv) {
                 return Err("ẑ + L_v ξ̃");
+            }
+        }
+        if let Some(i) = &self.internals {
+            if !(i.thrust_n.is_finite()
+                && finite(&i.rate_sp_radps)
+                && finite(&i.v_est_mps)
+                && finite(&i.d_comp_mps2))
+            {
+                return Err("internals");
             }
         }
         Ok(())
@@ -441,10 +499,12 @@ mod tests {
             position_m: None,
             echo: None,
             plan_seq: None,
+            internals: None,
         }
     }
 
-    /// Every optional part at once: torque terms, the position, an echo and the plan.
+    /// Every optional part at once: torque terms, the position, an echo, the plan and the
+    /// internals.
     fn full_msg() -> LawState {
         LawState {
             position_m: Some(V3::new(3.0, -4.5, -9.75)),
@@ -454,6 +514,12 @@ mod tests {
                 received_ns: 1_798_000_000_101_234_567,
             }),
             plan_seq: Some(1_798_000_000_000),
+            internals: Some(Internals {
+                thrust_n: 14.7,
+                rate_sp_radps: V3::new(0.1, -0.2, 0.05),
+                v_est_mps: V3::new(1.0, 0.5, -0.1),
+                d_comp_mps2: V3::new(0.3, 0.0, -0.2),
+            }),
             ..torque_msg()
         }
     }
@@ -479,7 +545,7 @@ mod tests {
             (rate_msg(), 56 + 5),
             (torque_msg(), 104 + 5),
             (with_position, 56 + 5 + 24),
-            (full_msg(), 104 + 5 + 24 + 18 + 8),
+            (full_msg(), 104 + 5 + 24 + 18 + 8 + 80),
         ] {
             let bytes = m.encode().unwrap();
             assert_eq!(bytes.len(), len);
@@ -567,6 +633,20 @@ mod tests {
         let mut m = full_msg();
         m.position_m = Some(V3::new(0.0, f64::INFINITY, 0.0));
         assert_eq!(m.encode(), Err(EncodeError::NonFinite("position")));
+        // The internals: the last 80 bytes, ten numbers.
+        for i in 0..10 {
+            let mut b = full.clone();
+            let at = full.len() - 80 + 8 * i;
+            b[at..at + 8].copy_from_slice(&f64::NAN.to_le_bytes());
+            assert_eq!(
+                LawState::decode(&b),
+                Err(DecodeError::NonFinite("internals")),
+                "internals number {i}"
+            );
+        }
+        let mut m = full_msg();
+        m.internals.as_mut().unwrap().v_est_mps.z = f64::NAN;
+        assert_eq!(m.encode(), Err(EncodeError::NonFinite("internals")));
     }
 
     #[test]

@@ -18,7 +18,7 @@
 use nalgebra::Vector3;
 
 use super::plan::{FleetMode, PlanAsk, PlanMsg, ASK_MAGIC, PLAN_ASK_GAP_S, PLAN_MAGIC};
-use super::state::{check_id, FleetError, LawState, MAGIC};
+use super::state::{check_id, FleetError, Internals, LawState, MAGIC};
 use super::transport::{StateTransport, TransportError};
 use gcs_law::{Gains, ReferenceKind};
 
@@ -30,6 +30,9 @@ pub struct Shown {
     pub state: LawState,
     /// Law time at which the station received it, s.
     pub received_at_s: f64,
+    /// The newest internals the vehicle sent (one state in [`super::state::INTERNALS_EVERY`] carries
+    /// them), with the law time of their state.
+    pub internals: Option<(Internals, f64)>,
 }
 
 /// Messages the station dropped, by reason.
@@ -147,9 +150,14 @@ impl<T: StateTransport> Station<T> {
                     return;
                 }
             }
+            let internals = match m.internals {
+                Some(i) => Some((i, m.law_time_s)),
+                None => slot.as_ref().and_then(|k| k.internals),
+            };
             *slot = Some(Shown {
                 state: m,
                 received_at_s: now_s,
+                internals,
             });
         });
         if let Some(m) = heard {

@@ -24,7 +24,7 @@ use nalgebra::Vector3;
 
 use super::neighbours::Neighbours;
 use super::plan::{AgentPlan, PlanAsk, ASK_MAGIC, PLAN_ASK_GAP_S, PLAN_MAGIC};
-use super::state::{FleetError, LawState, EXCHANGES};
+use super::state::{FleetError, Internals, LawState, EXCHANGES, INTERNALS_EVERY};
 use super::transport::{StateTransport, TransportError};
 
 type V3 = Vector3<f64>;
@@ -72,6 +72,10 @@ pub struct Agent<T: StateTransport> {
     /// The newest plan's sequence number, as published in the law state: kept apart from
     /// `plan`, which the planned steps take out while they publish.
     plan_seq: Option<u64>,
+    /// `ξ̂` at the step's start, and the law's velocity estimate from the last step (as the
+    /// central service's: the step's increment of `ξ̂` plus `θ̇`; `None` until a step ends).
+    xi_hat_before: V3,
+    v_est: Option<V3>,
     /// Plan samples for carrying neighbours' `ξ` along `v_dk` (whole-formation arrays).
     refs: Vec<RefSample>,
     offsets: Vec<V3>,
@@ -191,6 +195,8 @@ impl<T: StateTransport> Agent<T> {
             asked_for: None,
             plan_asks: PlanAsks::default(),
             plan_seq: None,
+            xi_hat_before: V3::zeros(),
+            v_est: None,
             refs: vec![RefSample::default(); n],
             offsets: vec![V3::zeros(); n],
         })
@@ -230,6 +236,7 @@ impl<T: StateTransport> Agent<T> {
         if !m.is_finite() {
             return Err(AgentError::Measurement(j));
         }
+        self.v_est = None;
         self.offsets.copy_from_slice(self.law.graph().offsets());
         plan.sample_into(t_s, &mut self.refs, &mut self.offsets);
         let (offsets_now, v_dj) = (self.offsets.clone(), self.refs[j].v);
@@ -331,6 +338,7 @@ impl<T: StateTransport> Agent<T> {
             return Err(AgentError::Measurement(self.vehicle));
         }
         self.meas[self.vehicle] = m;
+        self.xi_hat_before = self.states[self.vehicle].xi_hat;
         let (step, xi) =
             self.law
                 .begin_vehicle_step(self.vehicle, t_s, dt_s, plan, &self.meas, &self.states)?;
@@ -524,6 +532,7 @@ impl<T: StateTransport> Agent<T> {
             }
             None => {
                 self.step = None;
+                self.estimate_velocity(step.dt_s());
                 Ok(true)
             }
         }
@@ -581,7 +590,18 @@ impl<T: StateTransport> Agent<T> {
             )?;
             debug_assert_eq!(r.is_none(), e == stage_t.len() - 1);
         }
+        self.estimate_velocity(h);
         Ok(())
+    }
+
+    /// The law's own velocity estimate after a step of `h`, from its states only (never a
+    /// velocity field): the step's increment of `ξ̂` (which follows `ξ = p − θ`) plus `θ̇`, as
+    /// the central service's (`service::tick`).
+    fn estimate_velocity(&mut self, h: f64) {
+        if h > 0.0 {
+            let s = &self.states[self.vehicle];
+            self.v_est = Some((s.xi_hat - self.xi_hat_before) / h + s.theta_dot);
+        }
     }
 
     /// How [`Self::end_step`] carries a neighbour's `ξ` (default [`Extrapolation::ToTick`]).
@@ -605,6 +625,18 @@ impl<T: StateTransport> Agent<T> {
             position_m: Some(self.meas[self.vehicle].p_m),
             echo: None,
             plan_seq: self.plan_seq,
+            internals: self
+                .v_est
+                .filter(|_| active && self.seq.is_multiple_of(INTERNALS_EVERY))
+                .map(|v_est_mps| {
+                    let e = &self.law.evals()[self.vehicle];
+                    Internals {
+                        thrust_n: e.thrust_n,
+                        rate_sp_radps: e.rate_sp,
+                        v_est_mps,
+                        d_comp_mps2: e.d_comp,
+                    }
+                }),
         };
         self.transport.publish(&msg)?;
         Ok(())

@@ -548,6 +548,7 @@ mod tests {
             position_m: None,
             echo: None,
             plan_seq: None,
+            internals: None,
         }
     }
 

@@ -39,9 +39,11 @@ use super::handle::{
     VehicleAction,
 };
 use super::history::History;
+use super::outbox::Setpoint;
 use super::projection::{by_name, edge_views, gain_report_for, initial_snapshot};
 use super::snapshot::{LinkState, Publisher, Snapshot, LINK_LOST_S};
 use crate::agent::plan::{AgentPlan, FleetMode, PlanMsg};
+use crate::agent::state::{Internals, INTERNALS_EVERY};
 use crate::agent::station::Station;
 use crate::agent::transport::StateTransport;
 use crate::law::{FormationGraph, Gains, Plan, RefSample};
@@ -282,6 +284,7 @@ impl<T: StateTransport> StationCore<T> {
             v.offset_m = self.offsets[j].into();
             v.v_ref_mps = self.refs[j].v.into();
             v.frames_received = u64::from(shown.is_some());
+            self.fill_internals(v, j, shown.filter(|_| in_law).and_then(|s| s.internals), t);
         }
         // As the central snapshot: the worst edge error among the vehicles shown, and the
         // centroid of those in the law.
@@ -293,6 +296,48 @@ impl<T: StateTransport> StationCore<T> {
             .collect();
         s.centroid_m =
             (!flying.is_empty()).then(|| (flying.iter().sum::<V3>() / flying.len() as f64).into());
+    }
+
+    /// What the vehicle's law computed, from the newest internals its agent sent (one state in
+    /// ten carries them), while it is in the law and they are at most `stale_after_s` plus
+    /// their period old: the thrust and rates shaped as its agent shapes them for PX4, the
+    /// velocity estimate and its error to the plan's reference, the disturbance estimate when
+    /// the configuration has one. Empty otherwise, as the central snapshot out of the law.
+    fn fill_internals(
+        &self,
+        v: &mut super::snapshot::VehicleView,
+        j: usize,
+        internals: Option<(Internals, f64)>,
+        t_law_s: f64,
+    ) {
+        let max_age_s = self.cfg.stale_after_s + INTERNALS_EVERY as f64 / self.cfg.rate_hz;
+        let fresh = internals.filter(|(_, at)| (t_law_s - at).abs() <= max_age_s);
+        let Some((i, _)) = fresh else {
+            v.thrust_n = None;
+            v.thrust_norm = None;
+            v.clamped = false;
+            v.rate_sp_radps = None;
+            v.v_est_mps = None;
+            v.v_err_mps = None;
+            v.disturbance_mps2 = None;
+            v.disturbance_fraction = None;
+            return;
+        };
+        let sp = Setpoint::shaped(
+            i.thrust_n,
+            i.rate_sp_radps,
+            self.cfg.vehicles[j].thrust_max_n,
+            self.cfg.max_rate_radps,
+            true,
+        );
+        v.thrust_n = Some(i.thrust_n);
+        v.thrust_norm = Some(sp.thrust_norm);
+        v.clamped = sp.clamped;
+        v.rate_sp_radps = Some(sp.rates_radps.into());
+        v.v_est_mps = Some(i.v_est_mps.into());
+        v.v_err_mps = Some((i.v_est_mps - self.refs[j].v).norm());
+        v.disturbance_mps2 = self.cfg.observer.map(|_| i.d_comp_mps2.into());
+        v.disturbance_fraction = self.cfg.observer.map(|o| i.d_comp_mps2.norm() / o.max_mps2);
     }
 
     /// The plan and the tuning for a check, as of [`STATION_LEAD_S`] after `t_law_s`: a change
@@ -756,6 +801,7 @@ mod tests {
                     position_m: Some(*d + V3::new(0.0, 0.0, -5.0)),
                     echo: None,
                     plan_seq,
+                    internals: None,
                 })
                 .unwrap();
         }
@@ -904,6 +950,74 @@ mod tests {
             snap.vehicles.iter().all(|v| v.phase == Phase::Flying),
             "still in the law"
         );
+    }
+
+    /// The law's columns of the snapshot come from the newest internals a vehicle sent, kept
+    /// over the states without them, shaped as its agent shapes its setpoint; stale ones and a
+    /// vehicle out of the law show none.
+    #[test]
+    fn the_snapshot_shows_the_internals_the_agents_send() {
+        let bus = MemoryBus::new();
+        let mut c = core(&bus);
+        let mut agent = bus.endpoint(Inbound::PERFECT);
+        let internals = Internals {
+            thrust_n: 1e3,
+            rate_sp_radps: V3::new(10.0, 0.0, 0.0),
+            v_est_mps: V3::new(0.3, -0.4, 0.0),
+            d_comp_mps2: V3::new(0.0, 0.5, 0.0),
+        };
+        let state = |j: u16, t: f64, with: bool, active: bool| LawState {
+            fleet: "f".into(),
+            vehicle: j,
+            seq: (t * 50.0) as u64,
+            exchange: 0,
+            law_time_s: t,
+            sent_unix_ns: 0,
+            active,
+            xi_m: V3::zeros(),
+            torque: None,
+            position_m: Some(V3::new(0.0, 0.0, -5.0)),
+            echo: None,
+            plan_seq: None,
+            internals: with.then_some(internals),
+        };
+        // Vehicle 0 sends internals at 10.0 s, then states without them; vehicle 1 none;
+        // vehicle 2 internals while out of the law.
+        agent.publish(&state(0, 10.0, true, true)).unwrap();
+        agent.publish(&state(2, 10.0, true, false)).unwrap();
+        bus.set_time(10.0);
+        c.tick(10.0, 10.0);
+        agent.publish(&state(0, 10.1, false, true)).unwrap();
+        agent.publish(&state(1, 10.1, false, true)).unwrap();
+        agent.publish(&state(2, 10.1, false, false)).unwrap();
+        bus.set_time(10.1);
+        c.tick(10.1, 10.1);
+        let mut snap = initial_snapshot(&c.cfg);
+        c.fill(&mut snap, 10.1, 10.1);
+        let v = &snap.vehicles[0];
+        let max_rate = c.cfg.max_rate_radps;
+        assert_eq!(v.thrust_n, Some(1e3));
+        assert_eq!(
+            (v.thrust_norm, v.clamped),
+            (Some(1.0), true),
+            "shaped as for PX4"
+        );
+        assert!((V3::from(v.rate_sp_radps.unwrap()).norm() - max_rate).abs() < 1e-12);
+        assert_eq!(v.v_est_mps, Some([0.3, -0.4, 0.0]));
+        let v_ref = V3::from(v.v_ref_mps);
+        assert!((v.v_err_mps.unwrap() - (V3::new(0.3, -0.4, 0.0) - v_ref).norm()).abs() < 1e-12);
+        assert_eq!(v.disturbance_mps2.is_some(), c.cfg.observer.is_some());
+        for j in [1, 2] {
+            let v = &snap.vehicles[j];
+            assert_eq!((v.thrust_n, v.v_est_mps), (None, None), "vehicle {j}");
+        }
+        // Stale: more than stale_after_s plus their period after their state.
+        let late = 10.0 + c.cfg.stale_after_s + INTERNALS_EVERY as f64 / c.cfg.rate_hz + 0.05;
+        agent.publish(&state(0, late, false, true)).unwrap();
+        bus.set_time(late);
+        c.tick(late, late);
+        c.fill(&mut snap, late, late);
+        assert_eq!(snap.vehicles[0].thrust_n, None);
     }
 
     /// The asks (and plans) on the plan key since the endpoint's last poll.

@@ -2,9 +2,11 @@
 
 use std::time::{Duration, Instant};
 
-use serde_json::Value;
+use std::collections::BTreeMap;
 
-use crate::processes::N;
+use serde_json::{json, Value};
+
+use crate::processes::{N, NAMES};
 
 pub struct Api {
     rt: tokio::runtime::Runtime,
@@ -54,6 +56,28 @@ impl Api {
             .unwrap_or_else(|| panic!("{method} {path}: no answer"));
         assert_eq!(status, 200, "{method} {path}: {v}");
         v
+    }
+
+    /// `PUT /api/formation` with every vehicle's offset (`offsets_m`, x and y; z 0): the
+    /// switch's law time and the blend's duration the station answered.
+    pub fn change_formation(&self, offsets_m: &[[f64; 2]; N]) -> (f64, f64) {
+        let offsets: BTreeMap<String, [f64; 3]> = (0..N)
+            .map(|j| {
+                (
+                    NAMES[j].to_string(),
+                    [offsets_m[j][0], offsets_m[j][1], 0.0],
+                )
+            })
+            .collect();
+        let answer = self.ok(
+            "PUT",
+            "/api/formation",
+            Some(json!({ "offsets_m": offsets })),
+        );
+        (
+            answer["start_law_s"].as_f64().unwrap(),
+            answer["transition_s"].as_f64().unwrap(),
+        )
     }
 
     /// Polls `GET /api/state` until `pred` holds, up to `timeout`; the state that passed.

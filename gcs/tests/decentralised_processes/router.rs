@@ -9,14 +9,12 @@
 //!   (the truth within 5 cm of the new offsets after the blend);
 //! - its landing lands all four; every agent, the station and the router exit with status 0.
 
-use std::collections::BTreeMap;
 use std::net::TcpStream;
 use std::process::Command;
 use std::time::{Duration, Instant};
 
 use crate::api::*;
 use crate::processes::*;
-use serde_json::json;
 
 /// The formation asked for through the router: the square at 4 m.
 const NEW_M: [[f64; 2]; N] = [[0.0, 0.0], [0.0, 4.0], [4.0, 0.0], [4.0, 4.0]];
@@ -60,18 +58,7 @@ fn agents_and_the_station_fly_change_and_land_through_a_router() {
     );
     // Converged from the spawn grid first (as in station.rs).
     std::thread::sleep(Duration::from_secs(12));
-    let offsets: BTreeMap<String, [f64; 3]> = (0..N)
-        .map(|j| (NAMES[j].to_string(), [NEW_M[j][0], NEW_M[j][1], 0.0]))
-        .collect();
-    let answer = api.ok(
-        "PUT",
-        "/api/formation",
-        Some(json!({ "offsets_m": offsets })),
-    );
-    let (start_s, transition_s) = (
-        answer["start_law_s"].as_f64().unwrap(),
-        answer["transition_s"].as_f64().unwrap(),
-    );
+    let (start_s, transition_s) = api.change_formation(&NEW_M);
     let settled = start_s + transition_s + 12.0;
     api.wait_state("the transition's end", Duration::from_secs(120), |s| {
         t_law(s) > settled

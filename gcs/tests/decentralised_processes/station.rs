@@ -53,6 +53,21 @@ fn the_station_changes_holds_survives_a_restart_and_lands_the_fleet() {
         sim_s()
     );
     assert!(s["vehicles"][0]["telemetry_age_s"].as_f64().unwrap() < 0.5);
+    // With what each vehicle's law computes (its agent sends it in one state of ten).
+    let s = api.wait_state(
+        "every vehicle's thrust and velocity estimate",
+        Duration::from_secs(5),
+        |s| {
+            s["vehicles"].as_array().is_some_and(|v| {
+                v.iter()
+                    .all(|v| v["thrust_norm"].is_number() && v["v_est_mps"].is_array())
+            })
+        },
+    );
+    for v in s["vehicles"].as_array().unwrap() {
+        let thrust = v["thrust_norm"].as_f64().unwrap();
+        assert!((0.3..0.7).contains(&thrust), "{v}");
+    }
     let health = api.ok("GET", "/api/health", None);
     assert_eq!(health["mode"], "station", "{health}");
     assert_eq!(health["flying"], 4, "{health}");
@@ -60,18 +75,7 @@ fn the_station_changes_holds_survives_a_restart_and_lands_the_fleet() {
     std::thread::sleep(Duration::from_secs(12));
 
     // A new formation through the API.
-    let offsets: BTreeMap<String, [f64; 3]> = (0..N)
-        .map(|j| (NAMES[j].to_string(), [NEW_M[j][0], NEW_M[j][1], 0.0]))
-        .collect();
-    let answer = api.ok(
-        "PUT",
-        "/api/formation",
-        Some(json!({ "offsets_m": offsets })),
-    );
-    let (start_s, transition_s) = (
-        answer["start_law_s"].as_f64().unwrap(),
-        answer["transition_s"].as_f64().unwrap(),
-    );
+    let (start_s, transition_s) = api.change_formation(&NEW_M);
     let asked_at = t_law(&api.ok("GET", "/api/state", None));
     eprintln!("formation change: start {start_s:.3} s, transition {transition_s} s");
     assert!(
@@ -147,7 +151,9 @@ fn the_station_changes_holds_survives_a_restart_and_lands_the_fleet() {
         assert_eq!(v["ok"], true, "{r}");
     }
     // An absurd offset: the central service's own check and error.
-    let mut bad = offsets.clone();
+    let mut bad: BTreeMap<String, [f64; 3]> = (0..N)
+        .map(|j| (NAMES[j].to_string(), [NEW_M[j][0], NEW_M[j][1], 0.0]))
+        .collect();
     bad.insert("uav1".into(), [1e6, 0.0, 0.0]);
     let (status, body) = api
         .call("PUT", "/api/formation", Some(json!({ "offsets_m": bad })))

@@ -523,6 +523,31 @@ pub fn a_plan_change_reaches_every_agent_and_switches_at_the_same_law_time<N: Ne
     );
     // The station showed every vehicle and republished the plan: agents dropped the copies.
     assert_eq!(f.station.shown_fresh(59.98, 0.1), 4);
+    // With the law's internals of each (one state in ten): a thrust near the hover's, the
+    // law's velocity estimate near the truth's (a central difference of the track).
+    for (j, shown) in f.station.shown().iter().enumerate() {
+        let (i, at) = shown.as_ref().unwrap().internals.expect("internals shown");
+        assert!(
+            59.98 - at <= 10.0 * TICK_S + 1e-9,
+            "vehicle {j}: internals of {at} s"
+        );
+        let k = f.times.iter().position(|t| (t - at).abs() < 1e-9).unwrap();
+        let v_true = (f.track[k + 1][j] - f.track[k - 1][j]) / (2.0 * TICK_S);
+        let err = (i.v_est_mps - v_true).norm();
+        eprintln!(
+            "vehicle {j}: thrust {:.2} N, v_est {:.3?} m/s, truth {:.3?} m/s ({err:.4} m/s apart)",
+            i.thrust_n,
+            i.v_est_mps.as_slice(),
+            v_true.as_slice()
+        );
+        assert!(err < 0.01, "vehicle {j}: v_est {err} m/s from the truth");
+        let hover_n = table_i().vehicles[j].mass_kg * 9.81;
+        assert!(
+            (i.thrust_n - hover_n).abs() < 0.2 * hover_n,
+            "vehicle {j}: {} N",
+            i.thrust_n
+        );
+    }
     assert!(f.agents[1].plan().unwrap().dropped().old > 50);
     for a in &f.agents {
         assert_eq!(a.law().gains(), &faster_gains());
