@@ -7,6 +7,9 @@
 //! - the station shows every vehicle flying, with its position;
 //! - its formation change is applied by all four at one switch law time, none late, and flown
 //!   (the truth within 5 cm of the new offsets after the blend);
+//! - the router killed for 3 s and started again on its port: every agent, alone meanwhile, is
+//!   held alone (its lone hold), every session reconnects by itself, the station shows all four
+//!   flying again and the formation is back within 5 cm;
 //! - its landing lands all four; every agent, the station and the router exit with status 0.
 
 use std::net::TcpStream;
@@ -19,22 +22,17 @@ use crate::processes::*;
 /// The formation asked for through the router: the square at 4 m.
 const NEW_M: [[f64; 2]; N] = [[0.0, 0.0], [0.0, 4.0], [4.0, 0.0], [4.0, 4.0]];
 
-#[test]
-fn agents_and_the_station_fly_change_and_land_through_a_router() {
-    let router_port = free_tcp_port();
-    let mut router = Proc::start(
+/// `gcs router` listening on `port`, once it accepts connections (clients give up on a router
+/// they cannot reach when they open).
+fn start_router(port: u16) -> Proc {
+    let router = Proc::start(
         "router",
         Command::new(env!("CARGO_BIN_EXE_gcs"))
-            .args([
-                "router",
-                "--listen",
-                &format!("tcp/127.0.0.1:{router_port}"),
-            ])
+            .args(["router", "--listen", &format!("tcp/127.0.0.1:{port}")])
             .env("RUST_LOG", "info"),
     );
-    // Clients give up on a router they cannot reach: start them once it listens.
     let up = Instant::now();
-    while TcpStream::connect(("127.0.0.1", router_port)).is_err() {
+    while TcpStream::connect(("127.0.0.1", port)).is_err() {
         assert!(
             up.elapsed() < Duration::from_secs(10),
             "the router never listened:\n{}",
@@ -42,6 +40,13 @@ fn agents_and_the_station_fly_change_and_land_through_a_router() {
         );
         std::thread::sleep(Duration::from_millis(50));
     }
+    router
+}
+
+#[test]
+fn agents_and_the_station_fly_change_and_land_through_a_router() {
+    let router_port = free_tcp_port();
+    let mut router = start_router(router_port);
     let mut fleet = start_fleet_sessions("router", 300.0, Sessions::Router(router_port), &[]);
     // The truth log's clock: the simulator started just now.
     let t0 = Instant::now();
@@ -66,6 +71,22 @@ fn agents_and_the_station_fly_change_and_land_through_a_router() {
     let t_changed = sim_s();
     std::thread::sleep(Duration::from_secs(3));
     let t_checked = sim_s();
+
+    // The router lost for 3 s (SIGKILL), then started again on its port.
+    router.signal("-KILL");
+    let _ = router.wait(Duration::from_secs(10));
+    let t_lost = sim_s();
+    std::thread::sleep(Duration::from_secs(3));
+    router = start_router(router_port);
+    api.wait_state(
+        "all four flying again once the router is back",
+        Duration::from_secs(60),
+        all_flying_with_positions,
+    );
+    let t_back = sim_s();
+    eprintln!("router lost at {t_lost:.1} s, all four flying again at {t_back:.1} s");
+    std::thread::sleep(Duration::from_secs(15));
+    let t_reformed = sim_s();
     let landed = api.ok("POST", "/api/fleet/land", None);
     for v in landed["vehicles"].as_array().unwrap() {
         assert_eq!(v["ok"], true, "{landed}");
@@ -79,6 +100,15 @@ fn agents_and_the_station_fly_change_and_land_through_a_router() {
     assert!(rt.success(), "router: {rt}\n{}", router.output());
 
     let (worst, samples) = worst_error_to_m(&steps, &all, t_changed, t_checked, &NEW_M);
+    let (again, again_n) = worst_error_to_m(&steps, &all, t_back + 12.0, t_reformed, &NEW_M);
+    eprintln!(
+        "after the router's loss: {:.1} mm from 12 s after all four flew again ({again_n} samples)",
+        again * 1e3
+    );
+    assert!(
+        again_n >= 10 && again < 0.05,
+        "{again} m over {again_n} samples"
+    );
     eprintln!(
         "through the router: {:.1} mm from the new offsets over {samples} samples",
         worst * 1e3
@@ -91,6 +121,11 @@ fn agents_and_the_station_fly_change_and_land_through_a_router() {
         eprintln!("{}", figures(NAMES[j], &summary));
         assert!(status.success(), "{}: {status}\n{}", NAMES[j], fleet.log(j));
         assert_eq!(summary["phase"], "landed", "{summary}");
+        assert!(
+            summary["lone_holds"].as_u64().unwrap() >= 1,
+            "{}: not held alone while the router was gone: {summary}",
+            NAMES[j]
+        );
         let plans: Vec<(u64, f64, bool)> = summary["plans_applied"]
             .as_array()
             .unwrap()
