@@ -7,11 +7,11 @@ and say why), and its formation, hold, resume and land buttons fly the fleet thr
 station's plans.
 """
 
+import json
 import time
 import urllib.error
-import urllib.request
 
-from test_dashboard import api_get, clear_result, dash, submitted, wait_flying, wait_for
+from test_dashboard import api_get, api_send, clear_result, dash, submitted, wait_flying, wait_for
 
 NAMES = ["uav1", "uav2", "uav3", "uav4"]
 # The agents' formation: vehicle-sim's 3 m spawn grid spread to a 3.5 m square (as
@@ -141,13 +141,9 @@ def test_the_dashboard_flies_a_decentralised_fleet_from_its_station(processes, f
     wait_converged(page, "the line again after the resume")
 
     # A per-vehicle command sent anyway (a script, not the page) is refused with the reason.
-    req = urllib.request.Request(base + "api/vehicles/uav1/hold", method="POST", data=b"")
-    try:
-        urllib.request.urlopen(req, timeout=5)
-        raise AssertionError("a vehicle command went through the station")
-    except urllib.error.HTTPError as e:
-        assert e.code == 422, e.code
-        assert "no MAVLink link" in e.read().decode()
+    status, body = api_send(base, "POST", "api/vehicles/uav1/hold", {})
+    assert status == 422, (status, body)
+    assert "no MAVLink link" in json.dumps(body), body
 
     # Landed from the page.
     page.on("dialog", lambda d: d.accept())

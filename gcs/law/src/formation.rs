@@ -128,6 +128,16 @@ impl CtrlState {
         }
     }
 
+    /// The velocity the law's states imply over a step of `h_s` that began with `ξ̂` at
+    /// `xi_hat_before` and ended in `self`: the step's increment of `ξ̂` (which follows
+    /// `ξ = p − θ`) plus `θ̇`, from the states only (never a measured velocity). The increment
+    /// averages `ξ̂̇` over the step; `ẑ = ξ̂̇` read at the step's end is biased by `L_p` times the
+    /// measurement's age times the speed, and `u` by `L_p d/L_v²` under an unmodelled
+    /// acceleration `d`. What the service and an agent show as `v_est`.
+    pub fn velocity_estimate(&self, xi_hat_before: &V3, h_s: f64) -> V3 {
+        (self.xi_hat - xi_hat_before) / h_s + self.theta_dot
+    }
+
     /// `self + h d`.
     #[inline]
     pub fn add_scaled(&self, d: &CtrlState, h: f64) -> CtrlState {

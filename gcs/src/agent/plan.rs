@@ -154,6 +154,26 @@ pub struct PlanAsk {
 }
 
 impl PlanAsk {
+    /// The ask for the newest plan among `carriers` (each heard state's plan number and
+    /// vehicle), to the `turn`-th vehicle carrying it by graph index, so that successive asks
+    /// go to the carriers in turn (`None`: no carrier). Collects only when there is one.
+    pub fn to_carrier<I>(fleet: &str, carriers: I, turn: u64) -> Option<PlanAsk>
+    where
+        I: Iterator<Item = (u64, u16)> + Clone,
+    {
+        let seq = carriers.clone().map(|(seq, _)| seq).max()?;
+        let mut at: Vec<u16> = carriers
+            .filter(|(s, _)| *s == seq)
+            .map(|(_, vehicle)| vehicle)
+            .collect();
+        at.sort_unstable();
+        Some(PlanAsk {
+            fleet: fleet.to_string(),
+            seq,
+            answerer: at[(turn % at.len() as u64) as usize],
+        })
+    }
+
     pub fn encode(&self) -> Result<Vec<u8>, PlanDecodeError> {
         check_id(&self.fleet).map_err(PlanDecodeError::Fleet)?;
         let mut out = Vec::with_capacity(14 + self.fleet.len());

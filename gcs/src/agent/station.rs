@@ -185,33 +185,17 @@ impl<T: StateTransport> Station<T> {
         if now_s - self.last_ask_s < PLAN_ASK_GAP_S {
             return Ok(());
         }
-        let Some(seq) = self.fleet_plan_seq() else {
-            return Ok(());
-        };
-        let carriers: Vec<u16> = self
+        let carriers = self
             .shown
             .iter()
             .flatten()
-            .filter(|s| s.state.plan_seq == Some(seq))
-            .map(|s| s.state.vehicle)
-            .collect();
-        let answerer = carriers[(self.asks_sent % carriers.len() as u64) as usize];
+            .filter_map(|s| s.state.plan_seq.map(|seq| (seq, s.state.vehicle)));
+        let Some(ask) = PlanAsk::to_carrier(&self.fleet, carriers, self.asks_sent) else {
+            return Ok(());
+        };
         self.last_ask_s = now_s;
         self.asks_sent += 1;
-        self.transport.publish_ask(&PlanAsk {
-            fleet: self.fleet.clone(),
-            seq,
-            answerer,
-        })
-    }
-
-    /// The newest plan any vehicle shown has (`None`: none has received a plan).
-    pub fn fleet_plan_seq(&self) -> Option<u64> {
-        self.shown
-            .iter()
-            .flatten()
-            .filter_map(|s| s.state.plan_seq)
-            .max()
+        self.transport.publish_ask(&ask)
     }
 
     /// A plan heard and made the station's own since the last call (see the module).

@@ -433,28 +433,23 @@ impl<T: StateTransport> Agent<T> {
                 self.asked_for = None;
             }
         }
-        let own = plan.newest_seq();
-        let mut newer: Vec<(u64, u16)> = (0..self.neighbours.indices().len())
-            .filter_map(|slot| self.neighbours.fresh(slot, t_s))
-            .filter_map(|m| m.plan_seq.map(|seq| (seq, m.vehicle)))
-            .filter(|(seq, _)| own.is_none_or(|o| *seq > o))
-            .collect();
-        let Some(&(seq, _)) = newer.iter().max() else {
-            return Ok(());
-        };
+        // Within the gap nothing is looked at: the control tick pays for a scan of the
+        // neighbours at most every PLAN_ASK_GAP_S.
         if t_s - a.last_ask_s < PLAN_ASK_GAP_S {
             return Ok(());
         }
-        newer.retain(|(s, _)| *s == seq);
-        newer.sort_unstable();
-        let answerer = newer[(a.sent % newer.len() as u64) as usize].1;
+        let own = plan.newest_seq();
+        let neighbours = &self.neighbours;
+        let newer = (0..neighbours.indices().len())
+            .filter_map(|slot| neighbours.fresh(slot, t_s))
+            .filter_map(|m| m.plan_seq.map(|seq| (seq, m.vehicle)))
+            .filter(|(seq, _)| own.is_none_or(|o| *seq > o));
+        let Some(ask) = PlanAsk::to_carrier(&self.fleet, newer, a.sent) else {
+            return Ok(());
+        };
         a.last_ask_s = t_s;
         a.sent += 1;
-        self.transport.publish_ask(&PlanAsk {
-            fleet: self.fleet.clone(),
-            seq,
-            answerer,
-        })?;
+        self.transport.publish_ask(&ask)?;
         Ok(())
     }
 
@@ -594,13 +589,11 @@ impl<T: StateTransport> Agent<T> {
         Ok(())
     }
 
-    /// The law's own velocity estimate after a step of `h`, from its states only (never a
-    /// velocity field): the step's increment of `ξ̂` (which follows `ξ = p − θ`) plus `θ̇`, as
-    /// the central service's (`service::tick`).
+    /// The law's own velocity estimate after a step of `h` (`CtrlState::velocity_estimate`,
+    /// as the central service's).
     fn estimate_velocity(&mut self, h: f64) {
         if h > 0.0 {
-            let s = &self.states[self.vehicle];
-            self.v_est = Some((s.xi_hat - self.xi_hat_before) / h + s.theta_dot);
+            self.v_est = Some(self.states[self.vehicle].velocity_estimate(&self.xi_hat_before, h));
         }
     }
 

@@ -448,6 +448,15 @@ impl ZenohTransport {
         Ok(())
     }
 
+    /// Puts `bytes` (a plan or an ask) on the fleet's plan key.
+    fn put_on_plan_key(&self, bytes: Vec<u8>) -> Result<(), TransportError> {
+        use zenoh::Wait;
+        let Some(p) = &self.plan_publisher else {
+            return Err(TransportError::NoPlanPublisher);
+        };
+        p.put(bytes).wait().map_err(zerr)
+    }
+
     /// Closes the session (its sockets and tasks).
     pub fn close(self) -> Result<(), TransportError> {
         use zenoh::Wait;
@@ -513,19 +522,11 @@ impl StateTransport for ZenohTransport {
     }
 
     fn publish_plan(&mut self, msg: &PlanMsg) -> Result<(), TransportError> {
-        use zenoh::Wait;
-        let Some(p) = &self.plan_publisher else {
-            return Err(TransportError::NoPlanPublisher);
-        };
-        p.put(msg.encode()?).wait().map_err(zerr)
+        self.put_on_plan_key(msg.encode()?)
     }
 
     fn publish_ask(&mut self, ask: &PlanAsk) -> Result<(), TransportError> {
-        use zenoh::Wait;
-        let Some(p) = &self.plan_publisher else {
-            return Err(TransportError::NoPlanPublisher);
-        };
-        p.put(ask.encode()?).wait().map_err(zerr)
+        self.put_on_plan_key(ask.encode()?)
     }
 }
 

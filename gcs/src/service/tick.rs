@@ -709,18 +709,15 @@ impl Controller {
         self.sync_law();
     }
 
-    /// The law's own velocity estimate, from its states only (never a velocity field): the
-    /// step's increment of `ξ̂` (which follows `ξ = p − θ`) plus `θ̇`. The increment averages
-    /// `ξ̂̇` over the step; `ẑ = ξ̂̇` read at the step's end is biased by `L_p` times the
-    /// measurement's age times the speed (7 % at 0.5 m/s, measured), and `u` by `L_p d/L_v²`
-    /// under an unmodelled acceleration `d`.
+    /// The law's own velocity estimate of every vehicle in the law
+    /// ([`crate::law::CtrlState::velocity_estimate`]; `ẑ` at the step's end would be 7 % off
+    /// at 0.5 m/s, measured).
     fn estimate_velocities(&mut self, h: f64) {
         for j in 0..self.states.len() {
             if !self.in_law[j] {
                 self.v_est[j] = None;
             } else if h > 0.0 {
-                let s = &self.states[j];
-                self.v_est[j] = Some((s.xi_hat - self.xi_hat_before[j]) / h + s.theta_dot);
+                self.v_est[j] = Some(self.states[j].velocity_estimate(&self.xi_hat_before[j], h));
             }
         }
     }

@@ -6,7 +6,7 @@ use std::collections::BTreeMap;
 
 use serde_json::{json, Value};
 
-use crate::processes::{N, NAMES};
+use crate::processes::{Fleet, Proc, Step, N, NAMES};
 
 pub struct Api {
     rt: tokio::runtime::Runtime,
@@ -78,6 +78,24 @@ impl Api {
             answer["start_law_s"].as_f64().unwrap(),
             answer["transition_s"].as_f64().unwrap(),
         )
+    }
+
+    /// `POST /api/fleet/land` (every vehicle answered ok), every agent's end, then the station
+    /// stopped (SIGTERM, exit 0): each agent's exit status and summary, and the truth log.
+    pub fn land_fleet(
+        &self,
+        fleet: &mut Fleet,
+        station: &mut Proc,
+    ) -> (Vec<Option<(std::process::ExitStatus, Value)>>, Vec<Step>) {
+        let landed = self.ok("POST", "/api/fleet/land", None);
+        for v in landed["vehicles"].as_array().unwrap() {
+            assert_eq!(v["ok"], true, "{landed}");
+        }
+        let ends = fleet.finish(Duration::from_secs(60));
+        station.signal("-TERM");
+        let st = station.wait(Duration::from_secs(10));
+        assert!(st.success(), "station: {st}\n{}", station.output());
+        ends
     }
 
     /// Polls `GET /api/state` until `pred` holds, up to `timeout`; the state that passed.

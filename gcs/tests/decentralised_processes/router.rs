@@ -87,14 +87,7 @@ fn agents_and_the_station_fly_change_and_land_through_a_router() {
     eprintln!("router lost at {t_lost:.1} s, all four flying again at {t_back:.1} s");
     std::thread::sleep(Duration::from_secs(15));
     let t_reformed = sim_s();
-    let landed = api.ok("POST", "/api/fleet/land", None);
-    for v in landed["vehicles"].as_array().unwrap() {
-        assert_eq!(v["ok"], true, "{landed}");
-    }
-    let (ends, steps) = fleet.finish(Duration::from_secs(60));
-    station.signal("-TERM");
-    let st = station.wait(Duration::from_secs(10));
-    assert!(st.success(), "station: {st}\n{}", station.output());
+    let (ends, steps) = api.land_fleet(&mut fleet, &mut station);
     router.signal("-TERM");
     let rt = router.wait(Duration::from_secs(10));
     assert!(rt.success(), "router: {rt}\n{}", router.output());

@@ -183,14 +183,7 @@ fn the_station_changes_holds_survives_a_restart_and_lands_the_fleet() {
     eprintln!("absurd offset refused: {body}");
 
     // Landed by the new station.
-    let landed = api.ok("POST", "/api/fleet/land", None);
-    for v in landed["vehicles"].as_array().unwrap() {
-        assert_eq!(v["ok"], true, "{landed}");
-    }
-    let (ends, steps) = fleet.finish(Duration::from_secs(60));
-    station.signal("-TERM");
-    let st = station.wait(Duration::from_secs(10));
-    assert!(st.success(), "station: {st}\n{}", station.output());
+    let (ends, steps) = api.land_fleet(&mut fleet, &mut station);
 
     // The truth: the new formation after the transition, held in the air while held, back
     // after the resume, unchanged while the station was gone.
